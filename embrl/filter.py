@@ -1,0 +1,30 @@
+"""Online accuracy filter over prompt groups (the paper's eq. 12; MM-Eureka / PRIME style)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+FULL_MATCH_TOL = 1e-9
+
+
+@dataclass(frozen=True)
+class FilterDecision:
+    kept: bool
+    metric: float
+
+
+def group_metric(accuracies: Sequence[float], metric: str = "full_match_fraction") -> float:
+    if not accuracies:
+        return 0.0
+    if metric == "full_match_fraction":
+        return sum(1 for a in accuracies if a >= 1.0 - FULL_MATCH_TOL) / len(accuracies)
+    if metric == "mean_accuracy":
+        return sum(accuracies) / len(accuracies)
+    raise ValueError(f"unknown filter metric '{metric}' (full_match_fraction | mean_accuracy)")
+
+
+def filter_group(accuracies: Sequence[float], metric: str = "full_match_fraction", lower: float = 0.1, upper: float = 0.9, enabled: bool = True) -> FilterDecision:
+    """Keep the whole group when lower <= m <= upper (inclusive)."""
+    m = group_metric(accuracies, metric)
+    return FilterDecision(kept=(not enabled) or (lower <= m <= upper), metric=m)

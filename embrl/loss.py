@@ -1,0 +1,100 @@
+"""GRPO policy loss with a clipped ratio and an optional KL term (REWARD_SPEC.md "Policy loss")."""
+
+from __future__ import annotations
+
+from typing import Dict, Optional, Tuple
+
+import torch
+
+
+def kl_estimate(logp: torch.Tensor, ref_logp: torch.Tensor, estimator: str = "k3") -> torch.Tensor:
+    """Per-token KL(pi_theta || pi_ref) estimators k1, k2, k3 (Schulman's)."""
+    log_ratio = logp - ref_logp
+    if estimator == "k1":
+        return log_ratio
+    if estimator == "k2":
+        return log_ratio.pow(2) / 2
+    if estimator == "k3":
+        neg = -log_ratio  # logp_ref - logp
+        return torch.exp(neg) - neg - 1
+    raise ValueError(f"unknown KL estimator '{estimator}' (k1 | k2 | k3)")
+
+
+def aggregate(values: torch.Tensor, mask: torch.Tensor, mode: str, denominator: Optional[float] = None) -> torch.Tensor:
+    """Reduce per-token values over response tokens.
+
+    `denominator` makes a micro-batch's share of a global mean exact under gradient accumulation:
+    the number of sequences (seq-mean-token-mean) or tokens (token-mean) of the whole batch.
+    """
+    mask = mask.to(values.dtype)
+    if mode == "token-mean":
+        total = (values * mask).sum()
+        return total / (denominator if denominator is not None else mask.sum().clamp(min=1))
+    if mode == "seq-mean-token-mean":
+        per_seq = (values * mask).sum(-1) / mask.sum(-1).clamp(min=1)
+        return per_seq.sum() / (denominator if denominator is not None else per_seq.numel())
+    raise ValueError(f"unknown loss aggregation '{mode}' (seq-mean-token-mean | token-mean)")
+
+
+def policy_loss(
+    logp: torch.Tensor,
+    old_logp: torch.Tensor,
+    advantages: torch.Tensor,
+    mask: torch.Tensor,
+    eps_low: float = 0.2,
+    eps_high: float = 0.2,
+    ref_logp: Optional[torch.Tensor] = None,
+    beta: float = 0.0,
+    kl_estimator: str = "k3",
+    agg: str = "seq-mean-token-mean",
+    denominator: Optional[float] = None,
+) -> Tuple[torch.Tensor, Dict[str, float]]:
+    """l_t = -min(ratio_t A, clip(ratio_t, 1-eps_low, 1+eps_high) A) + beta KL_t, over response tokens.
+
+    Shapes: logp/old_logp/mask/ref_logp [B, T]; advantages [B] (one per response) or [B, T].
+    """
+    if advantages.dim() == 1:
+        advantages = advantages.unsqueeze(-1).expand_as(logp)
+    advantages = advantages.to(logp.dtype)
+    log_ratio = logp - old_logp
+    ratio = torch.exp(log_ratio)
+    clipped = ratio.clamp(1 - eps_low, 1 + eps_high)
+    surrogate = torch.min(ratio * advantages, clipped * advantages)
+    per_token = -surrogate
+    kl = None
+    if beta > 0:
+        if ref_logp is None:
+            raise ValueError("beta > 0 needs the reference log-probs")
+        kl = kl_estimate(logp, ref_logp, kl_estimator)
+        per_token = per_token + beta * kl
+    loss = aggregate(per_token, mask, agg, denominator)
+
+    with torch.no_grad():
+        m = mask.bool()
+        n = m.sum().clamp(min=1)
+        clip_active = ((ratio * advantages) > (clipped * advantages)) & m
+        stats = {
+            "policy_loss": float(aggregate(-surrogate, mask, agg, denominator)),
+            "clip_fraction": float(clip_active.sum() / n),
+            "approx_kl": float(((ratio - 1) - log_ratio)[m].sum() / n),  # k3 of pi_theta vs pi_old
+            "ratio_mean": float(ratio[m].sum() / n),
+            "ratio_max": float(ratio[m].max()) if m.any() else 1.0,
+            "kl": float(kl[m].sum() / n) if kl is not None else 0.0,
+        }
+    return loss, stats
+
+
+def token_logprobs(logits: torch.Tensor, tokens: torch.Tensor, temperature: float = 1.0) -> torch.Tensor:
+    """log p(tokens) under logits [B, T, V]; divides by the sampling temperature like the engines do."""
+    if temperature and temperature != 1.0:
+        logits = logits / temperature
+    logp = torch.log_softmax(logits.float(), dim=-1)
+    return logp.gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
+
+
+def entropy_from_logits(logits: torch.Tensor, mask: torch.Tensor) -> float:
+    with torch.no_grad():
+        logp = torch.log_softmax(logits.float(), dim=-1)
+        ent = -(logp.exp() * logp).sum(-1)
+        m = mask.bool()
+        return float(ent[m].mean()) if m.any() else 0.0

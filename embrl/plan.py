@@ -1,0 +1,95 @@
+"""Turning a model's completion into a plan (REWARD_SPEC.md "Extraction and parsing").
+
+Never raises: every failure becomes a reason code that the run's metrics count.
+"""
+
+from __future__ import annotations
+
+import ast
+import json
+import re
+from dataclasses import dataclass
+from typing import Any, List, Optional
+
+ASSISTANT_HEADER = "<|im_start|>assistant\n"
+END_MARKERS = ("<|im_end|>", "<|endoftext|>")
+REQUIRED_KEYS = ("reasoning_and_reflection", "visual_state_description", "language_plan", "executable_plan")
+_FENCE = re.compile(r"```[ \t]*(?:json)?[ \t]*\n?(.*?)```", re.DOTALL | re.IGNORECASE)
+
+
+@dataclass
+class ParsedResponse:
+    obj: Optional[dict]  # the top-level JSON object, or None
+    reason: str  # ok | empty | parse_error | not_object
+
+
+def extract_text(response: str, strip_code_fence: bool = True) -> str:
+    text = response if isinstance(response, str) else str(response)
+    idx = text.rfind(ASSISTANT_HEADER)
+    if idx >= 0:
+        text = text[idx + len(ASSISTANT_HEADER):]
+    for marker in END_MARKERS:
+        text = text.replace(marker, "")
+    text = text.strip()
+    if strip_code_fence:
+        m = _FENCE.search(text)
+        if m:
+            text = m.group(1).strip()
+    return text
+
+
+def parse_response(response: str, strip_code_fence: bool = True) -> ParsedResponse:
+    try:
+        text = extract_text(response, strip_code_fence)
+    except Exception:  # e.g. a str subclass with a broken __str__
+        return ParsedResponse(None, "parse_error")
+    if not text:
+        return ParsedResponse(None, "empty")
+    try:
+        obj = json.loads(text)
+    except (ValueError, RecursionError, MemoryError):
+        return ParsedResponse(None, "parse_error")
+    if not isinstance(obj, dict):
+        return ParsedResponse(None, "not_object")
+    return ParsedResponse(obj, "ok")
+
+
+def is_int_id(value: Any) -> bool:
+    """A JSON integer; JSON booleans are not ids (bool is an int subclass in Python)."""
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def plan_items(obj: Optional[dict]) -> Optional[list]:
+    """The executable plan as a list, or None when it is missing or not a list."""
+    if obj is None:
+        return None
+    plan = obj.get("executable_plan")
+    return plan if isinstance(plan, list) else None
+
+
+def normalize_name(name: str) -> str:
+    return name.strip().lower()
+
+
+def parse_label(label: Any) -> List[str]:
+    """Labels arrive as a list, a JSON list string, or the string form of a Python list."""
+    if isinstance(label, (list, tuple)):
+        items = list(label)
+    elif isinstance(label, str):
+        text = label.strip()
+        if not text:
+            return []
+        try:
+            items = json.loads(text)
+        except ValueError:
+            try:
+                items = ast.literal_eval(text)
+            except (ValueError, SyntaxError, MemoryError, RecursionError) as e:
+                raise ValueError(f"label is neither a JSON list nor a Python list literal: {text[:80]!r}") from e
+        if not isinstance(items, (list, tuple)):
+            raise ValueError(f"label must be a list of action names, got {type(items).__name__}")
+    else:
+        raise ValueError(f"label must be a list or a string, got {type(label).__name__}")
+    if not all(isinstance(x, str) for x in items):
+        raise ValueError("every label item must be an action name string")
+    return list(items)

@@ -1,0 +1,108 @@
+"""`embrl score`: score JSON-lines of {response, label[, group]} with the training rules."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter, OrderedDict
+from dataclasses import dataclass, field
+from typing import Any, Dict, Iterable, List, Optional, Tuple
+
+from embrl.advantage import group_advantages
+from embrl.filter import filter_group
+from embrl.reward import RewardRules, call_reward_func, load_action_map, load_reward_file, score_response
+
+
+@dataclass
+class ScoreReport:
+    rows: List[dict]
+    errors: List[str]  # "<file>:<line>: <what>"
+    reasons: Counter = field(default_factory=Counter)
+    groups_total: int = 0
+    groups_kept: int = 0
+
+    def summary(self) -> Dict[str, Any]:
+        n = len(self.rows)
+        mean = lambda key: (sum(r[key] for r in self.rows) / n) if n else 0.0  # noqa: E731
+        out = {
+            "samples": n,
+            "bad_rows": len(self.errors),
+            "reward_mean": mean("reward"),
+            "format_reward_mean": mean("format_reward"),
+            "accuracy_reward_mean": mean("accuracy_reward"),
+            "reasons": dict(self.reasons),
+        }
+        if self.groups_total:
+            out["groups"] = self.groups_total
+            out["groups_kept"] = self.groups_kept
+            out["filter_pass_rate"] = self.groups_kept / self.groups_total
+        return out
+
+
+def read_rows(path: str) -> Tuple[List[Tuple[int, dict]], List[str]]:
+    rows, errors = [], []
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for lineno, line in enumerate(f, 1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+            except ValueError as e:
+                errors.append(f"{path}:{lineno}: not JSON ({e.msg})")
+                continue
+            if not isinstance(row, dict):
+                errors.append(f"{path}:{lineno}: a row must be a JSON object")
+                continue
+            missing = [k for k in ("response", "label") if k not in row]
+            if missing:
+                errors.append(f"{path}:{lineno}: missing field {', '.join(repr(m) for m in missing)}")
+                continue
+            if not isinstance(row["response"], str):
+                errors.append(f"{path}:{lineno}: field 'response' must be a string")
+                continue
+            rows.append((lineno, row))
+    return rows, errors
+
+
+def score_rows(numbered: Iterable[Tuple[int, dict]], cfg: Any, source: str = "<input>") -> ScoreReport:
+    """Scores rows (with the config's reward.* and filter.* keys), then groups, filters, advantages."""
+    rules = RewardRules.from_config(cfg.reward)
+    amap = load_action_map(cfg.reward.action_map)
+    user_fn = load_reward_file(cfg.reward.reward_file) if cfg.reward.reward_file else None
+    report = ScoreReport(rows=[], errors=[])
+    numbered = list(numbered)
+    for lineno, row in numbered:
+        try:
+            s = score_response(row["response"], row["label"], amap, rules)
+        except ValueError as e:  # the label, never the response
+            report.errors.append(f"{source}:{lineno}: field 'label': {e}")
+            continue
+        out = dict(row)
+        out.update(format_reward=s.format_reward, accuracy_reward=s.accuracy_reward, reward=s.reward, reason=s.reason)
+        report.reasons[s.reason] += 1
+        report.rows.append(out)
+    if user_fn is not None and report.rows:
+        res = call_reward_func(user_fn, [r["response"] for r in report.rows], [r.get("prompt", "") for r in report.rows], [r["label"] for r in report.rows])
+        for i, r in enumerate(report.rows):
+            r["reward"] = res["rewards"][i]
+    groups: "OrderedDict[Any, List[dict]]" = OrderedDict()
+    for r in report.rows:
+        if "group" in r:
+            groups.setdefault(json.dumps(r["group"], sort_keys=True), []).append(r)
+    for members in groups.values():
+        adv = group_advantages([m["reward"] for m in members], cfg.rft.advantage_estimator)
+        d = filter_group([m["accuracy_reward"] for m in members], cfg.filter.metric, cfg.filter.lower, cfg.filter.upper, cfg.filter.enabled)
+        report.groups_total += 1
+        report.groups_kept += int(d.kept)
+        for m, a in zip(members, adv):
+            m.update(advantage=a, group_metric=d.metric, group_kept=d.kept)
+    return report
+
+
+def score_file(path: str, out_path: str, cfg: Any) -> ScoreReport:
+    numbered, errors = read_rows(path)
+    report = score_rows(numbered, cfg, source=path)
+    report.errors = errors + report.errors
+    with open(out_path, "w", encoding="utf-8") as f:
+        for r in report.rows:
+            f.write(json.dumps(r, ensure_ascii=False) + "\n")
+    return report

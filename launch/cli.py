@@ -1,0 +1,177 @@
+"""The `embrl` command line. Every command takes `--config FILE` and dotted `key=value` overrides;
+config errors exit with code 2 before anything starts."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from typing import List, Optional
+
+from embrl.config import ConfigError, load_config, to_yaml
+
+EXIT_CONFIG = 2
+
+
+def _add_config_args(p: argparse.ArgumentParser, default: Optional[str] = None) -> None:
+    p.add_argument("--config", default=default, help="YAML preset (configs/*.yaml)" + (f"; default {default}" if default else ""))
+    p.add_argument("overrides", nargs="*", metavar="key=value", help="dotted overrides, e.g. filter.lower=0.2")
+
+
+def _cfg(args):
+    return load_config(args.config, args.overrides)
+
+
+def cmd_config_show(args) -> int:
+    print(to_yaml(_cfg(args)), end="")
+    return 0
+
+
+def cmd_score(args) -> int:
+    from embrl.scoring import score_file
+
+    cfg = _cfg(args)
+    report = score_file(args.input, args.out, cfg)
+    for err in report.errors:
+        print(f"warning: {err}", file=sys.stderr)
+    print(json.dumps(report.summary(), indent=2))
+    return 0
+
+
+def cmd_model_tiny(args) -> int:
+    from embrl.models.tiny import build_tiny_model
+
+    cfg = _cfg(args)
+    path = build_tiny_model(args.kind, args.out, cfg.model.tiny, corpus_src=args.corpus or cfg.data.src)
+    print(f"wrote {args.kind} model to {path}")
+    return 0
+
+
+def cmd_data_alfred(args) -> int:
+    from embrl.data.rft_dataset import build_rft_dataset
+
+    cfg = _cfg(args)
+    stats = build_rft_dataset(args.src, args.out, cfg, images_root=args.images_root, tokenizer_path=args.tokenizer)
+    print(json.dumps(stats, indent=2))
+    return 0
+
+
+def cmd_data_sft_expert(args) -> int:
+    from embrl.data.sft_expert import build_sft_expert
+
+    cfg = _cfg(args)
+    stats = build_sft_expert(args.src, args.out, cfg, examples_path=args.examples)
+    print(json.dumps(stats, indent=2))
+    return 0
+
+
+def cmd_train(args) -> int:
+    from actors.driver import run_training
+
+    cfg = _cfg(args)
+    summary = run_training(cfg)
+    print(json.dumps(summary, indent=2, default=str))
+    return 0
+
+
+def cmd_dry_run(args) -> int:
+    from actors.driver import run_dry_run
+
+    cfg = load_config(args.config or _default_preset("dry_run.yaml"), args.overrides)
+    run_dry_run(cfg)
+    return 0
+
+
+def cmd_sft(args) -> int:
+    from embrl.sft import run_sft
+
+    cfg = _cfg(args)
+    print(json.dumps(run_sft(cfg), indent=2, default=str))
+    return 0
+
+
+def cmd_eval(args) -> int:
+    from embrl.evaluation.runner import run_eval
+
+    cfg = _cfg(args)
+    run_eval(cfg)
+    return 0
+
+
+def _default_preset(name: str) -> str:
+    import os
+
+    here = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    return os.path.join(here, "configs", name)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="embrl", description="Reinforced reasoning for embodied planning: SFT + GRPO RFT on Ray, and EB-ALFRED-style evaluation.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    p_cfg = sub.add_parser("config", help="inspect configs")
+    cfg_sub = p_cfg.add_subparsers(dest="config_command", required=True)
+    p = cfg_sub.add_parser("show", help="print the resolved config")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_config_show)
+
+    p = sub.add_parser("score", help="score {response,label[,group]} JSON lines with the RFT reward and filter")
+    p.add_argument("--input", required=True)
+    p.add_argument("--out", required=True)
+    _add_config_args(p)
+    p.set_defaults(func=cmd_score)
+
+    p_model = sub.add_parser("model", help="build local models")
+    model_sub = p_model.add_subparsers(dest="model_command", required=True)
+    p = model_sub.add_parser("tiny", help="train a tokenizer and build a random-weight Qwen2 / Qwen2.5-VL")
+    p.add_argument("--kind", choices=["qwen2", "qwen2_5_vl"], required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--corpus", default=None, help="ALFRED jsonl for the tokenizer corpus (default data.src)")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_model_tiny)
+
+    p_data = sub.add_parser("data", help="build datasets")
+    data_sub = p_data.add_subparsers(dest="data_command", required=True)
+    p = data_sub.add_parser("alfred", help="ALFRED trajectories -> per-step RFT dataset")
+    p.add_argument("--src", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--images-root", default=None)
+    p.add_argument("--tokenizer", default=None, help="tokenizer dir for prompt-length accounting")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_data_alfred)
+    p = data_sub.add_parser("sft-expert", help="ALFRED trajectories -> SFT rows (EB-ALFRED prompt + expert JSON plan)")
+    p.add_argument("--src", required=True)
+    p.add_argument("--out", required=True)
+    p.add_argument("--examples", default=None, help="EB-ALFRED in-context examples JSON (optional)")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_data_sft_expert)
+
+    p = sub.add_parser("train", help="GRPO reinforcement fine-tuning on Ray")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("dry-run", help="a few RFT steps on this machine (CPU, tiny model, embedded defaults)")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_dry_run)
+
+    p = sub.add_parser("sft", help="supervised fine-tuning on sharegpt rows")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_sft)
+
+    p = sub.add_parser("eval", help="interactive EB-ALFRED-style evaluation in the symbolic environment")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_eval)
+    return parser
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return args.func(args)
+    except ConfigError as e:
+        print(f"config error: {e}", file=sys.stderr)
+        return EXIT_CONFIG
+
+
+if __name__ == "__main__":
+    sys.exit(main())
