@@ -59,7 +59,8 @@ class DataConfig:
     src: str = "data/alfred/alfred_subset_train.jsonl"  # ALFRED tree or compact JSON lines
     dataset_dir: str = "runs/data/rft"  # where `embrl data alfred` writes / training reads
     build_if_missing: bool = True
-    images_root: Optional[str] = None
+    images_root: Optional[str] = None  # ALFRED frames (original tree); step n's first frame is its observation
+    render_observations: bool = True  # without frames: render the symbolic scene (else the image is null)
     annotation: str = "first"  # first | all | seeded: which turk annotation(s) become prompts
     action_space: str = "rft225"  # rft225 | eb_alfred
     prompt_template: str = "rft"  # rft | eb_alfred | eb_habitat

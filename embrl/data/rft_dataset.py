@@ -1,0 +1,163 @@
+"""`embrl data alfred`: the per-step RFT dataset (one sample per trajectory x non-terminal step)."""
+
+from __future__ import annotations
+
+import json
+import os
+import statistics
+from collections import Counter
+from typing import Any, Callable, Dict, List, Optional
+
+from tqdm import tqdm
+
+from embrl.actions import get_action_space
+from embrl.data.alfred import ConversionReport, TrajectoryError, check_in_space, choose_annotations, read_trajectories, rft_actions, step_image
+from embrl.prompts import check_length, eval_prompt, rft_prompt, user_message
+
+
+def _token_counter(tokenizer_path: Optional[str]) -> Optional[Callable[[str], int]]:
+    if not tokenizer_path:
+        return None
+    from transformers import AutoTokenizer
+
+    tok = AutoTokenizer.from_pretrained(tokenizer_path)
+    return lambda text: len(tok(text, add_special_tokens=False)["input_ids"])
+
+
+def _describe(values: List[int]) -> Dict[str, float]:
+    if not values:
+        return {}
+    return {"min": min(values), "mean": round(statistics.fmean(values), 2), "max": max(values)}
+
+
+def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tokenizer_path: Optional[str] = None,
+                      image_dir: Optional[str] = None, progress: bool = True):
+    """Returns (rows, stats). Deterministic for the same input and config."""
+    d = cfg.data
+    space = get_action_space(d.action_space, cfg.reward.action_map if d.action_space == "rft225" else None)
+    count_tokens = _token_counter(tokenizer_path)
+    report = ConversionReport()
+    rows: List[dict] = []
+    n_traj = 0
+    steps_per_traj, label_lens, prompt_lens = [], [], []
+    length = Counter()
+    image_source = Counter()
+    task_types = Counter()
+    renderer = None
+    if image_dir and not images_root and d.render_observations:
+        from embrl.envs.render import render_step_observation
+
+        renderer = render_step_observation
+        os.makedirs(image_dir, exist_ok=True)
+    trajs = read_trajectories(src, report)
+    for traj in tqdm(trajs, desc="trajectories", disable=not progress, unit="traj"):
+        n_traj += 1
+        try:
+            actions = rft_actions(traj, report)
+            if d.action_space == "rft225":
+                check_in_space(actions, space, report, traj)
+        except TrajectoryError as e:
+            report.skipped[e.reason] += 1
+            report.errors.append(str(e))
+            continue
+        anns = choose_annotations(traj, d.annotation, d.seed)
+        if not anns:
+            report.skipped["no_annotation"] += 1
+            report.errors.append(f"{traj.source}: no annotation with a task description")
+            continue
+        steps_per_traj.append(len(actions))
+        task_types[traj.task_type] += 1
+        for ann_idx, ann in anns:
+            instruction = str(ann["task_desc"]).strip()
+            for n in range(len(actions)):
+                history, label = actions[:n], actions[n:]
+                image = step_image(traj, n, images_root)
+                if image is not None:
+                    image_source["frames"] += 1
+                elif renderer is not None:
+                    image = os.path.join(image_dir, f"{traj.trial}_{ann_idx}_{n}.png")
+                    if not os.path.exists(image):
+                        renderer(traj, n).save(image)
+                    image_source["rendered"] += 1
+                else:
+                    image_source["none"] += 1
+                if d.prompt_template == "rft":
+                    text = rft_prompt(instruction, history, space)
+                else:
+                    text = eval_prompt(d.prompt_template, instruction, space)
+                text, chk = check_length(text, count_tokens, d.prompt_max_len, d.overlong)
+                if not chk.kept:
+                    length["dropped"] += 1
+                    continue
+                length["truncated"] += int(chk.truncated)
+                if chk.tokens >= 0:
+                    prompt_lens.append(chk.tokens)
+                label_lens.append(len(label))
+                rows.append({
+                    "id": f"{traj.trial}:{ann_idx}:{n}",
+                    "task_id": traj.uid,
+                    "trial": traj.trial,
+                    "task_type": traj.task_type,
+                    "annotation": ann_idx,
+                    "step": n,
+                    "num_steps": len(actions),
+                    "instruction": instruction,
+                    "history": history,
+                    "label": label,
+                    "image": image,
+                    "message": json.dumps(user_message(text, image)),
+                    "prompt_tokens": chk.tokens,
+                    "action_space": space.name,
+                })
+        if d.max_samples is not None and len(rows) >= d.max_samples:
+            rows = rows[: d.max_samples]
+            break
+    stats = {
+        "source": src,
+        "trajectories_read": n_traj,
+        "trajectories_converted": len(steps_per_traj),
+        "trajectories_skipped": dict(report.skipped),
+        "bad_rows": len([e for e in report.errors if "missing field" in e or "broken JSON" in e or "not a JSON object" in e]),
+        "samples": len(rows),
+        "steps_per_trajectory": _describe(steps_per_traj),
+        "label_length": _describe(label_lens),
+        "prompt_tokens": _describe(prompt_lens) if prompt_lens else "not counted (no tokenizer)",
+        "prompt_max_len": d.prompt_max_len,
+        "overlong": {"policy": d.overlong, "dropped": length["dropped"], "truncated": length["truncated"]},
+        "inferred_arguments": report.inferred,
+        "unmapped_actions": dict(report.unmapped),
+        "images": dict(image_source),
+        "task_types": dict(sorted(task_types.items())),
+        "annotation": d.annotation,
+        "action_space": space.name,
+        "errors": report.errors[:200],
+    }
+    return rows, stats
+
+
+def build_rft_dataset(src: str, out: str, cfg: Any, images_root: Optional[str] = None, tokenizer_path: Optional[str] = None, progress: bool = True) -> Dict[str, Any]:
+    """Writes `out/` (datasets.save_to_disk), `out/train.parquet` and `out/stats.json`; returns the stats."""
+    from datasets import Dataset
+
+    os.makedirs(out, exist_ok=True)
+    rows, stats = build_rft_samples(src, cfg, images_root or cfg.data.images_root, tokenizer_path, image_dir=os.path.join(out, "images"), progress=progress)
+    if not rows:
+        raise ValueError(f"{src}: no sample could be built; first errors: {stats['errors'][:5]}")
+    ds = Dataset.from_list(rows)
+    ds.save_to_disk(os.path.join(out, "hf"))
+    ds.to_parquet(os.path.join(out, "train.parquet"))
+    with open(os.path.join(out, "stats.json"), "w") as f:
+        json.dump(stats, f, indent=2)
+    for err in stats["errors"][:20]:
+        print(f"warning: {err}")
+    summary = {k: v for k, v in stats.items() if k != "errors"}
+    return summary
+
+
+def load_rft_dataset(path: str):
+    from datasets import load_from_disk
+
+    target = os.path.join(path, "hf") if os.path.isdir(os.path.join(path, "hf")) else path
+    if not os.path.isdir(target):
+        raise FileNotFoundError(f"RFT dataset not found at {path} (build it with `embrl data alfred`)")
+    return load_from_disk(target)

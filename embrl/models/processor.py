@@ -1,0 +1,97 @@
+"""A small Qwen2.5-VL processor: `Qwen2_5_VLProcessor` imports torchvision, which must not be installed on CPU
+machines; this one uses the PIL image processor and expands each <|image_pad|> to grid_thw.prod() // merge^2
+tokens, which is what the model's vision tower produces."""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+from typing import Any, List, Optional, Sequence
+
+IMAGE_PAD = "<|image_pad|>"
+PROCESSOR_DIR = "image_processor"
+
+
+def save_image_processor(out_dir: str, min_pixels: int = 56 * 56, max_pixels: int = 112 * 112) -> None:
+    from transformers import Qwen2VLImageProcessorPil
+
+    ip = Qwen2VLImageProcessorPil(min_pixels=min_pixels, max_pixels=max_pixels, patch_size=14, merge_size=2, temporal_patch_size=2)
+    ip.save_pretrained(out_dir)
+
+
+def _image_processor_class():
+    try:
+        from transformers import Qwen2VLImageProcessorPil as cls
+    except ImportError:  # older transformers
+        from transformers import Qwen2VLImageProcessor as cls
+    return cls
+
+
+@dataclass
+class VLProcessor:
+    tokenizer: Any
+    image_processor: Any
+    merge_size: int = 2
+
+    @classmethod
+    def from_pretrained(cls, path: str, min_pixels: Optional[int] = None, max_pixels: Optional[int] = None) -> "VLProcessor":
+        from transformers import AutoTokenizer
+
+        tok = AutoTokenizer.from_pretrained(path)
+        kwargs = {}
+        if min_pixels:
+            kwargs["min_pixels"] = min_pixels
+        if max_pixels:
+            kwargs["max_pixels"] = max_pixels
+        ip = _image_processor_class().from_pretrained(path, **kwargs)
+        if min_pixels or max_pixels:  # older/newer versions read size or min/max_pixels
+            if hasattr(ip, "size") and isinstance(ip.size, dict):
+                ip.size = {"shortest_edge": min_pixels or ip.size.get("shortest_edge"), "longest_edge": max_pixels or ip.size.get("longest_edge")}
+        return cls(tok, ip, getattr(ip, "merge_size", 2))
+
+    def images(self, images: Sequence[Any]):
+        from PIL import Image
+
+        pil = [im if isinstance(im, Image.Image) else Image.open(im).convert("RGB") for im in images]
+        out = self.image_processor(images=pil, return_tensors="pt")
+        return out["pixel_values"], out["image_grid_thw"]
+
+    def expand(self, text: str, grid_thw) -> str:
+        """Replaces the i-th <|image_pad|> by as many pads as image i yields tokens."""
+        parts = text.split(IMAGE_PAD)
+        if len(parts) - 1 != (0 if grid_thw is None else len(grid_thw)):
+            raise ValueError(f"text has {len(parts) - 1} image placeholders but {0 if grid_thw is None else len(grid_thw)} images")
+        out = [parts[0]]
+        for i, rest in enumerate(parts[1:]):
+            n = int(grid_thw[i].prod()) // (self.merge_size ** 2)
+            out.append(IMAGE_PAD * n + rest)
+        return "".join(out)
+
+    def __call__(self, text: str, images: Optional[Sequence[Any]] = None) -> dict:
+        pixel_values = grid = None
+        if images:
+            pixel_values, grid = self.images(images)
+        ids = self.tokenizer(self.expand(text, grid), add_special_tokens=False, return_tensors="pt")
+        out = {"input_ids": ids["input_ids"], "attention_mask": ids["attention_mask"]}
+        if images:
+            out.update(pixel_values=pixel_values, image_grid_thw=grid)
+        return out
+
+
+def load_processor(path: str, cfg_model: Any = None):
+    """VL dirs get the VLProcessor; text dirs the tokenizer alone."""
+    from transformers import AutoTokenizer
+
+    if os.path.isfile(os.path.join(path, "preprocessor_config.json")):
+        mn = getattr(cfg_model, "image_min_pixels", None)
+        mx = getattr(cfg_model, "image_max_pixels", None)
+        return VLProcessor.from_pretrained(path, mn, mx)
+    return AutoTokenizer.from_pretrained(path)
+
+
+def tokenizer_of(proc) -> Any:
+    return proc.tokenizer if isinstance(proc, VLProcessor) else proc
+
+
+def chat_text(tokenizer, messages: List[dict], add_generation_prompt: bool = True) -> str:
+    return tokenizer.apply_chat_template(messages, tokenize=False, add_generation_prompt=add_generation_prompt)
