@@ -45,9 +45,9 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
     task_types = Counter()
     renderer = None
     if image_dir and not images_root and d.render_observations:
-        from embrl.envs.render import render_step_observation
+        from embrl.envs.render import render_trajectory
 
-        renderer = render_step_observation
+        renderer = render_trajectory
         os.makedirs(image_dir, exist_ok=True)
     trajs = read_trajectories(src, report)
     for traj in tqdm(trajs, desc="trajectories", disable=not progress, unit="traj"):
@@ -65,6 +65,7 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
             report.skipped["no_annotation"] += 1
             report.errors.append(f"{traj.source}: no annotation with a task description")
             continue
+        views = renderer(traj) if renderer is not None else []
         steps_per_traj.append(len(actions))
         task_types[traj.task_type] += 1
         for ann_idx, ann in anns:
@@ -74,10 +75,10 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
                 image = step_image(traj, n, images_root)
                 if image is not None:
                     image_source["frames"] += 1
-                elif renderer is not None:
-                    image = os.path.join(image_dir, f"{traj.trial}_{ann_idx}_{n}.png")
+                elif n < len(views):
+                    image = os.path.join(image_dir, f"{traj.trial}_{n}.png")
                     if not os.path.exists(image):
-                        renderer(traj, n).save(image)
+                        views[n].save(image)
                     image_source["rendered"] += 1
                 else:
                     image_source["none"] += 1

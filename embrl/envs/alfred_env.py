@@ -1,0 +1,367 @@
+"""A symbolic EB-ALFRED: EmbodiedBench's high-level actions, validity rules and goal checks over a `Scene`.
+
+Interface mirrors EmbodiedBench's env: `reset() -> obs`, `step(action_id | action_name) -> obs, reward, done, info`
+with task_success, task_progress, env_step, env_feedback, last_action_success, action_id, action_description.
+"""
+
+from __future__ import annotations
+
+import copy
+import re
+from dataclasses import dataclass
+from typing import Any, Dict, List, Optional, Tuple, Union
+
+from embrl.actions import ActionSpace, eb_alfred, eb_alfred_objects
+from embrl.envs.scene import CUTTERS, SLICEABLE, Entity, Scene
+
+OK = "Last action executed successfully."
+_INSTANCE = re.compile(r"^\w+_\d+$")
+_PICKABLE = set(eb_alfred_objects()["pick_up"])
+_PATTERNS = [
+    ("find", re.compile(r"^find an? (\S+)$")),
+    ("pickup", re.compile(r"^pick up the (\S+)$")),
+    ("put", re.compile(r"^put down the object in hand$")),
+    ("drop", re.compile(r"^drop the object in hand$")),
+    ("open", re.compile(r"^open the (\S+)$")),
+    ("close", re.compile(r"^close the (\S+)$")),
+    ("on", re.compile(r"^turn on the (\S+)$")),
+    ("off", re.compile(r"^turn off the (\S+)$")),
+    ("slice", re.compile(r"^slice the (\S+)$")),
+]
+
+
+class InvalidAction(Exception):
+    pass
+
+
+@dataclass
+class Goal:
+    task_type: str
+    object_target: str
+    parent_target: str = ""
+    mrecep_target: str = ""
+    toggle_target: str = ""
+    sliced: bool = False
+
+
+class SymbolicWorld:
+    """Scene + agent state + the dynamics of each action. Raises InvalidAction with EB-style reasons."""
+
+    def __init__(self, scene: Scene):
+        self.scene = scene
+        self.place: Optional[str] = None  # the fixed entity the robot stands at
+        self.focus: Optional[str] = None  # the entity it found last (the receptacle `put down` targets)
+        self.holding: Optional[str] = None
+
+    # ------------------------------------------------------------------ queries
+    def ent(self, name: str) -> Entity:
+        return self.scene.entities[name]
+
+    def _in_held(self, e: Entity) -> bool:
+        cur, hops = e, 0
+        while cur.parent is not None and hops < 16:
+            if cur.parent == self.holding:
+                return True
+            cur, hops = self.ent(cur.parent), hops + 1
+        return e.name == self.holding
+
+    def is_close(self, name: str) -> bool:
+        e = self.ent(name)
+        if self._in_held(e):
+            return False
+        return self.place is not None and self.scene.place_of(name) == self.place
+
+    def enclosed(self, e: Entity) -> bool:
+        """Inside a closed receptacle (somewhere up its parent chain)."""
+        cur, hops = e, 0
+        while cur.parent is not None and hops < 16:
+            p = self.ent(cur.parent)
+            if p.openable and not p.is_open:
+                return True
+            cur, hops = p, hops + 1
+        return False
+
+    def _resolve(self, token: str) -> List[Entity]:
+        """`X_2` names one instance; a bare type name means any instance of it (EB-ALFRED's `pick up the X`)."""
+        if _INSTANCE.match(token) and token in self.scene.entities:
+            return [self.ent(token)]
+        return self.scene.of_type(token)
+
+    def _close_candidates(self, token: str) -> List[Entity]:
+        cands = [e for e in self._resolve(token) if self.is_close(e.name)]
+        if self.focus is not None:  # the one just found comes first
+            cands.sort(key=lambda e: e.name != self.focus)
+        return cands
+
+    # ------------------------------------------------------------------ actions
+    def act(self, name: str) -> str:
+        for kind, pat in _PATTERNS:
+            m = pat.match(name.strip())
+            if m:
+                return getattr(self, f"_do_{kind}")(*m.groups())
+        raise InvalidAction(f"'{name}' is not an action the robot can perform.")
+
+    def _do_find(self, token: str) -> str:
+        ents = self._resolve(token)
+        if not ents:
+            raise InvalidAction(f"Cannot find {token}: there is no {token} in the scene.")
+        free = [e for e in ents if not self._in_held(e)]
+        if not free:
+            raise InvalidAction(f"The {token} is in the robot's hand already.")
+        target = free[0]
+        self.place = self.scene.place_of(target.name)
+        self.focus = target.name
+        return OK
+
+    def _do_pickup(self, token: str) -> str:
+        ents = self._resolve(token)
+        if not ents:
+            raise InvalidAction(f"Cannot pick up {token}: there is no {token} in the scene.")
+        if ents[0].type not in _PICKABLE:
+            raise InvalidAction(f"The {token} cannot be picked up.")
+        if self.holding is not None:
+            raise InvalidAction(f"The robot is already holding the {self.holding}; put it down before picking up another object.")
+        close = self._close_candidates(token)
+        if not close:
+            raise InvalidAction(f"The {token} is not near the robot; find it first.")
+        reachable = [e for e in close if not self.enclosed(e)]
+        if not reachable:
+            raise InvalidAction(f"The {token} is inside a closed receptacle; open it first.")
+        e = reachable[0]
+        e.parent = None
+        self.holding = e.name
+        if self.focus == e.name:
+            self.focus = self.place
+        return OK
+
+    def _put_target(self) -> Optional[Entity]:
+        cand = self.focus if self.focus is not None else self.place
+        if cand is None:
+            return None
+        e = self.ent(cand)
+        if not e.is_receptacle or self._in_held(e) or not self.is_close(e.name):
+            if e.parent is not None and not self._in_held(self.ent(e.parent)):
+                return self.ent(e.parent) if self.ent(e.parent).is_receptacle else None
+            return self.ent(self.place) if self.place and self.ent(self.place).is_receptacle else None
+        return e
+
+    def _do_put(self) -> str:
+        if self.holding is None:
+            raise InvalidAction("The robot is not holding any object.")
+        target = self._put_target()
+        if target is None:
+            raise InvalidAction("There is no receptacle near the robot to put the object in; find one first.")
+        if target.openable and not target.is_open:
+            raise InvalidAction(f"The {target.name} is closed; open it before putting an object in.")
+        held = self.ent(self.holding)
+        held.parent = target.name
+        self.holding = None
+        self.focus = target.name
+        return OK
+
+    def _do_drop(self) -> str:
+        if self.holding is None:
+            raise InvalidAction("The robot is not holding any object.")
+        floor = self.scene.ensure("Floor", fixed=True)
+        self.ent(self.holding).parent = floor.name
+        self.holding = None
+        return OK
+
+    def _one_close(self, token: str, what: str, pred) -> Entity:
+        ents = self._resolve(token)
+        if not ents:
+            raise InvalidAction(f"Cannot {what} {token}: there is no {token} in the scene.")
+        if not pred(ents[0]):
+            past = {"open": "opened", "close": "closed", "turn on": "turned on", "turn off": "turned off"}[what]
+            raise InvalidAction(f"The {token} cannot be {past}.")
+        close = self._close_candidates(token)
+        if not close:
+            raise InvalidAction(f"The robot is not near the {token}; find it first.")
+        return close[0]
+
+    def _do_open(self, token: str) -> str:
+        e = self._one_close(token, "open", lambda x: x.openable)
+        if e.is_open:
+            raise InvalidAction(f"The {e.name} is already open.")
+        if self._in_held(e):
+            raise InvalidAction(f"The {e.name} is in the robot's hand.")
+        e.is_open = True
+        return OK
+
+    def _do_close(self, token: str) -> str:
+        e = self._one_close(token, "close", lambda x: x.openable)
+        if not e.is_open:
+            raise InvalidAction(f"The {e.name} is already closed.")
+        e.is_open = False
+        if e.type == "Fridge":  # cooling: an object left in the closed fridge gets cold
+            for c in self._contents(e.name):
+                c.cold, c.hot = True, False
+        return OK
+
+    def _contents(self, name: str) -> List[Entity]:
+        out, stack = [], [name]
+        while stack:
+            for c in self.scene.children(stack.pop()):
+                out.append(c)
+                stack.append(c.name)
+        return out
+
+    def _do_on(self, token: str) -> str:
+        e = self._one_close(token, "turn on", lambda x: x.toggleable)
+        if e.is_on:
+            raise InvalidAction(f"The {e.name} is already turned on.")
+        if e.type == "Microwave" and e.is_open:
+            raise InvalidAction(f"The {e.name} is open; close it before turning it on.")
+        e.is_on = True
+        if e.type == "Microwave":  # heating
+            for c in self._contents(e.name):
+                c.hot, c.cold = True, False
+        if e.type == "Faucet":  # cleaning: running water over whatever is in the sinks
+            for sink in self.scene.of_type("Sink") + self.scene.of_type("Bathtub"):
+                for c in self._contents(sink.name):
+                    c.clean = True
+        return OK
+
+    def _do_off(self, token: str) -> str:
+        e = self._one_close(token, "turn off", lambda x: x.toggleable)
+        if not e.is_on:
+            raise InvalidAction(f"The {e.name} is already turned off.")
+        e.is_on = False
+        return OK
+
+    def _do_slice(self, token: str) -> str:
+        ents = self._resolve(token)
+        if not ents:
+            raise InvalidAction(f"Cannot slice {token}: there is no {token} in the scene.")
+        if ents[0].type not in SLICEABLE:
+            raise InvalidAction(f"The {token} is not sliceable.")
+        if self.holding is None or self.ent(self.holding).type not in CUTTERS:
+            raise InvalidAction("The robot must hold a knife to slice.")
+        close = [e for e in self._close_candidates(token) if not self.enclosed(e)]
+        if not close:
+            raise InvalidAction(f"The {token} is not near the robot; find it first.")
+        e = close[0]
+        if e.sliced:
+            raise InvalidAction(f"The {e.name} is already sliced.")
+        e.sliced = True
+        return OK
+
+
+# ------------------------------------------------------------------------------------------------- goals
+
+
+def goal_conditions(world: SymbolicWorld, goal: Goal) -> List[bool]:
+    """ALFRED's goal conditions for each of the seven task types, derived from pddl_params."""
+    s = world.scene
+    objs = s.of_type(goal.object_target)
+    if goal.sliced:
+        objs = [o for o in objs if o.sliced]
+
+    def parent_type(o: Entity) -> Optional[str]:
+        return s.entities[o.parent].type if o.parent in s.entities else None
+
+    conds: List[bool] = []
+    if goal.sliced:
+        conds.append(bool(objs))
+    t = goal.task_type
+    if t == "look_at_obj_in_light":
+        conds.append(any(o.name == world.holding for o in objs))
+        conds.append(any(x.is_on for x in s.of_type(goal.toggle_target)))
+    elif t == "pick_and_place_simple":
+        conds.append(any(parent_type(o) == goal.parent_target for o in objs))
+    elif t == "pick_two_obj_and_place":
+        n = sum(1 for o in objs if parent_type(o) == goal.parent_target)
+        conds += [n >= 1, n >= 2]
+    elif t == "pick_and_place_with_movable_recep":
+        in_m = [o for o in objs if parent_type(o) == goal.mrecep_target]
+        conds.append(bool(in_m))
+        conds.append(any(parent_type(s.entities[o.parent]) == goal.parent_target for o in in_m))
+    elif t in ("pick_clean_then_place_in_recep", "pick_heat_then_place_in_recep", "pick_cool_then_place_in_recep"):
+        attr = {"pick_clean_then_place_in_recep": "clean", "pick_heat_then_place_in_recep": "hot", "pick_cool_then_place_in_recep": "cold"}[t]
+        done = [o for o in objs if getattr(o, attr)]
+        conds.append(bool(done))
+        conds.append(any(parent_type(o) == goal.parent_target for o in done))
+    else:
+        raise ValueError(f"unknown ALFRED task type '{t}'")
+    return conds
+
+
+# ------------------------------------------------------------------------------------------------- env
+
+
+class AlfredEnv:
+    """One episode of the symbolic EB-ALFRED."""
+
+    def __init__(self, scene: Scene, goal: Goal, instruction: str, max_steps: int = 30, max_invalid: int = 10, render: bool = True):
+        self._template = scene
+        self.goal = goal
+        self.instruction = instruction
+        self.max_steps = max_steps
+        self.max_invalid = max_invalid
+        self.render_images = render
+        self.action_space: ActionSpace = eb_alfred(scene.instance_counts())
+        self.reset()
+
+    def reset(self) -> Dict[str, Any]:
+        self.world = SymbolicWorld(copy.deepcopy(self._template))
+        self.env_step = 0
+        self.num_invalid = 0
+        self.done = False
+        self.progress = self._progress()
+        return self.observation()
+
+    def _progress(self) -> float:
+        conds = goal_conditions(self.world, self.goal)
+        return sum(conds) / len(conds) if conds else 0.0
+
+    @property
+    def success(self) -> bool:
+        return all(goal_conditions(self.world, self.goal))
+
+    def observation(self) -> Dict[str, Any]:
+        obs = {"instruction": self.instruction}
+        if self.render_images:
+            from embrl.envs.render import render_world
+
+            obs["image"] = render_world(self.world)
+        return obs
+
+    def step(self, action: Union[int, str]) -> Tuple[Dict[str, Any], float, bool, Dict[str, Any]]:
+        if self.done:
+            raise RuntimeError("step() called on a finished episode; call reset()")
+        if isinstance(action, bool) or not isinstance(action, (int, str)):
+            name, action_id = str(action), -1
+        elif isinstance(action, int):
+            action_id = action
+            name = self.action_space.name_of(action) if 0 <= action < len(self.action_space) else None
+        else:
+            name = action
+            action_id = self.action_space.id_of(action) if action in self.action_space else -1
+        self.env_step += 1
+        if name is None:
+            ok, feedback = False, f"Last action is invalid. Action id {action_id} is not in the action space (0 ~ {len(self.action_space) - 1})."
+        elif action_id < 0:
+            ok, feedback = False, f"Last action is invalid. '{name}' is not in the action space."
+        else:
+            try:
+                feedback = self.world.act(name)
+                ok = True
+            except InvalidAction as e:
+                ok, feedback = False, f"Last action is invalid. {e}"
+        if not ok:
+            self.num_invalid += 1
+        before = self.progress
+        self.progress = self._progress()
+        success = self.success
+        self.done = success or self.env_step >= self.max_steps or self.num_invalid >= self.max_invalid
+        info = {
+            "task_success": float(success),
+            "task_progress": self.progress,
+            "env_step": self.env_step,
+            "env_feedback": feedback,
+            "last_action_success": float(ok),
+            "action_id": action_id,
+            "action_description": name if name is not None else "",
+            "num_invalid_actions": self.num_invalid,
+        }
+        return self.observation(), self.progress - before, self.done, info

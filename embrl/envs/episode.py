@@ -1,0 +1,313 @@
+"""Building an episode from an ALFRED record: the scene with the plan's objects placed where its expert finds
+them, the goal from pddl_params, and the expert plan translated to EB-ALFRED actions (in EB-ALFRED's own
+style: find, open, put down, close, turn on/off the microwave or faucet...)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Tuple
+
+from embrl.actions import eb_alfred_objects
+from embrl.envs.alfred_env import AlfredEnv, Goal, InvalidAction, SymbolicWorld
+from embrl.envs.scene import FIXED_EXTRA, ROOM_RECEPTACLES, Entity, Scene, eb_name, room_of, stable_choice
+
+_O = eb_alfred_objects()
+PICKABLE = set(_O["pick_up"])
+FINDABLE = set(_O["find"])
+SURFACES = ["CounterTop", "DiningTable", "Desk", "SideTable", "Dresser", "CoffeeTable", "Shelf", "Bed", "Sofa", "Toilet"]
+
+
+class ExpertError(ValueError):
+    pass
+
+
+@dataclass
+class Episode:
+    uid: str
+    task_type: str
+    instruction: str
+    scene: Scene
+    goal: Goal
+    expert_actions: List[str]
+    step_spans: List[Tuple[int, int]] = field(default_factory=list)  # ALFRED high step -> [start, end) of expert_actions
+
+    def make_env(self, max_steps: int = 30, max_invalid: int = 10, render: bool = True) -> AlfredEnv:
+        return AlfredEnv(self.scene, self.goal, self.instruction, max_steps, max_invalid, render)
+
+
+class _Builder:
+    def __init__(self, rec: dict):
+        self.rec = rec
+        self.scene = Scene()
+        self.world = SymbolicWorld(self.scene)
+        self.allocated: Dict[str, int] = {}  # type -> instances handed to the plan
+        self.current: Dict[str, str] = {}  # type -> the instance the plan is working with
+        self.initial_parent: Dict[str, Optional[str]] = {}
+        self.actions: List[str] = []
+        self.last_loc: Optional[Entity] = None
+        self.preload: Dict[str, str] = {}
+        p = rec.get("pddl_params", {})
+        if rec.get("task_type") == "pick_and_place_with_movable_recep" and p.get("mrecep_target"):
+            fills = [s for s in rec.get("high_pddl", []) if s.get("discrete_action", {}).get("action") == "PutObject"
+                     and eb_name((s["discrete_action"].get("args") or ["", ""])[-1]) == eb_name(p["mrecep_target"])]
+            if not fills:
+                self.preload = {"container": eb_name(p["mrecep_target"]), "object": eb_name(p["object_target"])}
+
+    # -------------------------------------------------------------- scene
+    def fixed(self, t: str) -> Entity:
+        return self.scene.ensure(t, fixed=True)
+
+    def default_surface(self) -> Entity:
+        for t in SURFACES:
+            e = self.scene.first(t)
+            if e is not None and e.fixed:
+                return e
+        return self.fixed("CounterTop")
+
+    def allocate(self, t: str, at: Optional[Entity]) -> Entity:
+        n = self.allocated.get(t, 0) + 1
+        existing = self.scene.of_type(t)
+        e = existing[n - 1] if len(existing) >= n else self.scene.add(t, fixed=False)
+        self.allocated[t] = n
+        parent = at if (at is not None and at.is_receptacle and at.name != e.name) else self.default_surface()
+        e.parent = parent.name
+        self.initial_parent[e.name] = e.parent
+        self.current[t] = e.name
+        if t == self.preload.get("container"):
+            # the plan carries the container without ever filling it: ALFRED's scene had the object inside
+            inner = self.allocate(self.preload.pop("object"), e)
+            self.preload.clear()
+            self.current[inner.type] = inner.name
+        return e
+
+    # -------------------------------------------------------------- expert
+    def emit(self, action: str) -> None:
+        try:
+            self.world.act(action)
+        except InvalidAction as err:
+            raise ExpertError(f"expert action '{action}' is invalid: {err}") from err
+        self.actions.append(action)
+
+    def ensure_close(self, e: Entity) -> None:
+        if not self.world.is_close(e.name) or (e.parent and self.world.enclosed(e) and not self.world.is_close(e.parent)):
+            self.emit(f"find a {e.name}")
+
+    def ensure_focus(self, e: Entity) -> None:
+        if self.world.focus != e.name or not self.world.is_close(e.name):
+            self.emit(f"find a {e.name}")
+
+    def held(self, what: str) -> Entity:
+        if self.world.holding is None:
+            raise ExpertError(f"{what}: the expert holds nothing")
+        return self.world.ent(self.world.holding)
+
+    def open_if_closed(self, e: Entity) -> bool:
+        if e.openable and not e.is_open:
+            self.emit(f"open the {e.name}")
+            return True
+        return False
+
+    def pick_instance(self, inst: Entity) -> None:
+        """`pick up the <Type>` (EB-ALFRED has no per-instance pick-up): make sure the wanted instance is the one
+        the robot would take, by finding it when another instance of the type is also within reach."""
+        cands = [e for e in self.world._close_candidates(inst.type) if not self.world.enclosed(e)]
+        if not cands or cands[0].name != inst.name:
+            self.emit(f"find a {inst.name}")
+        self.emit(f"pick up the {inst.type}")
+        if self.world.holding != inst.name:
+            raise ExpertError(f"picked {self.world.holding} instead of {inst.name}")
+
+    def pickup(self, t: str) -> None:
+        cur = self.current.get(t)
+        inst = self.world.ent(cur) if cur and self.world.ent(cur).parent is not None and (self.world.ent(cur).sliced or not self._placed_by_plan(cur)) else None
+        if inst is None:
+            inst = self.allocate(t, self.last_loc)
+        parent = self.world.ent(inst.parent) if inst.parent else None
+        if parent is not None and self.world.enclosed(inst):
+            self.ensure_close(parent)
+            opened = self.open_if_closed(parent)
+            self.pick_instance(inst)
+            if opened:
+                self.emit(f"close the {parent.name}")
+        else:
+            self.ensure_close(inst)
+            self.pick_instance(inst)
+        self.current[t] = inst.name
+
+    def _placed_by_plan(self, name: str) -> bool:
+        """An instance the plan already put at a goal-like spot (not to be picked as 'new')."""
+        return name in self._put_done
+
+    def put(self, r: str) -> None:
+        held = self.held("PutObject")
+        if r in PICKABLE:  # a movable receptacle (Pan, Plate, Box...)
+            cur = self.current.get(r)
+            target = self.world.ent(cur) if cur else self.allocate(r, self.last_loc)
+        else:
+            target = self.fixed(r)
+        self.ensure_focus(target)
+        opened = self.open_if_closed(target)
+        self.emit("put down the object in hand")
+        if opened:
+            self.emit(f"close the {target.name}")
+        self._put_done.add(held.name)
+
+    def appliance(self, t: str) -> Entity:
+        e = self.fixed(t)
+        self.ensure_close(e)
+        return e
+
+    def run(self) -> Tuple[List[str], List[Tuple[int, int]]]:
+        self._put_done = set()
+        spans = []
+        for i, step in enumerate(self.rec["high_pddl"]):
+            start = len(self.actions)
+            da = step.get("discrete_action", {})
+            verb, args = da.get("action"), [a for a in da.get("args", [])]
+            if verb == "NoOp":
+                break
+            arg = eb_name(args[0]) if args and args[0] else None
+            if verb == "GotoLocation":
+                loc = arg
+                if loc in PICKABLE:
+                    self.last_loc = None
+                else:
+                    ent = self.fixed(loc)
+                    self.last_loc = ent
+                    if loc in FINDABLE:
+                        self.emit(f"find a {ent.name}")
+            elif verb == "PickupObject":
+                self.pickup(arg)
+            elif verb == "PutObject":
+                self.put(eb_name(args[1]))
+            elif verb == "ToggleObject":
+                lamp = self.fixed(arg)
+                self.ensure_close(lamp)
+                self.emit(f"turn on the {lamp.name}")
+            elif verb == "HeatObject":
+                obj = self.held("HeatObject")
+                mw = self.appliance("Microwave")
+                self.open_if_closed(mw)
+                self.emit("put down the object in hand")
+                self.emit(f"close the {mw.name}")
+                self.emit(f"turn on the {mw.name}")
+                self.emit(f"turn off the {mw.name}")
+                self.emit(f"open the {mw.name}")
+                self.pick_instance(obj)
+                self.emit(f"close the {mw.name}")
+            elif verb == "CoolObject":
+                obj = self.held("CoolObject")
+                fr = self.appliance("Fridge")
+                self.open_if_closed(fr)
+                self.emit("put down the object in hand")
+                self.emit(f"close the {fr.name}")
+                self.emit(f"open the {fr.name}")
+                self.pick_instance(obj)
+                self.emit(f"close the {fr.name}")
+            elif verb == "CleanObject":
+                obj = self.held("CleanObject")
+                sink = self.fixed("Sink")
+                self.ensure_focus(sink)
+                self.emit("put down the object in hand")
+                faucet = self.fixed("Faucet")
+                self.emit(f"find a {faucet.name}")
+                self.emit(f"turn on the {faucet.name}")
+                self.emit(f"turn off the {faucet.name}")
+                self.emit(f"find a {obj.name}")
+                self.pick_instance(obj)
+            elif verb == "SliceObject":
+                cur = self.current.get(arg)
+                inst = self.world.ent(cur) if cur and self.world.ent(cur).parent is not None else self.allocate(arg, self.last_loc)
+                if self.world.enclosed(inst):
+                    p = self.world.ent(inst.parent)
+                    self.ensure_close(p)
+                    self.open_if_closed(p)
+                self.ensure_close(inst)
+                cands = [e for e in self.world._close_candidates(arg) if not self.world.enclosed(e)]
+                if cands and cands[0].name != inst.name:
+                    self.emit(f"find a {inst.name}")
+                self.emit(f"slice the {arg}")
+                self.current[arg] = inst.name
+            else:
+                raise ExpertError(f"unknown ALFRED verb '{verb}' at high_pddl[{i}]")
+            spans.append((start, len(self.actions)))
+        return self.actions, spans
+
+
+def _prepare_scene(b: _Builder, rec: dict) -> None:
+    """Fixed entities the plan and goal need, then the scene's movable objects (placed later)."""
+    p = rec.get("pddl_params", {})
+    scene = rec.get("scene", {}) or {}
+    need = set()
+    for step in rec.get("high_pddl", []):
+        da = step.get("discrete_action", {})
+        for a in da.get("args", []) or []:
+            if a:
+                t = eb_name(a)
+                if t not in PICKABLE:
+                    need.add(t)
+        if da.get("action") == "HeatObject":
+            need.add("Microwave")
+        if da.get("action") == "CoolObject":
+            need.add("Fridge")
+        if da.get("action") == "CleanObject":
+            need |= {"Sink", "Faucet"}
+    for key in ("parent_target", "toggle_target"):
+        if p.get(key):
+            t = eb_name(p[key])
+            if t not in PICKABLE:
+                need.add(t)
+    for tog in scene.get("object_toggles", []) or []:
+        need.add(eb_name(tog.get("objectType", "")))
+    need |= set(ROOM_RECEPTACLES[room_of(scene.get("scene_num"))])
+    if "Sink" in need:
+        need.add("Faucet")
+    for t in sorted(need):
+        if t:
+            b.fixed(t)
+    for t, n in sorted((scene.get("objects") or {}).items()):
+        for _ in range(int(n)):
+            b.scene.add(eb_name(t), fixed=False)
+
+
+def _place_distractors(b: _Builder, uid: str) -> None:
+    fixed = [e.name for e in b.scene.entities.values() if e.fixed and e.is_receptacle and e.type not in FIXED_EXTRA]
+    open_spots = [n for n in fixed if not b.scene.entities[n].openable] or fixed
+    for name in list(b.scene.order):
+        e = b.scene.entities[name]
+        if e.fixed or name in b.initial_parent:
+            continue
+        spots = fixed if stable_choice(uid + name + "o", ["a", "b", "c"]) == "a" else open_spots
+        e.parent = stable_choice(uid + name, spots)
+        b.initial_parent[name] = e.parent
+
+
+def _reset_states(b: _Builder) -> None:
+    for name, e in b.scene.entities.items():
+        e.is_open = e.is_on = e.sliced = e.clean = e.hot = e.cold = False
+        e.parent = b.initial_parent.get(name) if not e.fixed else None
+    b.scene.entities.pop("Floor", None)
+    if "Floor" in b.scene.order:
+        b.scene.order.remove("Floor")
+
+
+def build_episode(rec: dict, instruction: Optional[str] = None, annotation: int = 0) -> Episode:
+    """Raises ExpertError when the plan cannot be executed in the symbolic scene (reported by the caller)."""
+    b = _Builder(rec)
+    _prepare_scene(b, rec)
+    actions, spans = b.run()
+    _reset_states(b)
+    uid = f"{rec.get('task_dir', '')}/{rec.get('trial', '')}"
+    _place_distractors(b, uid)
+    p = rec.get("pddl_params", {})
+    goal = Goal(
+        task_type=rec["task_type"], object_target=eb_name(p.get("object_target", "")),
+        parent_target=eb_name(p["parent_target"]) if p.get("parent_target") else "",
+        mrecep_target=eb_name(p["mrecep_target"]) if p.get("mrecep_target") else "",
+        toggle_target=eb_name(p["toggle_target"]) if p.get("toggle_target") else "",
+        sliced=bool(p.get("object_sliced")),
+    )
+    if instruction is None:
+        anns = rec.get("anns") or [{"task_desc": ""}]
+        instruction = anns[min(annotation, len(anns) - 1)].get("task_desc", "")
+    return Episode(uid, rec["task_type"], instruction, b.scene, goal, actions, spans)

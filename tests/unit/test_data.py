@@ -1,0 +1,122 @@
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from embrl.actions import eb_alfred, eb_habitat, rft225
+from embrl.config import load_config
+from embrl.data.alfred import ConversionReport, TrajectoryError, read_trajectories, rft_actions
+from embrl.data.rft_dataset import build_rft_samples
+from embrl.prompts import check_length, rft_prompt
+from tests.conftest import ROOT, SUBSET_TRAIN, shared_path
+
+
+def test_action_spaces_have_embodiedbench_ids():
+    eb = eb_alfred()
+    assert len(eb) == 162 and len(rft225()) == 225 and len(eb_habitat()) == 70
+    # ids as in EB-ALFRED's in-context examples
+    assert [eb.id_of(a) for a in ("find a AlarmClock", "pick up the AlarmClock", "find a DeskLamp", "turn on the DeskLamp",
+                                   "put down the object in hand", "open the Microwave", "slice the Bread")] == [57, 98, 63, 151, 133, 143, 161]
+    scene = eb_alfred({"Cabinet": 3, "Apple": 2})
+    tail = scene.actions[162:]
+    assert tail == ["find a Apple_2", "find a Cabinet_2", "open the Cabinet_2", "close the Cabinet_2", "find a Cabinet_3", "open the Cabinet_3", "close the Cabinet_3"]
+    assert eb_habitat().name_of(16) == "pick up the ball" and rft225().id_of("GOTO Dresser ") == 26
+    with pytest.raises(KeyError, match="not an action"):
+        rft225().id_of("fly away")
+
+
+def _traj(high, task_type="pick_heat_then_place_in_recep"):
+    line = json.dumps({"task_dir": "d", "trial": "t", "task_type": task_type, "pddl_params": {}, "anns": [{"task_desc": "x", "high_descs": []}], "high_pddl": high})
+    return line
+
+
+def _hp(verb, *args):
+    return {"high_idx": 0, "discrete_action": {"action": verb, "args": list(args)}}
+
+
+def test_verb_mapping_put_names_held_object_and_empty_args_are_inferred(tmp_path):
+    f = tmp_path / "t.jsonl"
+    f.write_text(_traj([_hp("GotoLocation", "countertop"), _hp("PickupObject", "apple"), _hp("GotoLocation", "microwave"),
+                        _hp("HeatObject", ""), _hp("PutObject", "apple", "diningtable"), _hp("NoOp")]) + "\n")
+    rep = ConversionReport()
+    (traj,) = list(read_trajectories(str(f), rep))
+    assert rft_actions(traj, rep) == ["goto countertop", "pickup apple", "goto microwave", "heat apple", "put apple"]
+    assert rep.inferred == 1
+
+
+def test_malformed_input_is_reported_with_file_and_line_and_the_rest_converts(tmp_path):
+    good = _traj([_hp("GotoLocation", "dresser"), _hp("PickupObject", "alarmclock"), _hp("NoOp")], "pick_and_place_simple")
+    no_plan = json.dumps({"task_type": "pick_and_place_simple", "anns": []})
+    bad_verb = _traj([_hp("TeleportObject", "apple")])
+    empty = _traj([_hp("GotoLocation", "sinkbasin"), _hp("CleanObject", "")])
+    f = tmp_path / "mixed.jsonl"
+    f.write_text("\n".join([good, "{broken json", no_plan, bad_verb, empty, good]) + "\n")
+    cfg = load_config(None, ["data.render_observations=false"])
+    rows, stats = build_rft_samples(str(f), cfg, progress=False)
+    assert stats["trajectories_converted"] == 2 and stats["samples"] == 4
+    errs = "\n".join(stats["errors"])
+    assert f"{f}:2: broken JSON" in errs and f"{f}:3: missing field 'high_pddl'" in errs
+    assert f"{f}:4: high_pddl[0] has unknown verb 'TeleportObject'" in errs
+    assert f"{f}:5: high_pddl[1] CleanObject has an empty argument" in errs
+    assert stats["trajectories_skipped"] == {"unknown_verb": 1, "empty_argument": 1}
+
+
+def test_per_step_decomposition_spot_check_against_trajectories():
+    cfg = load_config(None, ["data.render_observations=false"])
+    rows, stats = build_rft_samples(SUBSET_TRAIN, cfg, progress=False)
+    trajs = {f"{t.task_dir}/{t.trial}": t for t in read_trajectories(SUBSET_TRAIN)}
+    space = rft225()
+    for row in rows[::97]:
+        t = trajs[row["task_id"]]
+        acts = rft_actions(t)
+        assert row["history"] == acts[: row["step"]] and row["label"] == acts[row["step"]:]
+        assert row["instruction"] == t.anns[0]["task_desc"].strip()
+        msg = json.loads(row["message"])
+        assert msg[0]["role"] == "user" and msg[0]["content"][-1]["text"] == rft_prompt(row["instruction"], row["history"], space)
+    assert stats["samples"] == sum(len(rft_actions(t)) for t in trajs.values())
+    assert all(a in space for r in rows for a in r["label"] + r["history"])
+
+
+def test_annotation_modes_are_deterministic():
+    rows_all, _ = build_rft_samples(SUBSET_TRAIN, load_config(None, ["data.annotation=all", "data.render_observations=false"]), progress=False)
+    rows_first, _ = build_rft_samples(SUBSET_TRAIN, load_config(None, ["data.render_observations=false"]), progress=False)
+    a, _ = build_rft_samples(SUBSET_TRAIN, load_config(None, ["data.annotation=seeded", "data.render_observations=false"]), progress=False)
+    b, _ = build_rft_samples(SUBSET_TRAIN, load_config(None, ["data.annotation=seeded", "data.render_observations=false"]), progress=False)
+    assert len(rows_all) > 2.5 * len(rows_first) and [r["id"] for r in a] == [r["id"] for r in b]
+    assert {r["annotation"] for r in a} != {0}
+
+
+def test_prompt_length_accounting_drop_truncate_error():
+    count = lambda s: len(s.split())  # noqa: E731
+    text = " ".join(f"w{i}" for i in range(100))
+    assert check_length(text, count, 200, "drop")[1].kept
+    assert not check_length(text, count, 50, "drop")[1].kept
+    out, chk = check_length(text, count, 60, "truncate")
+    assert chk.truncated and count(out) <= 60 and out.endswith("w99")
+    with pytest.raises(ValueError, match="prompt_max_len"):
+        check_length(text, count, 50, "error")
+
+
+@pytest.mark.skipif(not os.path.exists(shared_path("data", "alfred", "alfred_train.jsonl")), reason="needs ../shared")
+def test_full_train_conversion_counts():
+    cfg = load_config(None, ["data.render_observations=false"])
+    rows, stats = build_rft_samples(shared_path("data", "alfred", "alfred_train.jsonl"), cfg, progress=False)
+    # the paper's 43,898 samples less the one trajectory (17 steps) whose 'cool butterknife' the 225-action map lacks
+    assert stats["samples"] == 43881 and stats["trajectories_converted"] == 6573
+    assert stats["unmapped_actions"] == {"cool butterknife": 1} and stats["inferred_arguments"] == 22
+
+
+def test_cli_data_alfred_writes_a_loadable_dataset(tmp_path):
+    from datasets import load_from_disk
+
+    out = tmp_path / "rft"
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "data", "alfred", "--src", SUBSET_TRAIN, "--out", str(out), "data.max_samples=40"],
+                       cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode == 0, p.stderr
+    ds = load_from_disk(str(out / "hf"))
+    stats = json.loads((out / "stats.json").read_text())
+    assert len(ds) == stats["samples"] == 40 and stats["images"] == {"rendered": 40}
+    assert os.path.isfile(ds[0]["image"]) and (out / "train.parquet").exists()
+    assert set(["id", "task_id", "trial", "task_type", "step", "instruction", "history", "label", "image", "message", "action_space"]) <= set(ds.column_names)
