@@ -31,7 +31,7 @@ resources:
   num_cpus: 4
   actor_num_cpus: 0.5
 rft:
-  rollout_batch_size: 4
+  rollout_batch_size: 2
   train_batch_size: 8
   micro_train_batch_size: 4
   num_episodes: 1

@@ -48,7 +48,7 @@ class ModelConfig:
     freeze_visual_encoder: bool = True  # Table 4 freeze_prefix=visual
     freeze_projector: bool = False
     gradient_checkpointing: bool = False
-    attn_implementation: str = "eager"  # eager | sdpa | flash_attention_2
+    attn_implementation: str = "sdpa"  # eager | sdpa | flash_attention_2
     image_min_pixels: int = 3136  # 56*56
     image_max_pixels: int = 12544  # 112*112 on CPU; the paper's SFT used 262144
     tiny: TinyModelConfig = field(default_factory=TinyModelConfig)
@@ -430,6 +430,11 @@ def validate(cfg: EmbrlConfig) -> None:
             f"'rft.train_batch_size' ({r.train_batch_size}) must be divisible by 'rft.micro_train_batch_size' "
             f"({r.micro_train_batch_size}) x data-parallel size ({dp} = 'learner.num_nodes' x "
             f"'learner.num_gpus_per_node')"
+        )
+    if r.train_batch_size % ro.n_samples_per_prompt != 0:
+        raise ConfigError(
+            f"'rft.train_batch_size' ({r.train_batch_size}) must be a multiple of 'rollout.n_samples_per_prompt' "
+            f"({ro.n_samples_per_prompt}): training rounds are made of whole prompt groups"
         )
     if ro.n_samples_per_prompt < 2 and r.advantage_estimator in ("group_norm", "dr_grpo"):
         raise ConfigError("'rollout.n_samples_per_prompt' must be >= 2 for group advantages (a group of one has A = 0)")

@@ -11,6 +11,7 @@ from typing import List, Optional
 from embrl.config import ConfigError, load_config, to_yaml
 
 EXIT_CONFIG = 2
+EXIT_RUN = 3
 
 
 def _add_config_args(p: argparse.ArgumentParser, default: Optional[str] = None) -> None:
@@ -66,11 +67,12 @@ def cmd_data_sft_expert(args) -> int:
 
 
 def cmd_train(args) -> int:
-    from actors.driver import run_training
+    from actors.driver import print_summary, run_training
 
     cfg = _cfg(args)
     summary = run_training(cfg)
-    print(json.dumps(summary, indent=2, default=str))
+    print_summary(summary)
+    print(json.dumps({k: v for k, v in summary.items() if k != "history"}, indent=2, default=str))
     return 0
 
 
@@ -171,6 +173,12 @@ def main(argv: Optional[List[str]] = None) -> int:
     except ConfigError as e:
         print(f"config error: {e}", file=sys.stderr)
         return EXIT_CONFIG
+    except Exception as e:  # run-time failures that have a message for the user
+        name = type(e).__name__
+        if name in ("FilterStarvation", "PlacementError", "FileNotFoundError"):
+            print(f"{name}: {e}", file=sys.stderr)
+            return EXIT_RUN
+        raise
 
 
 if __name__ == "__main__":

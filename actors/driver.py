@@ -1,0 +1,371 @@
+"""The single controller of an RFT run: it owns the loop, the actors own the models.
+
+One step (DESIGN.md "One RFT step"): prompts -> engines (whichever is free) -> reward/filter worker -> buffer,
+until a training round is full; then old (and reference) log-probs, the GRPO update, versioned weight sync,
+metrics and checkpoints.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import time
+from collections import Counter
+from typing import Any, Dict, List, Optional
+
+import ray
+
+from actors.cluster import init_ray
+from actors.learner_group import LearnerGroup, ReferenceModel
+from actors.placement import actor_options, create_groups, plan_layout, wait_ready
+from actors.reward_buffer import BufferActor, RewardWorker
+from actors.rollout_actor import RolloutEngine
+from embrl import checkpoint as ckpt
+from embrl.buffer import GroupBuffer
+from embrl.config import EmbrlConfig, to_dict
+from embrl.data.feeder import PromptFeeder
+from embrl.metrics import MetricsLogger, mean
+from embrl.rollout.types import Group, PromptRequest
+
+
+class FilterStarvation(RuntimeError):
+    pass
+
+
+def prepare_inputs(cfg: EmbrlConfig) -> str:
+    """Before any actor starts: the policy directory (tiny model built if allowed) and the RFT dataset."""
+    from embrl.data.rft_dataset import build_rft_dataset
+    from embrl.models.tiny import ensure_model
+
+    model_path = ensure_model(cfg)
+    if not os.path.isdir(os.path.join(cfg.data.dataset_dir, "hf")):
+        if not cfg.data.build_if_missing:
+            raise FileNotFoundError(f"'data.dataset_dir' {cfg.data.dataset_dir} holds no dataset; run `embrl data alfred` or set data.build_if_missing=true")
+        build_rft_dataset(cfg.data.src, cfg.data.dataset_dir, cfg, tokenizer_path=model_path, progress=False)
+    return model_path
+
+
+class RFTDriver:
+    def __init__(self, cfg: EmbrlConfig):
+        from embrl.data.rft_dataset import load_rft_dataset
+
+        self.cfg = cfg
+        self.model_path = prepare_inputs(cfg)
+        ds = load_rft_dataset(cfg.data.dataset_dir)
+        rows = ds.to_list()
+        if cfg.data.max_samples:
+            rows = rows[: cfg.data.max_samples]
+        r = cfg.rft
+        self.feeder = PromptFeeder(rows, r.rollout_batch_size, r.num_episodes, cfg.rollout.n_samples_per_prompt, cfg.data.seed, cfg.rollout.seed, cfg.data.shuffle)
+        est = self.feeder.steps_per_episode_estimate(r.train_batch_size) * r.num_episodes
+        self.total_steps = min(r.max_steps, est) if r.max_steps else est
+        self.out_dir = cfg.logging.output_dir
+        self.ckpt_root = cfg.checkpoint.save_dir or os.path.join(self.out_dir, "checkpoints")
+        self.step = 0
+        self.version = 0
+        self.counters = Counter()  # prompts_sent, groups_scored, groups_kept, groups_trained, samples_generated, samples_trained
+        self.history: List[Dict[str, Any]] = []
+        self.trained_groups: List[Dict[str, Any]] = []  # what reached the learner: uid, filter metric, policy version
+        self.stop_requested = False
+        self._owns_ray = False
+        self._pgs: Dict[str, Any] = {}
+
+    # ------------------------------------------------------------------ actors
+    def start(self) -> None:
+        cfg = self.cfg
+        self._owns_ray = init_ray(cfg)
+        self.layout = plan_layout(cfg)
+        self._pgs = create_groups(self.layout, cfg.resources.placement_timeout_s)
+        self.buffer = BufferActor.options(num_cpus=0).remote()
+        self.reward = RewardWorker.options(num_cpus=0).remote(cfg, self.buffer)
+        self.engine_opts = actor_options(self.layout, self._pgs, "engine")
+        self.engines = [RolloutEngine.options(**self.engine_opts[i]).remote(cfg, self.model_path, i) for i in range(cfg.rollout.num_engines)]
+        self.learner = LearnerGroup(cfg, self.model_path, self.total_steps, actor_options(self.layout, self._pgs, "actor"))
+        self.reference = None
+        refs = {"reward worker": self.reward.ready.remote()}
+        refs.update({f"rollout engine {i}": e.ready.remote() for i, e in enumerate(self.engines)})
+        refs.update({f"learner rank {i}": r for i, r in enumerate(self.learner.ready_refs())})
+        if cfg.rft.init_kl_coef > 0:  # beta = 0: no reference is built or run
+            opts = actor_options(self.layout, self._pgs, "reference")[0]
+            self.reference = ReferenceModel.options(**opts).remote(cfg, self.model_path)
+            refs["reference model"] = self.reference.ready.remote()
+        wait_ready(refs, cfg.rollout.start_timeout_s)
+
+    def shutdown(self) -> None:
+        from ray.util.placement_group import remove_placement_group
+
+        for name in ("engines", "reference", "reward", "buffer"):
+            for a in (getattr(self, name, None) or []) if name == "engines" else [getattr(self, name, None)]:
+                if a is not None:
+                    try:
+                        ray.kill(a)
+                    except Exception:
+                        pass
+        for r in getattr(getattr(self, "learner", None), "ranks", []):
+            try:
+                ray.kill(r)
+            except Exception:
+                pass
+        for pg in self._pgs.values():
+            try:
+                remove_placement_group(pg)
+            except Exception:
+                pass
+        if self._owns_ray and ray.is_initialized():
+            ray.shutdown()
+
+    # ------------------------------------------------------------------ generation
+    def _replace_engine(self, i: int) -> None:
+        """An engine died: start a new one in its slot and give it the current weights."""
+        self.counters["engines_replaced"] += 1
+        e = RolloutEngine.options(**self.engine_opts[i]).remote(self.cfg, self.model_path, i)
+        wait_ready({f"replacement rollout engine {i}": e.ready.remote()}, self.cfg.rollout.start_timeout_s)
+        if self.version > 0:
+            state = ray.put(ray.get(self.learner.ranks[0].trainable_state.remote()))
+            ray.get(e.update_weights.remote(state, self.version))
+        self.engines[i] = e
+
+    def generate_round(self, prompts: List[PromptRequest]) -> List[Dict[str, Any]]:
+        """Micro-batches of prompts go to whichever engine is free; finished groups go to the reward worker."""
+        mb = self.cfg.rollout.micro_rollout_batch_size
+        queue = [prompts[i: i + mb] for i in range(0, len(prompts), mb)]
+        free = list(range(len(self.engines)))
+        inflight: Dict[Any, tuple] = {}
+        reward_refs = []
+        while queue or inflight:
+            while queue and free:
+                i = free.pop(0)
+                chunk = queue.pop(0)
+                inflight[self.engines[i].generate.remote(chunk)] = (i, chunk)
+            done, _ = ray.wait(list(inflight), num_returns=1)
+            i, chunk = inflight.pop(done[0])
+            try:
+                groups: List[Group] = ray.get(done[0])
+            except ray.exceptions.RayActorError:
+                self._replace_engine(i)
+                queue.insert(0, chunk)  # re-sent once, so no group is lost or counted twice
+                free.append(i)
+                continue
+            free.append(i)
+            self.counters["groups_generated"] += len(groups)
+            self.counters["samples_generated"] += sum(len(g.samples) for g in groups)
+            reward_refs.append(self.reward.process.remote(groups))
+        return ray.get(reward_refs)
+
+    def fill_round(self) -> Dict[str, Any]:
+        """Dynamic sampling: generation rounds until the buffer holds a training round (or the cap)."""
+        need = self.cfg.rft.train_batch_size
+        results, rounds = [], 0
+        t0 = time.time()
+        while ray.get(self.buffer.num_samples.remote()) < need:
+            if rounds >= self.cfg.rft.max_generation_rounds or self.feeder.exhausted:
+                break
+            prompts = self.feeder.next_batch(self.version)
+            if not prompts:
+                break
+            self.counters["prompts_sent"] += len(prompts)
+            results += self.generate_round(prompts)
+            rounds += 1
+        return {"results": results, "rounds": rounds, "generate_seconds": time.time() - t0}
+
+    # ------------------------------------------------------------------ one step
+    def train_step(self) -> Optional[Dict[str, Any]]:
+        cfg = self.cfg
+        gen = self.fill_round()
+        groups: List[Group] = ray.get(self.buffer.pop_round.remote(cfg.rft.train_batch_size))
+        results = gen["results"]
+        scored = sum(r["groups"] for r in results)
+        kept = sum(r["kept"] for r in results)
+        self.counters["groups_scored"] += scored
+        self.counters["groups_kept"] += kept
+        if not groups:
+            if self.feeder.exhausted and not results:
+                return None  # the data ran out
+            raise FilterStarvation(
+                f"the accuracy filter kept 0 of {scored} prompt groups in {gen['rounds']} generation rounds "
+                f"('rft.max_generation_rounds'={cfg.rft.max_generation_rounds}); training is starved. Widen "
+                f"'filter.lower'/'filter.upper' (now {cfg.filter.lower}/{cfg.filter.upper}), change 'filter.metric', "
+                f"start from a better policy (SFT), or set filter.enabled=false")
+        samples = [s for g in groups for s in g.samples]
+        t = time.time()
+        mb = cfg.rollout.micro_rollout_batch_size
+        ref_ref = self.reference.logprobs.remote(samples, mb) if self.reference is not None else None
+        old = self.learner.logprobs(samples, cfg.rft.micro_train_batch_size)
+        ref = ray.get(ref_ref) if ref_ref is not None else None
+        logprob_s = time.time() - t
+        t = time.time()
+        train_stats = self.learner.train_round(samples, old, ref)
+        train_s = time.time() - t
+        t = time.time()
+        self.version += 1
+        versions = self.sync_weights()
+        sync_s = time.time() - t
+        self.trained_groups += [{"step": self.step + 1, "uid": g.uid, "metric": g.metric, "version": g.policy_version} for g in groups]
+        self.counters["groups_trained"] += len(groups)
+        self.counters["samples_trained"] += len(samples)
+        self.step += 1
+        return self._metrics(gen, results, groups, samples, old, train_stats, versions, logprob_s, train_s, sync_s)
+
+    def sync_weights(self) -> List[int]:
+        """Learner rank 0 (ZeRO-3 shards gathered) -> object store -> every engine; engines report the version."""
+        state = ray.put(ray.get(self.learner.ranks[0].trainable_state.remote()))
+        versions = ray.get([e.update_weights.remote(state, self.version) for e in self.engines])
+        if any(v != self.version for v in versions):
+            raise RuntimeError(f"weight sync: engines report versions {versions}, expected {self.version}")
+        return versions
+
+    def _metrics(self, gen, results, groups, samples, old, train_stats, versions, logprob_s, train_s, sync_s) -> Dict[str, Any]:
+        stats: Dict[str, List[float]] = {}
+        reasons = Counter()
+        for r in results:
+            for k, v in r["stats"].items():
+                stats.setdefault(k, []).extend(v)
+            reasons.update(r["reasons"])
+        scored = sum(r["groups"] for r in results)
+        kept = sum(r["kept"] for r in results)
+        trained = [s for g in groups for s in g.samples]
+        eng_lp = [lp for s in trained for lp in s.engine_logprobs]
+        own_lp = [lp for o in old for lp in o]
+        tokens = sum(len(s.response_ids) for s in trained)
+        step_s = gen["generate_seconds"] + logprob_s + train_s + sync_s
+        m = {
+            "train/reward": mean([s.reward for s in trained]),
+            "train/accuracy_rewards": mean([s.accuracy_reward for s in trained]),
+            "train/accuracy_rewards_original": mean(stats.get("accuracy_original", [])),
+            "train/format_rewards": mean([s.format_reward for s in trained]),
+            "train/response_length": mean([len(s.response_ids) for s in trained]),
+            "train/total_length": mean([len(s.prompt_ids) + len(s.response_ids) for s in trained]),
+            "train/reward_original": mean(stats.get("reward", [])),
+            "train/format_rewards_original": mean(stats.get("format_reward", [])),
+            "train/policy_loss": train_stats.get("policy_loss", 0.0),
+            "train/kl": train_stats.get("kl", 0.0),
+            "train/actor_lr": train_stats.get("actor_lr", 0.0),
+            "train/clip_fraction": train_stats.get("clip_fraction", 0.0),
+            "train/approx_kl": train_stats.get("approx_kl", 0.0),
+            "train/ratio_mean": train_stats.get("ratio_mean", 1.0),
+            "train/ratio_max": train_stats.get("ratio_max", 1.0),
+            "train/entropy": train_stats.get("entropy", 0.0),
+            "train/grad_norm": train_stats.get("grad_norm", 0.0),
+            "filter/pass_rate": kept / scored if scored else 0.0,
+            "filter/groups_scored": scored,
+            "filter/groups_kept": kept,
+            "filter/generated_per_trained": (sum(len(r["stats"]["reward"]) for r in results) / len(trained)) if trained else 0.0,
+            "filter/generation_rounds": gen["rounds"],
+            "rollout/policy_version": self.version,
+            "rollout/logprob_mismatch": (mean(eng_lp) - mean(own_lp)) if eng_lp and all(lp <= 0 for lp in eng_lp) and len(eng_lp) == len(own_lp) else 0.0,
+            "time/generate": gen["generate_seconds"],
+            "time/score": sum(r["score_seconds"] for r in results),
+            "time/logprobs": logprob_s,
+            "time/train": train_s,
+            "time/sync": sync_s,
+            "time/step": step_s,
+            "perf/samples_per_s": len(trained) / step_s if step_s else 0.0,
+            "perf/tokens_per_s": tokens / step_s if step_s else 0.0,
+            "buffer/groups_trained": len(groups),
+            "rollout/images_per_sample": mean([len(s.images) for s in trained]),
+        }
+        m.update({f"buffer/{k}": v for k, v in GroupBuffer.staleness(groups, self.version - 1).items()})
+        m.update({f"reasons/{k}": v for k, v in reasons.items()})
+        return m
+
+    # ------------------------------------------------------------------ checkpoints
+    def save_checkpoint(self) -> str:
+        tmp = ckpt.tmp_dir(self.ckpt_root, self.step)
+        ray.get([r.save.remote(tmp, self.model_path) for r in self.learner.ranks])
+        state = {
+            "step": self.step, "version": self.version, "feeder": self.feeder.state_dict(), "counters": dict(self.counters),
+            "buffer": ray.get(self.buffer.state_dict.remote()), "python_rng": list(random.getstate()[1]), "config": to_dict(self.cfg),
+        }
+        with open(os.path.join(tmp, "driver_state.json"), "w") as f:
+            json.dump(state, f)
+        final = ckpt.finalize(tmp, self.ckpt_root, self.step, {"step": self.step, "version": self.version})
+        ckpt.prune(self.ckpt_root, self.cfg.checkpoint.max_keep)
+        return final
+
+    def restore(self, path: str) -> None:
+        with open(os.path.join(path, "driver_state.json")) as f:
+            st = json.load(f)
+        self.step, self.version = st["step"], st["version"]
+        self.feeder.load_state_dict(st["feeder"])
+        self.counters = Counter(st["counters"])
+        ray.get(self.buffer.load_state_dict.remote(st["buffer"]))
+        ray.get([r.load_state.remote(path) for r in self.learner.ranks])
+        self.sync_weights()
+
+    # ------------------------------------------------------------------ the loop
+    def run(self) -> Dict[str, Any]:
+        from tqdm import tqdm
+
+        cfg = self.cfg
+        os.makedirs(self.out_dir, exist_ok=True)
+        resume = ckpt.resolve_resume(cfg.checkpoint.resume, self.ckpt_root)
+        if resume:
+            self.restore(resume)
+        logger = MetricsLogger(self.out_dir, cfg.logging.tensorboard, cfg.logging.jsonl, purge_step=self.step + 1 if resume else None)
+        bar = tqdm(total=self.total_steps, initial=self.step, desc="rft", disable=not cfg.logging.progress_bar, unit="step")
+        last_saved = self.step if resume else -1
+        try:
+            while self.step < self.total_steps and not self.stop_requested:
+                m = self.train_step()
+                if m is None:
+                    break
+                self.history.append({"step": self.step, **m})
+                if self.step % cfg.logging.log_every == 0:
+                    logger.log(self.step, m)
+                bar.update(1)
+                bar.set_postfix(reward=f"{m['train/reward']:.3f}", acc=f"{m['train/accuracy_rewards_original']:.3f}", pass_rate=f"{m['filter/pass_rate']:.2f}")
+                if self.step % cfg.checkpoint.save_steps == 0:
+                    self.save_checkpoint()
+                    last_saved = self.step
+        finally:
+            bar.close()
+            logger.close()
+        final = None
+        if (cfg.checkpoint.save_final or self.stop_requested) and self.step != last_saved and self.step > 0:
+            final = self.save_checkpoint()
+        return {"steps": self.step, "policy_version": self.version, "counters": dict(self.counters),
+                "checkpoint": final or ckpt.latest_checkpoint(self.ckpt_root), "output_dir": self.out_dir}
+
+
+def run_training(cfg: EmbrlConfig) -> Dict[str, Any]:
+    driver = RFTDriver(cfg)
+
+    def _stop(signum, frame):  # SIGTERM / `ray job stop`: finish the step, write a checkpoint, shut down
+        driver.stop_requested = True
+
+    old = signal.signal(signal.SIGTERM, _stop)
+    try:
+        driver.start()
+        summary = driver.run()
+        summary["history"] = driver.history
+        return summary
+    finally:
+        signal.signal(signal.SIGTERM, old)
+        driver.shutdown()
+
+
+def print_summary(summary: Dict[str, Any]) -> None:
+    hist = summary.get("history", [])
+    if not hist:
+        print("no step ran")
+        return
+    cols = [("step", "step", "{:>4}"), ("reward", "train/reward", "{:>7.3f}"), ("acc", "train/accuracy_rewards", "{:>6.3f}"),
+            ("acc_orig", "train/accuracy_rewards_original", "{:>8.3f}"), ("format", "train/format_rewards", "{:>6.3f}"),
+            ("pass", "filter/pass_rate", "{:>5.2f}"), ("loss", "train/policy_loss", "{:>8.4f}"), ("gen_s", "time/generate", "{:>6.2f}"),
+            ("lp_s", "time/logprobs", "{:>5.2f}"), ("train_s", "time/train", "{:>7.2f}"), ("sync_s", "time/sync", "{:>6.2f}")]
+    print(" ".join(f"{c[0]:>{len(c[2].format(0) if 'd' in c[2] else c[2].format(0.0))}}" for c in cols))
+    for h in hist:
+        print(" ".join(c[2].format(h.get(c[1], 0)) for c in cols))
+    totals = {k: sum(h[k] for h in hist) for k in ("time/generate", "time/logprobs", "time/train", "time/sync", "time/step")}
+    print("time per phase (s): " + ", ".join(f"{k.split('/')[1]} {v:.2f}" for k, v in totals.items()))
+    print(f"checkpoint: {summary.get('checkpoint')}  logs: {summary.get('output_dir')}")
+
+
+def run_dry_run(cfg: EmbrlConfig) -> Dict[str, Any]:
+    t0 = time.time()
+    summary = run_training(cfg)
+    print_summary(summary)
+    print(f"dry run finished in {time.time() - t0:.1f} s")
+    return summary

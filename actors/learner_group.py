@@ -1,0 +1,116 @@
+"""The actor learner as a group of N ranks (one Ray actor each), and the reference model."""
+
+from __future__ import annotations
+
+import os
+import socket
+from typing import Any, Dict, List, Optional, Sequence
+
+import ray
+
+from embrl.rollout.types import Sample
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@ray.remote
+class LearnerRank:
+    def __init__(self, cfg: Any, model_path: str, rank: int, world_size: int, total_steps: int, master_port: int):
+        import torch
+
+        torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+        torch.manual_seed(cfg.learner.seed + rank)
+        if world_size > 1 or cfg.learner.backend == "deepspeed":
+            import torch.distributed as dist
+
+            os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(master_port), RANK=str(rank), WORLD_SIZE=str(world_size),
+                              LOCAL_RANK="0" if not cfg.resources.use_gpu else os.environ.get("LOCAL_RANK", "0"))
+            backend = "nccl" if cfg.resources.use_gpu else "gloo"
+            dist.init_process_group(backend, init_method=f"tcp://127.0.0.1:{master_port}", rank=rank, world_size=world_size)
+        from embrl.learner.policy import PolicyLearner
+
+        self.learner = PolicyLearner(model_path, cfg, rank, world_size, total_steps, "cuda" if cfg.resources.use_gpu else "cpu")
+
+    def ready(self) -> bool:
+        return True
+
+    def logprobs(self, samples: Sequence[Sample], micro_batch_size: int) -> List[List[float]]:
+        return self.learner.logprobs(samples, micro_batch_size)
+
+    def train_round(self, samples, old_logps, ref_logps, num_seqs: int, num_tokens: int) -> Dict[str, float]:
+        return self.learner.train_round(samples, old_logps, ref_logps, num_seqs, num_tokens)
+
+    def trainable_state(self) -> Dict[str, Any]:
+        return self.learner.trainable_state()
+
+    def checksum(self, trainable_only: bool = False) -> str:
+        return self.learner.checksum(trainable_only)
+
+    def frozen_checksum(self) -> str:
+        return self.learner.frozen_checksum()
+
+    def frozen_names(self) -> List[str]:
+        return list(self.learner.frozen)
+
+    def save(self, out_dir: str, src_path: str) -> None:
+        if self.learner.rank == 0:
+            self.learner.save_model(os.path.join(out_dir, "model"), src_path)
+        self.learner.save_state(out_dir)
+
+    def load_state(self, ckpt_dir: str) -> None:
+        self.learner.load_state(ckpt_dir)
+
+
+class LearnerGroup:
+    """Starts the ranks (in a placement group when given) and fans work out to them."""
+
+    def __init__(self, cfg: Any, model_path: str, total_steps: int, options: List[Dict[str, Any]]):
+        self.world_size = len(options)
+        port = _free_port()
+        self.ranks = [LearnerRank.options(**options[r]).remote(cfg, model_path, r, self.world_size, total_steps, port) for r in range(self.world_size)]
+
+    def ready_refs(self):
+        return [r.ready.remote() for r in self.ranks]
+
+    def shard(self, items: List[Any]) -> List[List[int]]:
+        """Round-robin indices per rank (every rank gets a share, possibly empty)."""
+        return [list(range(r, len(items), self.world_size)) for r in range(self.world_size)]
+
+    def logprobs(self, samples: List[Sample], micro_batch_size: int) -> List[List[float]]:
+        shards = self.shard(samples)
+        refs = [rank.logprobs.remote([samples[i] for i in idx], micro_batch_size) for rank, idx in zip(self.ranks, shards)]
+        out: List[Optional[List[float]]] = [None] * len(samples)
+        for idx, res in zip(shards, ray.get(refs)):
+            for i, lp in zip(idx, res):
+                out[i] = lp
+        return out  # type: ignore[return-value]
+
+    def train_round(self, samples: List[Sample], old: List[List[float]], ref: Optional[List[List[float]]]) -> Dict[str, float]:
+        shards = self.shard(samples)
+        num_tokens = sum(len(s.response_ids) for s in samples)
+        refs = [rank.train_round.remote([samples[i] for i in idx], [old[i] for i in idx], [ref[i] for i in idx] if ref is not None else None,
+                                        len(samples), num_tokens) for rank, idx in zip(self.ranks, shards)]
+        results = ray.get(refs)
+        keys = set().union(*results)
+        return {k: sum(r.get(k, 0.0) for r in results) / len(results) for k in keys}
+
+
+@ray.remote
+class ReferenceModel:
+    def __init__(self, cfg: Any, model_path: str):
+        import torch
+
+        torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+        from embrl.learner.policy import LogProbModel
+
+        self.model = LogProbModel(model_path, cfg.model, cfg.rollout.temperature, "cuda" if cfg.resources.use_gpu else "cpu")
+
+    def ready(self) -> bool:
+        return True
+
+    def logprobs(self, samples: Sequence[Sample], micro_batch_size: int) -> List[List[float]]:
+        return self.model.logprobs(samples, micro_batch_size)

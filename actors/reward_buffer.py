@@ -1,0 +1,60 @@
+"""The reward/filter worker and the group buffer it fills (both Ray actors)."""
+
+from __future__ import annotations
+
+import time
+from typing import Any, Dict, List
+
+import ray
+
+from embrl.buffer import GroupBuffer
+from embrl.reward_filter import GroupScorer
+from embrl.rollout.types import Group
+
+
+@ray.remote
+class BufferActor:
+    def __init__(self):
+        self.buffer = GroupBuffer()
+
+    def add(self, groups: List[Group]) -> int:
+        self.buffer.add(groups)
+        return self.buffer.num_samples
+
+    def num_samples(self) -> int:
+        return self.buffer.num_samples
+
+    def pop_round(self, num_samples: int) -> List[Group]:
+        return self.buffer.pop_round(num_samples)
+
+    def state_dict(self) -> Dict[str, Any]:
+        return self.buffer.state_dict()
+
+    def load_state_dict(self, state: Dict[str, Any]) -> None:
+        self.buffer.load_state_dict(state)
+
+
+@ray.remote
+class RewardWorker:
+    def __init__(self, cfg: Any, buffer):
+        self.scorer = GroupScorer(cfg)
+        self.buffer = buffer
+
+    def ready(self) -> bool:
+        return True
+
+    def process(self, groups: List[Group]) -> Dict[str, Any]:
+        """Scores, filters, advantages; accepted groups go straight into the buffer. Returns statistics only."""
+        t0 = time.time()
+        batch = self.scorer.process(groups)
+        if batch.accepted:
+            ray.get(self.buffer.add.remote(batch.accepted))
+        return {
+            "stats": batch.sample_stats(),
+            "reasons": dict(batch.reasons),
+            "groups": len(groups),
+            "kept": len(batch.accepted),
+            "kept_uids": [g.uid for g in batch.accepted],
+            "versions": sorted({g.policy_version for g in groups}),
+            "score_seconds": time.time() - t0,
+        }

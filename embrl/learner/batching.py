@@ -1,0 +1,55 @@
+"""Samples -> padded tensors for log-prob passes: prompt + response ids, the response-token mask, and (VL)
+the images re-processed so their <|image_pad|> runs match."""
+
+from __future__ import annotations
+
+from typing import Any, Dict, List, Sequence
+
+import torch
+
+from embrl.models.processor import VLProcessor
+from embrl.rollout.types import Sample
+
+
+def collate(samples: Sequence[Sample], proc: Any, pad_id: int) -> Dict[str, torch.Tensor]:
+    seqs = [list(s.prompt_ids) + list(s.response_ids) for s in samples]
+    T = max(len(x) for x in seqs)
+    B = len(seqs)
+    input_ids = torch.full((B, T), pad_id, dtype=torch.long)
+    attention = torch.zeros((B, T), dtype=torch.long)
+    mask = torch.zeros((B, T - 1), dtype=torch.bool)  # position t predicts token t + 1
+    for i, (s, ids) in enumerate(zip(samples, seqs)):
+        input_ids[i, : len(ids)] = torch.tensor(ids)
+        attention[i, : len(ids)] = 1
+        p, r = len(s.prompt_ids), len(s.response_ids)
+        mask[i, p - 1: p - 1 + r] = True
+    batch = {"input_ids": input_ids, "attention_mask": attention, "response_mask": mask}
+    images = [im for s in samples for im in s.images]
+    if images:
+        if not isinstance(proc, VLProcessor):
+            raise ValueError("samples carry images but the learner's model is text-only")
+        pv, grid = proc.images(images)
+        batch["pixel_values"], batch["image_grid_thw"] = pv, grid
+    return batch
+
+
+def micro_batches(items: List[Any], size: int) -> List[List[Any]]:
+    return [items[i: i + size] for i in range(0, len(items), size)]
+
+
+def response_logps(per_token: torch.Tensor, batch: Dict[str, torch.Tensor], samples: Sequence[Sample]) -> List[List[float]]:
+    """Per-sample lists of the response tokens' log-probs, out of a [B, T-1] tensor."""
+    out = []
+    for i, s in enumerate(samples):
+        p, r = len(s.prompt_ids), len(s.response_ids)
+        out.append(per_token[i, p - 1: p - 1 + r].tolist())
+    return out
+
+
+def to_padded(values: Sequence[Sequence[float]], samples: Sequence[Sample], T: int) -> torch.Tensor:
+    """Inverse of response_logps: lists of per-response values back into [B, T-1] positions."""
+    t = torch.zeros((len(samples), T - 1), dtype=torch.float32)
+    for i, (s, v) in enumerate(zip(samples, values)):
+        p = len(s.prompt_ids)
+        t[i, p - 1: p - 1 + len(v)] = torch.tensor(v, dtype=torch.float32)
+    return t

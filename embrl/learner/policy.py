@@ -1,0 +1,236 @@
+"""The GRPO learner on one rank: log-prob passes, the clipped policy loss over micro-batches with gradient
+accumulation, gradient clipping, optimizer + LR schedule; plain torch (gradients all-reduced over gloo/NCCL
+when several ranks) or DeepSpeed ZeRO-2/3. Also the frozen reference model (log-probs only)."""
+
+from __future__ import annotations
+
+import os
+import time
+from typing import Any, Dict, List, Optional, Sequence
+
+import torch
+
+from embrl.learner.batching import collate, micro_batches, response_logps, to_padded
+from embrl.learner.freeze import apply_freezing
+from embrl.loss import entropy_from_logits, policy_loss, token_logprobs
+from embrl.models.processor import load_processor, tokenizer_of
+from embrl.models.tiny import load_model
+from embrl.rollout.types import Sample, tensor_checksum
+
+
+def _dist():
+    import torch.distributed as dist
+
+    return dist if dist.is_available() and dist.is_initialized() else None
+
+
+def _forward_logits(model, batch: Dict[str, torch.Tensor], device) -> torch.Tensor:
+    kw = {k: v.to(device) for k, v in batch.items() if k in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw")}
+    return model(**kw).logits[:, :-1]
+
+
+class LogProbModel:
+    """A model that only scores: the reference (frozen initial policy)."""
+
+    def __init__(self, model_path: str, model_cfg: Any, temperature: float, device: str = "cpu"):
+        self.model = load_model(model_path, model_cfg.dtype, model_cfg.attn_implementation).to(device).eval()
+        for p in self.model.parameters():
+            p.requires_grad_(False)
+        self.proc = load_processor(model_path, model_cfg)
+        self.pad_id = tokenizer_of(self.proc).pad_token_id
+        self.temperature = temperature if temperature > 0 else 1.0
+        self.device = device
+
+    @torch.no_grad()
+    def logprobs(self, samples: Sequence[Sample], micro_batch_size: int) -> List[List[float]]:
+        out: List[List[float]] = []
+        for mb in micro_batches(list(samples), micro_batch_size):
+            batch = collate(mb, self.proc, self.pad_id)
+            logits = _forward_logits(self.model, batch, self.device)
+            lp = token_logprobs(logits, batch["input_ids"][:, 1:].to(self.device), self.temperature)
+            out += response_logps(lp.cpu(), batch, mb)
+        return out
+
+
+class PolicyLearner(LogProbModel):
+    def __init__(self, model_path: str, cfg: Any, rank: int = 0, world_size: int = 1, total_steps: int = 1000, device: str = "cpu"):
+        from transformers import get_scheduler
+
+        self.cfg = cfg
+        self.rank, self.world_size = rank, world_size
+        self.model = load_model(model_path, cfg.model.dtype, cfg.model.attn_implementation).to(device)
+        self.model.train()
+        if cfg.model.gradient_checkpointing:
+            self.model.gradient_checkpointing_enable()
+        self.frozen = apply_freezing(self.model, cfg.model.freeze_visual_encoder, cfg.model.freeze_projector)
+        self.proc = load_processor(model_path, cfg.model)
+        self.pad_id = tokenizer_of(self.proc).pad_token_id
+        self.temperature = cfg.rollout.temperature if cfg.rollout.temperature > 0 else 1.0
+        self.device = device
+        ln = cfg.learner
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.AdamW(params, lr=ln.learning_rate, betas=tuple(ln.adam_betas), weight_decay=ln.weight_decay)
+        warmup = int(ln.lr_warmup_ratio * total_steps) if ln.lr_scheduler != "constant" else 0
+        self.scheduler = get_scheduler(ln.lr_scheduler, self.optimizer, num_warmup_steps=warmup, num_training_steps=total_steps)
+        self.engine = None
+        if ln.backend == "deepspeed":
+            self._init_deepspeed()
+        self.step = 0
+
+    # ------------------------------------------------------------------ deepspeed
+    def _init_deepspeed(self) -> None:
+        import deepspeed
+
+        ln, r = self.cfg.learner, self.cfg.rft
+        ds_config = {
+            "train_micro_batch_size_per_gpu": r.micro_train_batch_size,
+            "gradient_accumulation_steps": max(1, r.train_batch_size // (r.micro_train_batch_size * self.world_size)),
+            "gradient_clipping": ln.max_norm,
+            "zero_optimization": {"stage": ln.zero_stage, "offload_optimizer": {"device": "cpu"} if ln.adam_offload else {"device": "none"}},
+            "bf16": {"enabled": bool(ln.bf16 and torch.cuda.is_available())},
+            "steps_per_print": 10**9,
+            "wall_clock_breakdown": False,
+        }
+        self.engine, self.optimizer, _, self.scheduler = deepspeed.initialize(
+            model=self.model, optimizer=self.optimizer, lr_scheduler=self.scheduler, config=ds_config, dist_init_required=_dist() is None
+        )
+        self.model = self.engine.module
+
+    def _gathered(self):
+        """Context that gathers ZeRO-3 shards (a no-op otherwise)."""
+        import contextlib
+
+        if self.engine is not None and self.cfg.learner.zero_stage == 3:
+            import deepspeed
+
+            return deepspeed.zero.GatheredParameters(list(self.model.parameters()), modifier_rank=None)
+        return contextlib.nullcontext()
+
+    # ------------------------------------------------------------------ training
+    def _module(self):
+        return self.engine if self.engine is not None else self.model
+
+    @torch.no_grad()
+    def logprobs(self, samples: Sequence[Sample], micro_batch_size: int) -> List[List[float]]:
+        was = self.model.training
+        self.model.eval()
+        try:
+            out: List[List[float]] = []
+            for mb in micro_batches(list(samples), micro_batch_size):
+                batch = collate(mb, self.proc, self.pad_id)
+                logits = _forward_logits(self._module(), batch, self.device)
+                lp = token_logprobs(logits, batch["input_ids"][:, 1:].to(self.device), self.temperature)
+                out += response_logps(lp.cpu(), batch, mb)
+            return out
+        finally:
+            self.model.train(was)
+
+    def train_round(self, samples: Sequence[Sample], old_logps: Sequence[Sequence[float]], ref_logps: Optional[Sequence[Sequence[float]]],
+                    num_seqs_global: int, num_tokens_global: int) -> Dict[str, float]:
+        """One optimizer step per epoch over this rank's shard of the round (GRPO, eq. 11 with eq. 6's reward)."""
+        r = self.cfg.rft
+        denom = (num_seqs_global if r.loss_agg == "seq-mean-token-mean" else num_tokens_global) / self.world_size
+        stats_acc: Dict[str, float] = {}
+        n_mb = 0
+        t0 = time.time()
+        idx = list(range(len(samples)))
+        for _ in range(r.max_epochs):
+            for mb_idx in micro_batches(idx, r.micro_train_batch_size):
+                mb = [samples[i] for i in mb_idx]
+                batch = collate(mb, self.proc, self.pad_id)
+                T = batch["input_ids"].shape[1]
+                logits = _forward_logits(self._module(), batch, self.device)
+                logp = token_logprobs(logits, batch["input_ids"][:, 1:].to(self.device), self.temperature)
+                old = to_padded([old_logps[i] for i in mb_idx], mb, T).to(self.device)
+                ref = to_padded([ref_logps[i] for i in mb_idx], mb, T).to(self.device) if ref_logps is not None else None
+                adv = torch.tensor([s.advantage for s in mb], dtype=torch.float32, device=self.device)
+                mask = batch["response_mask"].to(self.device)
+                loss, stats = policy_loss(logp, old, adv, mask, r.eps_clip_low, r.eps_clip_high, ref, r.init_kl_coef, r.kl_estimator, r.loss_agg, denom)
+                stats["entropy"] = entropy_from_logits(logits.detach(), mask)
+                if self.engine is not None:
+                    # DeepSpeed divides by its accumulation steps; our denominators already make the global mean
+                    self.engine.backward(loss * self.engine.gradient_accumulation_steps())
+                else:
+                    loss.backward()
+                for k, v in stats.items():
+                    stats_acc[k] = stats_acc.get(k, 0.0) + v
+                n_mb += 1
+            if n_mb == 0:  # an empty shard still joins the collective ops
+                stats_acc = {}
+            grad_norm = self._optimizer_step()
+        out = {k: v / max(n_mb, 1) for k, v in stats_acc.items()}
+        out["grad_norm"] = grad_norm
+        out["actor_lr"] = self.scheduler.get_last_lr()[0] if hasattr(self.scheduler, "get_last_lr") else self.cfg.learner.learning_rate
+        out["train_seconds"] = time.time() - t0
+        self.step += 1
+        return out
+
+    def _optimizer_step(self) -> float:
+        if self.engine is not None:
+            self.engine.step()
+            norm = self.engine.get_global_grad_norm()
+            return float(norm) if norm is not None else 0.0
+        dist = _dist()
+        params = [p for p in self.model.parameters() if p.requires_grad]
+        if dist is not None and self.world_size > 1:
+            for p in params:
+                if p.grad is None:
+                    p.grad = torch.zeros_like(p)
+                dist.all_reduce(p.grad, op=dist.ReduceOp.SUM)
+                p.grad.div_(self.world_size)
+        norm = torch.nn.utils.clip_grad_norm_(params, self.cfg.learner.max_norm)
+        self.optimizer.step()
+        self.scheduler.step()
+        self.optimizer.zero_grad(set_to_none=True)
+        return float(norm)
+
+    # ------------------------------------------------------------------ weights and state
+    def trainable_state(self) -> Dict[str, torch.Tensor]:
+        """What the engines need after an update: trainable parameters only, gathered, on CPU."""
+        with self._gathered():
+            return {n: p.detach().cpu().clone() for n, p in self.model.named_parameters() if p.requires_grad}
+
+    def checksum(self, trainable_only: bool = False) -> str:
+        with self._gathered():
+            return tensor_checksum({n: p for n, p in self.model.named_parameters() if p.requires_grad or not trainable_only})
+
+    def frozen_checksum(self) -> str:
+        return tensor_checksum({n: p for n, p in self.model.named_parameters() if not p.requires_grad})
+
+    def save_model(self, out_dir: str, src_path: str) -> None:
+        """HF format (transformers and vLLM load it) plus the tokenizer/processor files."""
+        import shutil
+
+        with self._gathered():
+            if self.rank == 0:
+                self.model.save_pretrained(out_dir, safe_serialization=True)
+        if self.rank == 0:
+            for name in os.listdir(src_path):
+                if name.startswith(("tokenizer", "special_tokens", "preprocessor", "chat_template", "embrl_model", "vocab", "merges")):
+                    shutil.copy(os.path.join(src_path, name), os.path.join(out_dir, name))
+
+    def save_state(self, out_dir: str) -> None:
+        if self.engine is not None:
+            self.engine.save_checkpoint(out_dir, tag=f"rank_state", client_state={"step": self.step})
+            return
+        torch.save({"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(), "step": self.step,
+                    "rng": torch.get_rng_state(), "model": {n: p.detach().cpu() for n, p in self.model.named_parameters()}},
+                   os.path.join(out_dir, f"learner_rank{self.rank}.pt"))
+
+    def load_state(self, ckpt_dir: str) -> None:
+        if self.engine is not None:
+            _, client = self.engine.load_checkpoint(ckpt_dir, tag="rank_state")
+            self.step = int((client or {}).get("step", 0))
+            return
+        path = os.path.join(ckpt_dir, f"learner_rank{self.rank}.pt")
+        if not os.path.isfile(path):
+            path = os.path.join(ckpt_dir, "learner_rank0.pt")  # resuming on another world size: rank 0's state
+        st = torch.load(path, weights_only=False)
+        own = dict(self.model.named_parameters())
+        with torch.no_grad():
+            for n, v in st["model"].items():
+                own[n].copy_(v)
+        self.optimizer.load_state_dict(st["optimizer"])
+        self.scheduler.load_state_dict(st["scheduler"])
+        self.step = st["step"]
+        torch.set_rng_state(st["rng"])

@@ -1,0 +1,64 @@
+"""The reward/filter worker's logic as plain functions: score every sample, group by prompt, filter groups by
+accuracy (eq. 12), and give the kept ones their group-relative advantages (eq. 11)."""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional
+
+from embrl.advantage import group_advantages
+from embrl.filter import filter_group
+from embrl.reward import RewardRules, call_reward_func, load_action_map, load_reward_file, score_response
+from embrl.rollout.types import Group
+
+
+@dataclass
+class ScoredBatch:
+    accepted: List[Group]
+    rejected: List[Group]
+    reasons: Counter = field(default_factory=Counter)
+
+    def sample_stats(self) -> Dict[str, List[float]]:
+        all_s = [s for g in self.accepted + self.rejected for s in g.samples]
+        kept = [s for g in self.accepted for s in g.samples]
+        return {
+            "reward": [s.reward for s in all_s],
+            "format_reward": [s.format_reward for s in all_s],
+            "accuracy_original": [s.accuracy_reward for s in all_s],
+            "accuracy_kept": [s.accuracy_reward for s in kept],
+            "reward_kept": [s.reward for s in kept],
+            "response_length": [len(s.response_ids) for s in all_s],
+            "total_length": [len(s.prompt_ids) + len(s.response_ids) for s in all_s],
+        }
+
+
+class GroupScorer:
+    def __init__(self, cfg: Any):
+        self.rules = RewardRules.from_config(cfg.reward)
+        self.action_map = load_action_map(cfg.reward.action_map)
+        self.user_fn = load_reward_file(cfg.reward.reward_file) if cfg.reward.reward_file else None
+        self.filter = cfg.filter
+        self.estimator = cfg.rft.advantage_estimator
+
+    def process(self, groups: List[Group]) -> ScoredBatch:
+        out = ScoredBatch([], [])
+        for g in groups:
+            g.policy_version  # raises if the group mixes versions
+            for s in g.samples:
+                sc = score_response(s.response_text, s.label, self.action_map, self.rules)
+                s.format_reward, s.accuracy_reward, s.reward, s.reason = sc.format_reward, sc.accuracy_reward, sc.reward, sc.reason
+                out.reasons[sc.reason] += 1
+            if self.user_fn is not None:
+                res = call_reward_func(self.user_fn, [s.response_text for s in g.samples], [g.uid] * len(g.samples), [s.label for s in g.samples])
+                for s, r in zip(g.samples, res["rewards"]):
+                    s.reward = r
+            d = filter_group([s.accuracy_reward for s in g.samples], self.filter.metric, self.filter.lower, self.filter.upper, self.filter.enabled)
+            g.metric, g.kept = d.metric, d.kept
+            if d.kept:
+                for s, a in zip(g.samples, group_advantages([s.reward for s in g.samples], self.estimator)):
+                    s.advantage = a
+                out.accepted.append(g)
+            else:
+                out.rejected.append(g)
+        return out

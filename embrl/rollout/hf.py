@@ -1,0 +1,82 @@
+"""transformers `generate` as a rollout engine (CPU or GPU; text or Qwen2.5-VL with pixel_values/image_grid_thw)."""
+
+from __future__ import annotations
+
+import json
+from typing import Any, Dict, List
+
+import torch
+
+from embrl.models.processor import VLProcessor, load_processor, tokenizer_of
+from embrl.models.tiny import load_model
+from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams, tensor_checksum
+
+
+def prompt_inputs(proc, message: str) -> Dict[str, Any]:
+    """Chat template + (VL) image processing for one prompt: input_ids [1, L], and pixel_values/grid for VL."""
+    msgs = json.loads(message)
+    tok = tokenizer_of(proc)
+    text = tok.apply_chat_template(msgs, tokenize=False, add_generation_prompt=True)
+    images = [c["image"] for m in msgs if isinstance(m.get("content"), list) for c in m["content"] if isinstance(c, dict) and c.get("type") == "image"]
+    if isinstance(proc, VLProcessor):
+        return proc(text, images or None)
+    if images:
+        raise ValueError("a text-only model was given a prompt with images; use a VL model or drop the images")
+    ids = tok(text, add_special_tokens=False, return_tensors="pt")
+    return {"input_ids": ids["input_ids"], "attention_mask": ids["attention_mask"]}
+
+
+class HFBackend:
+    def __init__(self, model_path: str, model_cfg: Any, device: str = "cpu"):
+        self.model = load_model(model_path, model_cfg.dtype, model_cfg.attn_implementation).to(device).eval()
+        self.proc = load_processor(model_path, model_cfg)
+        self.tok = tokenizer_of(self.proc)
+        self.device = device
+        self.version = 0
+        self.eos = [self.model.generation_config.eos_token_id] if isinstance(self.model.generation_config.eos_token_id, int) else list(self.model.generation_config.eos_token_id or [])
+
+    @torch.no_grad()
+    def generate(self, requests: List[PromptRequest], params: SamplingParams, engine_id: int) -> List[Group]:
+        groups = []
+        for req in requests:
+            inputs = {k: v.to(self.device) for k, v in prompt_inputs(self.proc, req.message).items()}
+            torch.manual_seed(req.seed)  # the request's seed alone decides its samples
+            sample = params.temperature > 0
+            out = self.model.generate(
+                **inputs, do_sample=sample, temperature=params.temperature if sample else None, top_p=params.top_p if sample else None,
+                top_k=params.top_k if (sample and params.top_k > 0) else None, max_new_tokens=params.max_new_tokens,
+                num_return_sequences=req.n, return_dict_in_generate=True, output_scores=True,
+                pad_token_id=self.tok.pad_token_id, eos_token_id=self.eos,
+            )
+            plen = inputs["input_ids"].shape[1]
+            seqs = out.sequences[:, plen:]
+            # out.scores are the processed (temperature-scaled) logits the tokens were drawn from
+            logps = torch.stack([torch.log_softmax(s.float(), -1) for s in out.scores], 1) if out.scores else None
+            prompt_ids = inputs["input_ids"][0].tolist()
+            samples = []
+            for i in range(req.n):
+                ids = seqs[i].tolist()
+                length, finish = len(ids), "length"
+                for j, t in enumerate(ids):
+                    if t in self.eos:
+                        length, finish = j + 1, "stop"
+                        break
+                ids = ids[:length]
+                lp = logps[i, torch.arange(length), seqs[i, :length]].tolist() if logps is not None else []
+                text = self.tok.decode(ids, skip_special_tokens=True)
+                samples.append(Sample(req.key, req.uid, i, prompt_ids, ids, text, lp, self.version, engine_id, list(req.label), req.images, finish))
+            groups.append(Group(req.key, req.uid, samples))
+        return groups
+
+    def load_weights(self, state: Dict[str, Any], version: int) -> None:
+        own = dict(self.model.named_parameters())
+        unknown = [k for k in state if k not in own]
+        if unknown:
+            raise KeyError(f"weight update names parameters the engine does not have: {unknown[:5]}")
+        with torch.no_grad():
+            for name, value in state.items():
+                own[name].copy_(value.to(own[name].dtype))
+        self.version = version
+
+    def weights_checksum(self) -> str:
+        return tensor_checksum({n: p for n, p in self.model.named_parameters()})

@@ -1,0 +1,97 @@
+"""A test double for the *model*: a scripted planner whose outputs are valid or broken JSON plans with a
+controllable per-prompt accuracy and latency. Token ids are real (the policy's tokenizer); logprobs are made up."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import random
+import time
+from typing import Any, Dict, List, Optional
+
+from embrl.actions import rft225
+from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams, tensor_checksum
+
+
+def text_prompt(message: str) -> str:
+    """The prompt's text parts (the mock sees no image)."""
+    parts = []
+    for turn in json.loads(message):
+        content = turn.get("content")
+        if isinstance(content, str):
+            parts.append(content)
+        else:
+            parts += [c.get("text", "") for c in content if isinstance(c, dict) and c.get("type") == "text"]
+    return "\n".join(parts)
+
+
+def prompt_accuracy(uid: str, base: float, spread: float, learn_rate: float, version: int) -> float:
+    u = int(hashlib.md5(uid.encode()).hexdigest()[:8], 16) / 0xFFFFFFFF
+    return min(1.0, max(0.0, base + spread * (2 * u - 1) + learn_rate * version))
+
+
+class MockBackend:
+    prompt_tokens = 96  # the prompt's tail (instruction and history); the learner trains on these ids
+
+    def __init__(self, mock_cfg: Any, tokenizer=None, action_space=None):
+        self.cfg = mock_cfg
+        self.tokenizer = tokenizer
+        self.space = action_space or rft225()
+        self.version = 0
+        self._checksum = "initial"
+        self.calls = 0
+
+    def _plan(self, label: List[str], acc: float, rng: random.Random) -> List[dict]:
+        plan, on_track = [], True
+        for gold in label:
+            if on_track and rng.random() < acc:
+                name = gold
+            else:
+                on_track = False
+                name = self.space.actions[rng.randrange(len(self.space))]
+            plan.append({"action_id": self.space.id_of(name) if name in self.space else 0, "action_name": name})
+        return plan
+
+    def _response(self, label: List[str], acc: float, rng: random.Random) -> str:
+        if rng.random() < self.cfg.format_error_rate:
+            return '{"reasoning_and_reflection": "I will'
+        obj = {
+            "reasoning_and_reflection": "The remaining steps follow from the history.",
+            "visual_state_description": "A room.",
+            "language_plan": "Carry on with the task.",
+            "executable_plan": self._plan(label, acc, rng),
+        }
+        return json.dumps(obj)
+
+    def _encode(self, text: str) -> List[int]:
+        if self.tokenizer is None:
+            return list(range(1, 1 + max(1, len(text) // 4)))
+        return self.tokenizer(text, add_special_tokens=False)["input_ids"]
+
+    def generate(self, requests: List[PromptRequest], params: SamplingParams, engine_id: int) -> List[Group]:
+        self.calls += 1
+        groups, tokens = [], 0
+        for req in requests:
+            rng = random.Random(req.seed)
+            acc = prompt_accuracy(req.uid, self.cfg.accuracy, self.cfg.per_prompt_spread, self.cfg.learn_rate, self.version)
+            prompt_ids = self._encode(text_prompt(req.message))[-self.prompt_tokens:]
+            samples = []
+            for i in range(req.n):
+                text = self._response(req.label, acc, rng)
+                ids = self._encode(text)[: params.max_new_tokens]
+                tokens += len(ids)
+                samples.append(Sample(req.key, req.uid, i, prompt_ids, ids, text, [-1.0] * len(ids), self.version, engine_id, list(req.label), []))
+            groups.append(Group(req.key, req.uid, samples))
+        delay = self.cfg.latency_base_s + self.cfg.latency_per_token_s * tokens
+        if self.cfg.straggler_prob > 0 and random.Random(hash((engine_id, self.calls))).random() < self.cfg.straggler_prob:
+            delay *= self.cfg.straggler_factor
+        if delay > 0:
+            time.sleep(delay)
+        return groups
+
+    def load_weights(self, state: Dict[str, Any], version: int) -> None:
+        self._checksum = tensor_checksum(state)
+        self.version = version
+
+    def weights_checksum(self) -> str:
+        return self._checksum
