@@ -4,7 +4,7 @@ position that checkpoints save and resumes restore."""
 from __future__ import annotations
 
 import random
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List
 
 from embrl.rollout.types import PromptRequest, request_seed
 

@@ -11,7 +11,15 @@ from typing import Any, Callable, Dict, List, Optional
 from tqdm import tqdm
 
 from embrl.actions import get_action_space
-from embrl.data.alfred import ConversionReport, TrajectoryError, check_in_space, choose_annotations, read_trajectories, rft_actions, step_image
+from embrl.data.alfred import (
+    ConversionReport,
+    TrajectoryError,
+    check_in_space,
+    choose_annotations,
+    read_trajectories,
+    rft_actions,
+    step_image,
+)
 from embrl.prompts import check_length, eval_prompt, rft_prompt, user_message
 
 

@@ -211,7 +211,7 @@ class PolicyLearner(LogProbModel):
 
     def save_state(self, out_dir: str) -> None:
         if self.engine is not None:
-            self.engine.save_checkpoint(out_dir, tag=f"rank_state", client_state={"step": self.step})
+            self.engine.save_checkpoint(out_dir, tag="rank_state", client_state={"step": self.step})
             return
         torch.save({"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(), "step": self.step,
                     "rng": torch.get_rng_state(), "model": {n: p.detach().cpu() for n, p in self.model.named_parameters()}},

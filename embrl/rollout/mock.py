@@ -7,7 +7,7 @@ import hashlib
 import json
 import random
 import time
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List
 
 from embrl.actions import rft225
 from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams, tensor_checksum

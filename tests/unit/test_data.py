@@ -7,7 +7,7 @@ import pytest
 
 from embrl.actions import eb_alfred, eb_habitat, rft225
 from embrl.config import load_config
-from embrl.data.alfred import ConversionReport, TrajectoryError, read_trajectories, rft_actions
+from embrl.data.alfred import ConversionReport, read_trajectories, rft_actions
 from embrl.data.rft_dataset import build_rft_samples
 from embrl.prompts import check_length, rft_prompt
 from tests.conftest import ROOT, SUBSET_TRAIN, shared_path

@@ -34,12 +34,12 @@ def _reference_loss(logp, old, adv, mask, eps_low, eps_high, ref, beta, est, agg
             ratio = math.exp(logp[b][t] - old[b][t])
             clipped = min(max(ratio, 1 - eps_low), 1 + eps_high)
             a = adv[b]
-            l = -min(ratio * a, clipped * a)
+            loss_t = -min(ratio * a, clipped * a)
             if beta:
                 d = logp[b][t] - ref[b][t]
                 kl = {"k1": d, "k2": d * d / 2, "k3": math.exp(-d) + d - 1}[est]
-                l += beta * kl
-            s += l
+                loss_t += beta * kl
+            s += loss_t
             n += 1
         per_seq.append(s / max(n, 1))
         tok_sum += s

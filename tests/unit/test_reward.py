@@ -7,7 +7,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from embrl.plan import parse_label
-from embrl.reward import RewardRules, call_reward_func, load_action_map, load_reward_file, make_reward_func, score_response
+from embrl.reward import (
+    RewardRules,
+    call_reward_func,
+    load_action_map,
+    load_reward_file,
+    make_reward_func,
+    score_response,
+)
 
 AMAP = load_action_map()
 PAPER = RewardRules()
