@@ -240,7 +240,8 @@ class SymbolicWorld:
         close = [e for e in self._close_candidates(token) if not self.enclosed(e)]
         if not close:
             raise InvalidAction(f"The {token} is not near the robot; find it first.")
-        e = close[0]
+        whole = [e for e in close if not e.sliced]
+        e = whole[0] if whole else close[0]
         if e.sliced:
             raise InvalidAction(f"The {e.name} is already sliced.")
         e.sliced = True

@@ -107,6 +107,14 @@ class _Builder:
             return True
         return False
 
+    def closed_ancestor(self, e: Entity) -> Entity:
+        cur = e
+        while cur.parent is not None:
+            cur = self.world.ent(cur.parent)
+            if cur.openable and not cur.is_open:
+                return cur
+        raise ExpertError(f"{e.name} is not enclosed")
+
     def pick_instance(self, inst: Entity) -> None:
         """`pick up the <Type>` (EB-ALFRED has no per-instance pick-up): make sure the wanted instance is the one
         the robot would take, by finding it when another instance of the type is also within reach."""
@@ -122,8 +130,8 @@ class _Builder:
         inst = self.world.ent(cur) if cur and self.world.ent(cur).parent is not None and (self.world.ent(cur).sliced or not self._placed_by_plan(cur)) else None
         if inst is None:
             inst = self.allocate(t, self.last_loc)
-        parent = self.world.ent(inst.parent) if inst.parent else None
-        if parent is not None and self.world.enclosed(inst):
+        if inst.parent is not None and self.world.enclosed(inst):
+            parent = self.closed_ancestor(inst)
             self.ensure_close(parent)
             opened = self.open_if_closed(parent)
             self.pick_instance(inst)
@@ -217,9 +225,10 @@ class _Builder:
                 self.pick_instance(obj)
             elif verb == "SliceObject":
                 cur = self.current.get(arg)
-                inst = self.world.ent(cur) if cur and self.world.ent(cur).parent is not None else self.allocate(arg, self.last_loc)
+                reuse = cur and self.world.ent(cur).parent is not None and not self.world.ent(cur).sliced
+                inst = self.world.ent(cur) if reuse else self.allocate(arg, self.last_loc)
                 if self.world.enclosed(inst):
-                    p = self.world.ent(inst.parent)
+                    p = self.closed_ancestor(inst)
                     self.ensure_close(p)
                     self.open_if_closed(p)
                 self.ensure_close(inst)
@@ -291,6 +300,43 @@ def _reset_states(b: _Builder) -> None:
         b.scene.order.remove("Floor")
 
 
+EPISODE_STEP_LIMIT = 30
+
+
+def _succeeds(scene: Scene, goal: Goal, actions: List[str]) -> bool:
+    env = AlfredEnv(scene, goal, "", max_steps=10_000, max_invalid=1, render=False)
+    for a in actions:
+        _, _, done, info = env.step(a)
+        if not info["last_action_success"]:
+            return False
+        if done:
+            return True
+    return env.success
+
+
+def _compact(scene: Scene, goal: Goal, actions: List[str], spans: List[Tuple[int, int]]):
+    """ALFRED's planner sometimes wanders (Goto then Goto elsewhere, close-then-reopen); when the translated plan
+    exceeds the episode's step limit, drop each such redundancy that the simulation shows changes nothing."""
+    keep = list(range(len(actions)))
+    i = 0
+    while i < len(keep) - 1 and len(keep) > EPISODE_STEP_LIMIT:
+        a, b = actions[keep[i]], actions[keep[i + 1]]
+        redundant = (a.startswith("find a ") and b.startswith("find a ")) or (
+            a.startswith("close the ") and b == "open the " + a[len("close the "):])
+        if redundant:
+            trial = keep[:i] + keep[i + (1 if a.startswith("find") else 2):]
+            if _succeeds(scene, goal, [actions[k] for k in trial]):
+                keep = trial
+                continue
+        i += 1
+    pos = {k: j for j, k in enumerate(keep)}
+
+    def remap(x: int) -> int:
+        return next((pos[k] for k in range(x, len(actions)) if k in pos), len(keep))
+
+    return [actions[k] for k in keep], [(remap(a), remap(b)) for a, b in spans]
+
+
 def build_episode(rec: dict, instruction: Optional[str] = None, annotation: int = 0) -> Episode:
     """Raises ExpertError when the plan cannot be executed in the symbolic scene (reported by the caller)."""
     b = _Builder(rec)
@@ -307,6 +353,8 @@ def build_episode(rec: dict, instruction: Optional[str] = None, annotation: int 
         toggle_target=eb_name(p["toggle_target"]) if p.get("toggle_target") else "",
         sliced=bool(p.get("object_sliced")),
     )
+    if len(actions) > EPISODE_STEP_LIMIT:
+        actions, spans = _compact(b.scene, goal, actions, spans)
     if instruction is None:
         anns = rec.get("anns") or [{"task_desc": ""}]
         instruction = anns[min(annotation, len(anns) - 1)].get("task_desc", "")

@@ -53,7 +53,8 @@ class LogProbModel:
 
 
 class PolicyLearner(LogProbModel):
-    def __init__(self, model_path: str, cfg: Any, rank: int = 0, world_size: int = 1, total_steps: int = 1000, device: str = "cpu"):
+    def __init__(self, model_path: str, cfg: Any, rank: int = 0, world_size: int = 1, total_steps: int = 1000, device: str = "cpu",
+                 freeze_language: bool = False):
         from transformers import get_scheduler
 
         self.cfg = cfg
@@ -62,7 +63,7 @@ class PolicyLearner(LogProbModel):
         self.model.train()
         if cfg.model.gradient_checkpointing:
             self.model.gradient_checkpointing_enable()
-        self.frozen = apply_freezing(self.model, cfg.model.freeze_visual_encoder, cfg.model.freeze_projector)
+        self.frozen = apply_freezing(self.model, cfg.model.freeze_visual_encoder, cfg.model.freeze_projector, freeze_language)
         self.proc = load_processor(model_path, cfg.model)
         self.pad_id = tokenizer_of(self.proc).pad_token_id
         self.temperature = cfg.rollout.temperature if cfg.rollout.temperature > 0 else 1.0
@@ -164,6 +165,62 @@ class PolicyLearner(LogProbModel):
         out["train_seconds"] = time.time() - t0
         self.step += 1
         return out
+
+    def sft_round(self, micro: Sequence[Sequence[Any]]) -> Dict[str, float]:
+        """One optimizer step of SFT over gradient-accumulation micro-batches of SFTExamples: token-mean
+        cross-entropy on assistant tokens over the whole accumulation window."""
+        from embrl.data.sft_rows import IGNORE
+
+        total = sum(sum(1 for x in ex.labels[1:] if x != IGNORE) for mb in micro for ex in mb)
+        loss_sum, t0 = 0.0, time.time()
+        for mb in micro:
+            batch, labels = self._sft_batch(mb)
+            logits = _forward_logits(self._module(), batch, self.device)
+            ce = torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]).float(), labels.reshape(-1).to(self.device),
+                                                   ignore_index=IGNORE, reduction="sum")
+            loss = ce / max(total, 1)
+            if self.engine is not None:
+                self.engine.backward(loss * self.engine.gradient_accumulation_steps())
+            else:
+                loss.backward()
+            loss_sum += float(ce.detach())
+        grad_norm = self._optimizer_step()
+        self.step += 1
+        return {"loss": loss_sum / max(total, 1), "grad_norm": grad_norm, "lr": self.scheduler.get_last_lr()[0],
+                "tokens": total, "seconds": time.time() - t0}
+
+    @torch.no_grad()
+    def sft_eval_loss(self, examples: Sequence[Any], micro_batch_size: int) -> float:
+        from embrl.data.sft_rows import IGNORE
+
+        was = self.model.training
+        self.model.eval()
+        total, n = 0.0, 0
+        for mb in micro_batches(list(examples), micro_batch_size):
+            batch, labels = self._sft_batch(mb)
+            logits = _forward_logits(self._module(), batch, self.device)
+            total += float(torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]).float(), labels.reshape(-1).to(self.device),
+                                                             ignore_index=IGNORE, reduction="sum"))
+            n += int((labels != IGNORE).sum())
+        self.model.train(was)
+        return total / max(n, 1)
+
+    def _sft_batch(self, examples: Sequence[Any]):
+        from embrl.data.sft_rows import IGNORE
+
+        T = max(len(ex.input_ids) for ex in examples)
+        ids = torch.full((len(examples), T), self.pad_id, dtype=torch.long)
+        att = torch.zeros((len(examples), T), dtype=torch.long)
+        lab = torch.full((len(examples), T), IGNORE, dtype=torch.long)
+        for i, ex in enumerate(examples):
+            ids[i, : len(ex.input_ids)] = torch.tensor(ex.input_ids)
+            att[i, : len(ex.input_ids)] = 1
+            lab[i, : len(ex.labels)] = torch.tensor(ex.labels)
+        batch = {"input_ids": ids, "attention_mask": att}
+        images = [im for ex in examples for im in ex.images]
+        if images:
+            batch["pixel_values"], batch["image_grid_thw"] = self.proc.images(images)
+        return batch, lab[:, 1:]
 
     def _optimizer_step(self) -> float:
         if self.engine is not None:

@@ -1,0 +1,94 @@
+"""`embrl data sft-expert`: SFT rows rendered from expert trajectories (the paper distilled its SFT targets from a
+proprietary model, which is out of reach): the EB-ALFRED prompt, the observation, and an assistant turn that is
+a JSON plan in the EB-ALFRED vocabulary, its text fields written from the trajectory's annotations."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import Counter
+from typing import Any, Dict, List, Optional
+
+from tqdm import tqdm
+
+from embrl.actions import ActionSpace
+from embrl.data.alfred import read_trajectories
+from embrl.envs.episode import Episode, ExpertError, build_episode
+from embrl.envs.render import render_world
+from embrl.prompts import eval_prompt
+
+
+def _sentence(text: str) -> str:
+    text = " ".join(str(text).split()).strip()
+    if not text:
+        return ""
+    text = text[0].upper() + text[1:]
+    return text if text[-1] in ".!?" else text + "."
+
+
+def _visible_summary(env) -> str:
+    w = env.world
+    if w.place is None:
+        return "I am at the starting position; the objects the task needs are not in view yet."
+    items = [c.name for c in w.scene.children(w.place)][:6]
+    held = f" I am holding the {w.holding}." if w.holding else ""
+    return f"I am at the {w.place}" + (f"; I can see {', '.join(items)}." if items else ".") + held
+
+
+def expert_target(ep: Episode, space: ActionSpace, descs: List[str], env, start: int = 0) -> str:
+    """The assistant turn: reasoning/visual/language fields from the annotations, the remaining expert plan."""
+    plan = [{"action_id": space.id_of(a), "action_name": space.name_of(space.id_of(a))} for a in ep.expert_actions[start:]]
+    steps = " ".join(_sentence(d) for d in descs if str(d).strip())
+    obj = {
+        "reasoning_and_reflection": f"The instruction is: {_sentence(ep.instruction)} Following it takes these steps: {steps}".strip(),
+        "visual_state_description": _visible_summary(env),
+        "language_plan": steps or _sentence(ep.instruction),
+        "executable_plan": plan,
+    }
+    return json.dumps(obj)
+
+
+def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str]] = None, progress: bool = True):
+    """One row per trajectory (its first planning step) or, with data.annotation=all, one per annotation."""
+    os.makedirs(os.path.join(out_dir, "images"), exist_ok=True)
+    rows, errors, counts = [], [], Counter()
+    for traj in tqdm(read_trajectories(src), desc="trajectories", disable=not progress, unit="traj"):
+        rec = {"task_dir": traj.task_dir, "trial": traj.trial, "task_type": traj.task_type, "pddl_params": traj.pddl_params,
+               "scene": traj.scene, "anns": traj.anns, "high_pddl": traj.high_pddl}
+        anns = list(enumerate(traj.anns)) if cfg.data.annotation == "all" else list(enumerate(traj.anns))[:1]
+        for ann_idx, ann in anns:
+            try:
+                ep = build_episode(rec, annotation=ann_idx)
+            except (ExpertError, KeyError, ValueError) as e:
+                errors.append(f"{traj.source}: {e}")
+                counts["skipped"] += 1
+                break
+            env = ep.make_env(render=False)
+            space = env.action_space
+            image = os.path.join("images", f"{traj.trial}_start.png")  # relative to the dataset, as LLaMA-Factory reads it
+            if not os.path.exists(os.path.join(out_dir, image)):
+                render_world(env.world).save(os.path.join(out_dir, image))
+            prompt = eval_prompt("eb_alfred", ep.instruction, space, examples=examples or ())
+            rows.append({
+                "messages": [{"role": "user", "content": "<image>" + prompt},
+                             {"role": "assistant", "content": expert_target(ep, space, ann.get("high_descs", []), env)}],
+                "images": [image],
+                "task_id": ep.uid, "task_type": ep.task_type, "num_actions": len(ep.expert_actions),
+            })
+            counts[ep.task_type] += 1
+    return rows, {"rows": len(rows), "task_types": {k: v for k, v in counts.items() if k != "skipped"},
+                  "skipped": counts["skipped"], "errors": errors[:100]}
+
+
+def build_sft_expert(src: str, out: str, cfg: Any, examples_path: Optional[str] = None, progress: bool = True) -> Dict[str, Any]:
+    examples = None
+    if examples_path:
+        with open(examples_path) as f:
+            examples = json.load(f)[:1]  # one in-context example keeps the prompt within cutoff_len
+    rows, stats = build_sft_rows(src, out, cfg, examples, progress)
+    with open(os.path.join(out, "sft.jsonl"), "w") as f:
+        for r in rows:
+            f.write(json.dumps(r) + "\n")
+    with open(os.path.join(out, "stats.json"), "w") as f:
+        json.dump(stats, f, indent=2)
+    return {k: v for k, v in stats.items() if k != "errors"}

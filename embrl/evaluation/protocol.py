@@ -1,0 +1,126 @@
+"""The EmbodiedBench protocol, batched over many episodes: each round the planner sees the instruction, the current
+image and the history of (action, feedback); its plan runs in order until an action fails or the episode ends;
+then it replans. Limits: 30 environment steps, 10 invalid actions; an empty or unparseable plan ends the episode."""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any, Dict, List, Optional, Sequence
+
+from embrl.actions import ActionSpace
+from embrl.envs.episode import Episode
+from embrl.plan import is_int_id, parse_response, plan_items
+from embrl.prompts import eval_prompt, user_message
+
+
+@dataclass
+class EpisodeState:
+    key: str
+    subset: str
+    episode: Episode
+    env: Any
+    image_dir: Optional[str]
+    examples: Sequence[str] = ()
+    with_image: bool = True
+    history: List[Dict[str, Any]] = field(default_factory=list)
+    planner_steps: int = 0
+    planner_output_error: int = 0
+    done: bool = False
+    info: Dict[str, Any] = field(default_factory=dict)
+    outputs: List[str] = field(default_factory=list)
+    started: float = field(default_factory=time.time)
+
+    def message(self) -> str:
+        text = eval_prompt("eb_alfred", self.episode.instruction, self.env.action_space,
+                           [{"action_id": h["action_id"], "action_name": h["action_name"], "env_feedback": h["env_feedback"]} for h in self.history],
+                           self.examples)
+        image = None
+        if self.with_image and self.image_dir:
+            image = os.path.join(self.image_dir, f"{self.key.replace('/', '_')}_{self.planner_steps}.png")
+            self.env.observation()["image"].save(image)
+        return json.dumps(user_message(text, image))
+
+
+def plan_actions(text: str, space: ActionSpace) -> Optional[List[Any]]:
+    """Action ids (or unknown names, which the env reports invalid); None when no plan can be read."""
+    parsed = parse_response(text, strip_code_fence=True)
+    items = plan_items(parsed.obj)
+    if not items:
+        return None
+    out = []
+    for it in items:
+        if isinstance(it, dict) and is_int_id(it.get("action_id")) and 0 <= it["action_id"] < len(space):
+            out.append(it["action_id"])
+        elif isinstance(it, dict) and isinstance(it.get("action_name"), str):
+            out.append(it["action_name"])
+        else:
+            out.append(str(it))
+    return out
+
+
+def execute_plan(st: EpisodeState, actions: List[Any]) -> None:
+    for a in actions:
+        _, _, done, info = st.env.step(a)
+        st.history.append({"action_id": info["action_id"], "action_name": info["action_description"] or str(a),
+                           "env_feedback": info["env_feedback"], "success": bool(info["last_action_success"])})
+        st.info = info
+        if done:
+            st.done = True
+            return
+        if not info["last_action_success"]:
+            return  # replan after a failed action
+
+
+def run_protocol(states: List[EpisodeState], policy: Any, max_planner_steps: int = 30) -> None:
+    """Advances every episode until it ends; one batched planner call per round serves all live episodes."""
+    while True:
+        live = [s for s in states if not s.done]
+        if not live:
+            return
+        outputs = policy.plan(live)
+        for st, text in zip(live, outputs):
+            st.planner_steps += 1
+            st.outputs.append(text)
+            actions = plan_actions(text, st.env.action_space)
+            if not actions:
+                st.planner_output_error += 1
+                st.done = True  # an empty plan ends the episode
+                continue
+            execute_plan(st, actions)
+            if st.planner_steps >= max_planner_steps:
+                st.done = True
+
+
+def episode_record(st: EpisodeState) -> Dict[str, Any]:
+    """In the shape of EmbodiedBench's per-episode results."""
+    env = st.env
+    return {
+        "task": st.episode.uid, "subset": st.subset, "instruction": st.episode.instruction, "task_type": st.episode.task_type,
+        "task_success": float(env.success), "task_progress": float(env.progress), "num_steps": env.env_step,
+        "planner_steps": st.planner_steps, "planner_output_error": st.planner_output_error,
+        "num_invalid_actions": env.num_invalid, "episode_elapsed_seconds": time.time() - st.started,
+        "trajectory": st.history, "last_output": st.outputs[-1] if st.outputs else "",
+    }
+
+
+def summarize(records: List[Dict[str, Any]]) -> Dict[str, Dict[str, float]]:
+    by: Dict[str, List[Dict[str, Any]]] = {}
+    for r in records:
+        by.setdefault(r["subset"], []).append(r)
+    out = {}
+    for name, rs in list(by.items()) + ([("all", records)] if len(by) > 1 else []):
+        n = len(rs)
+        steps = sum(r["num_steps"] for r in rs)
+        out[name] = {
+            "episodes": n,
+            "success_rate": sum(r["task_success"] for r in rs) / n,
+            "progress_rate": sum(r["task_progress"] for r in rs) / n,
+            "env_steps": steps / n,
+            "invalid_action_ratio": (sum(r["num_invalid_actions"] for r in rs) / steps) if steps else 0.0,
+            "planner_output_errors": sum(r["planner_output_error"] for r in rs),
+            "planner_steps": sum(r["planner_steps"] for r in rs) / n,
+        }
+    return out

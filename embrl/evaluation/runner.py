@@ -1,0 +1,106 @@
+"""`embrl eval`: runs a policy through the protocol on a task set and writes EmbodiedBench-shaped records and a
+per-subset summary (success rate, progress rate, environment steps, invalid-action ratio, output errors)."""
+
+from __future__ import annotations
+
+import json
+import os
+from collections import Counter
+from typing import Any, Dict, List
+
+from embrl.envs.episode import ExpertError, build_episode
+from embrl.evaluation.policies import ExpertPolicy, ModelPolicy, RandomPolicy
+from embrl.evaluation.protocol import EpisodeState, episode_record, run_protocol, summarize
+from embrl.evaluation.tasks import load_tasks
+from embrl.rollout.types import SamplingParams
+
+
+def make_policy(cfg: Any):
+    e = cfg.eval
+    if e.policy == "expert":
+        return ExpertPolicy(), False
+    if e.policy == "random":
+        return RandomPolicy(e.seed), False
+    from embrl.models.tiny import model_kind
+    from embrl.rollout.hf import HFBackend
+
+    backend = HFBackend(cfg.model.path, cfg.model, "cuda" if cfg.resources.use_gpu else "cpu")
+    params = SamplingParams(e.temperature, 1.0, -1, e.max_new_tokens)
+    vl = model_kind(cfg.model.path) != "qwen2"
+    return ModelPolicy(lambda reqs, p: backend.generate(reqs, p, 0), params, e.seed), vl
+
+
+def failure_cause(rec: Dict[str, Any], policy: str = "model") -> str:
+    if rec.get("build_error"):
+        return "scene: " + rec["build_error"]
+    if rec["planner_output_error"]:
+        if policy == "expert":
+            return "the ALFRED expert plan ends before the goal holds (incomplete trajectory)"
+        return "planner output had no readable plan"
+    bad = [h for h in rec["trajectory"] if not h["success"]]
+    if bad:
+        return "invalid action: " + bad[-1]["env_feedback"].replace("Last action is invalid. ", "")
+    if rec["num_steps"] >= 30:
+        return "step limit"
+    return "plan ended before the goal held"
+
+
+def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: int = 16) -> Dict[str, Any]:
+    e = cfg.eval
+    tasks = load_tasks(e.src, e.splits, list(e.subsets), e.max_episodes)
+    if policy is None:
+        policy, with_image = make_policy(cfg)
+    os.makedirs(e.out, exist_ok=True)
+    image_dir = os.path.join(e.out, "images") if with_image else None
+    if image_dir:
+        os.makedirs(image_dir, exist_ok=True)
+    examples: List[str] = []
+    records: List[Dict[str, Any]] = []
+    states: List[EpisodeState] = []
+    for t in tasks:
+        try:
+            ep = build_episode(t.record, instruction=t.instruction)
+        except (ExpertError, KeyError, ValueError) as err:
+            records.append({"task": t.uid, "subset": t.subset, "instruction": t.instruction, "task_type": t.record.get("task_type"),
+                            "task_success": 0.0, "task_progress": 0.0, "num_steps": 0, "planner_steps": 0, "planner_output_error": 0,
+                            "num_invalid_actions": 0, "trajectory": [], "build_error": str(err)})
+            continue
+        env = ep.make_env(e.max_env_steps, e.max_invalid_actions, render=with_image)
+        states.append(EpisodeState(f"{t.subset}/{t.index}", t.subset, ep, env, image_dir, examples, with_image))
+    for i in range(0, len(states), batch_size):
+        run_protocol(states[i: i + batch_size], policy)
+    records += [episode_record(s) for s in states]
+    records.sort(key=lambda r: (r["subset"], r["task"]))
+    for r in records:
+        d = os.path.join(e.out, "episodes", r["subset"])
+        os.makedirs(d, exist_ok=True)
+        with open(os.path.join(d, f"{r['task'].replace('/', '__')}.json"), "w") as f:
+            json.dump(r, f, indent=1)
+    summary = summarize(records)
+    failures = Counter(failure_cause(r, e.policy) for r in records if not r["task_success"])
+    result = {"policy": e.policy, "summary": summary, "failures": dict(failures.most_common()), "episodes": len(records)}
+    with open(os.path.join(e.out, "summary.json"), "w") as f:
+        json.dump(result, f, indent=2)
+    with open(os.path.join(e.out, "summary.md"), "w") as f:
+        f.write(summary_table(summary) + "\n")
+    return result
+
+
+def summary_table(summary: Dict[str, Dict[str, float]]) -> str:
+    lines = ["| subset | episodes | success rate | progress rate | env steps | invalid-action ratio | output errors |",
+             "|---|---|---|---|---|---|---|"]
+    for name, s in summary.items():
+        lines.append(f"| {name} | {s['episodes']} | {s['success_rate']:.3f} | {s['progress_rate']:.3f} | {s['env_steps']:.2f} | "
+                     f"{s['invalid_action_ratio']:.3f} | {s['planner_output_errors']} |")
+    return "\n".join(lines)
+
+
+def run_eval(cfg: Any) -> Dict[str, Any]:
+    result = evaluate(cfg)
+    print(summary_table(result["summary"]))
+    if result["failures"]:
+        print("failures by cause:")
+        for cause, n in result["failures"].items():
+            print(f"  {n:4d}  {cause}")
+    print(f"records: {cfg.eval.out}/episodes/, summary: {cfg.eval.out}/summary.json")
+    return result

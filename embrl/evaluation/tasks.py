@@ -1,0 +1,54 @@
+"""Evaluation task sets: plain ALFRED trajectories (a `base`-style set) or EmbodiedBench's EB-ALFRED subsets
+(read from the user's copy of `eb_alfred_splits.json`; embrl does not ship it)."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from typing import Dict, List, Optional
+
+from embrl.data.alfred import read_trajectories
+
+
+@dataclass
+class EvalTask:
+    subset: str
+    index: int
+    uid: str  # task_dir/trial
+    instruction: str
+    record: dict
+
+
+def _records(src: str) -> Dict[str, dict]:
+    out = {}
+    for t in read_trajectories(src):
+        out[t.uid] = {"task_dir": t.task_dir, "trial": t.trial, "task_type": t.task_type, "pddl_params": t.pddl_params,
+                      "scene": t.scene, "anns": t.anns, "high_pddl": t.high_pddl}
+    return out
+
+
+def load_tasks(src: Optional[str], splits: Optional[str], subsets: List[str], max_episodes: Optional[int]) -> List[EvalTask]:
+    if not src:
+        raise ValueError("'eval.src' must name ALFRED trajectories (JSON lines or tree); with 'eval.splits' they are the valid_seen ones")
+    recs = _records(src)
+    tasks: List[EvalTask] = []
+    if splits:
+        if not os.path.isfile(splits):
+            raise FileNotFoundError(f"'eval.splits' file not found: {splits}")
+        with open(splits) as f:
+            data = json.load(f)
+        names = subsets or list(data)
+        for name in names:
+            if name not in data:
+                raise ValueError(f"'eval.subsets' names '{name}', which {splits} does not have (it has {', '.join(data)})")
+            missing = [t["task"] for t in data[name] if t["task"] not in recs]
+            if missing:
+                raise ValueError(f"{splits}: subset '{name}' needs trajectories that {src} lacks, e.g. {missing[:3]}")
+            for i, t in enumerate(data[name][: max_episodes or None]):
+                tasks.append(EvalTask(name, i, t["task"], t["instruction"], recs[t["task"]]))
+        return tasks
+    for i, (uid, rec) in enumerate(sorted(recs.items())[: max_episodes or None]):
+        anns = rec.get("anns") or [{"task_desc": ""}]
+        tasks.append(EvalTask("base", i, uid, anns[0].get("task_desc", ""), rec))
+    return tasks

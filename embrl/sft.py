@@ -1,0 +1,98 @@
+"""`embrl sft`: supervised fine-tuning on sharegpt rows (paper Table 3) with the RFT learner's code path for the
+model, freezing, DeepSpeed and checkpoints; the output directory is an HF checkpoint `embrl train` starts from."""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+import random
+import time
+from typing import Any, Dict
+
+from tqdm import tqdm
+
+from embrl.data.sft_rows import encode_row, read_sharegpt
+from embrl.learner.batching import micro_batches
+from embrl.metrics import MetricsLogger
+
+
+def _learner_cfg(cfg: Any) -> Any:
+    """The RFT learner's knobs set from the sft.* keys."""
+    s = cfg.sft
+    c = copy.deepcopy(cfg)
+    c.learner.learning_rate = s.learning_rate
+    c.learner.lr_scheduler = s.lr_scheduler
+    c.learner.lr_warmup_ratio = s.warmup_ratio
+    c.learner.zero_stage = s.zero_stage
+    c.learner.bf16 = s.bf16
+    c.model.freeze_visual_encoder = s.freeze_vision_tower
+    c.model.freeze_projector = s.freeze_multi_modal_projector
+    c.rft.micro_train_batch_size = s.per_device_batch_size
+    c.rft.train_batch_size = s.per_device_batch_size * s.grad_accum_steps
+    c.model.image_max_pixels = min(c.model.image_max_pixels, s.image_max_pixels)
+    return c
+
+
+def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
+    from embrl.learner.policy import PolicyLearner
+    from embrl.models.processor import load_processor
+    from embrl.models.tiny import ensure_model
+
+    s = cfg.sft
+    model_path = ensure_model(cfg)
+    rows, errors = read_sharegpt(s.dataset)
+    for e in errors[:20]:
+        print(f"warning: {e}")
+    if s.max_samples:
+        rows = rows[: s.max_samples]
+    proc = load_processor(model_path, cfg.model)
+    examples, dropped = [], 0
+    for row in rows:
+        ex = encode_row(row, proc, s.cutoff_len, s.overlong)
+        if ex is None:
+            dropped += 1
+        else:
+            examples.append(ex)
+    if not examples:
+        raise ValueError(f"no SFT example left from {s.dataset} (dropped {dropped} for 'sft.cutoff_len'={s.cutoff_len})")
+    rng = random.Random(s.seed)
+    rng.shuffle(examples)
+    n_eval = int(len(examples) * s.eval_fraction)
+    eval_set, train_set = examples[:n_eval], examples[n_eval:]
+    per_step = s.per_device_batch_size * s.grad_accum_steps
+    steps_per_epoch = max(1, math.ceil(len(train_set) / per_step))
+    total = max(1, int(steps_per_epoch * s.num_train_epochs))
+    lcfg = _learner_cfg(cfg)
+    device = "cuda" if cfg.resources.use_gpu else "cpu"
+    learner = PolicyLearner(model_path, lcfg, total_steps=total, device=device, freeze_language=s.freeze_language_model)
+    logger = MetricsLogger(s.output_dir, cfg.logging.tensorboard, cfg.logging.jsonl)
+    first_eval = learner.sft_eval_loss(eval_set, s.per_device_batch_size) if eval_set else None
+    history, t0 = [], time.time()
+    bar = tqdm(total=total, desc="sft", disable=not (progress and cfg.logging.progress_bar), unit="step")
+    order = list(range(len(train_set)))
+    step = 0
+    while step < total:
+        rng.shuffle(order)
+        for i in range(0, len(order), per_step):
+            if step >= total:
+                break
+            window = [train_set[j] for j in order[i: i + per_step]]
+            st = learner.sft_round(micro_batches(window, s.per_device_batch_size))
+            step += 1
+            st["tokens_per_s"] = st["tokens"] / st["seconds"] if st["seconds"] else 0.0
+            logger.log(step, {f"sft/{k}": v for k, v in st.items()})
+            history.append(st)
+            bar.update(1)
+            bar.set_postfix(loss=f"{st['loss']:.3f}")
+    bar.close()
+    final_eval = learner.sft_eval_loss(eval_set, s.per_device_batch_size) if eval_set else None
+    if final_eval is not None:
+        logger.log(step, {"sft/eval_loss": final_eval})
+    logger.close()
+    out = os.path.join(s.output_dir, "model")
+    learner.save_model(out, model_path)
+    return {"model": out, "steps": step, "examples": len(train_set), "eval_examples": len(eval_set), "dropped_for_length": dropped,
+            "bad_rows": len(errors), "first_loss": history[0]["loss"], "last_loss": history[-1]["loss"],
+            "eval_loss_before": first_eval, "eval_loss_after": final_eval, "seconds": time.time() - t0,
+            "frozen_parameters": len(learner.frozen)}

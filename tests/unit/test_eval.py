@@ -1,0 +1,88 @@
+"""The EmbodiedBench protocol: plan -> execute until an action fails -> replan; summaries match the records."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from embrl.config import load_config
+from embrl.evaluation.policies import ExpertPolicy
+from embrl.evaluation.runner import evaluate
+from tests.conftest import ROOT, SUBSET_VALID, shared_path
+
+
+class WrongThenExpert:
+    """First plan: a valid action, then an invalid one, then one that must not run (it would count as a second
+    invalid action); then the expert's rest."""
+
+    name = "scripted"
+
+    def __init__(self):
+        self.expert = ExpertPolicy()
+        self.calls = 0
+
+    def plan(self, states):
+        self.calls += 1
+        out = []
+        for st in states:
+            if st.planner_steps == 0:
+                first = st.episode.expert_actions[0]
+                plan = [{"action_id": st.env.action_space.id_of(first), "action_name": first},
+                        {"action_id": st.env.action_space.id_of("put down the object in hand"), "action_name": "put down the object in hand"},
+                        {"action_id": 99999, "action_name": "fly to the moon"}]
+                out.append(json.dumps({"executable_plan": plan}))
+            else:
+                out += self.expert.plan([st])
+        return out
+
+
+def _cfg(tmp_path, *extra):
+    return load_config(None, [f"eval.src={SUBSET_VALID}", f"eval.out={tmp_path}/eval", *extra])
+
+
+def test_replanning_after_an_invalid_action(tmp_path):
+    res = evaluate(_cfg(tmp_path, "eval.max_episodes=12"), policy=WrongThenExpert())
+    recs = [json.load(open(os.path.join(tmp_path, "eval", "episodes", "base", f))) for f in sorted(os.listdir(tmp_path / "eval" / "episodes" / "base"))]
+    assert len(recs) == 12 and all(r["task_success"] == 1.0 for r in recs)
+    for r in recs:
+        assert r["planner_steps"] == 2 and r["num_invalid_actions"] == 1
+        assert r["trajectory"][1]["success"] is False and "not holding" in r["trajectory"][1]["env_feedback"]
+        assert all(h["action_name"] != "fly to the moon" for h in r["trajectory"])  # the rest of a failed plan is dropped
+    s = res["summary"]["base"]
+    assert s["success_rate"] == 1.0 and s["env_steps"] == pytest.approx(sum(r["num_steps"] for r in recs) / 12)
+    assert s["invalid_action_ratio"] == pytest.approx(12 / sum(r["num_steps"] for r in recs))
+
+
+def test_expert_and_random_policies_through_the_cli(tmp_path):
+    for policy, check in (("expert", lambda s: s["success_rate"] == 1.0), ("random", lambda s: s["success_rate"] <= 0.05)):
+        p = subprocess.run([sys.executable, "-m", "launch.cli", "eval", f"eval.policy={policy}", f"eval.src={SUBSET_VALID}", f"eval.out={tmp_path}/{policy}"],
+                           cwd=ROOT, capture_output=True, text=True)
+        assert p.returncode == 0, p.stderr
+        assert "| base | 70 |" in p.stdout
+        summary = json.load(open(tmp_path / policy / "summary.json"))
+        assert check(summary["summary"]["base"]), summary
+
+
+@pytest.mark.skipif(not os.path.exists(shared_path("data", "embodiedbench", "eb_alfred_splits.json")), reason="needs ../shared")
+def test_expert_on_the_six_eb_alfred_subsets(tmp_path):
+    cfg = _cfg(tmp_path, f"eval.src={shared_path('data', 'alfred', 'alfred_valid_seen.jsonl')}",
+               f"eval.splits={shared_path('data', 'embodiedbench', 'eb_alfred_splits.json')}", "eval.policy=expert")
+    res = evaluate(cfg)
+    subsets = {"base", "common_sense", "complex_instruction", "long_horizon", "spatial", "visual_appearance"}
+    assert subsets <= set(res["summary"])
+    assert all(res["summary"][k]["success_rate"] >= 0.99 for k in subsets) and res["summary"]["all"]["episodes"] == 300
+
+
+def test_model_policy_runs_batched_and_summary_matches_records(tmp_path):
+    model = tmp_path / "m"
+    subprocess.run([sys.executable, "-m", "launch.cli", "model", "tiny", "--kind", "qwen2", "--out", str(model)], cwd=ROOT, check=True, capture_output=True)
+    res = evaluate(_cfg(tmp_path, f"model.path={model}", "eval.max_episodes=6", "eval.max_new_tokens=12", "resources.use_gpu=false"))
+    recs = [json.load(open(os.path.join(tmp_path, "eval", "episodes", "base", f))) for f in os.listdir(tmp_path / "eval" / "episodes" / "base")]
+    s = res["summary"]["base"]
+    assert s["episodes"] == len(recs) == 6
+    assert s["success_rate"] == pytest.approx(sum(r["task_success"] for r in recs) / 6)
+    assert s["progress_rate"] == pytest.approx(sum(r["task_progress"] for r in recs) / 6)
+    assert s["planner_output_errors"] == sum(r["planner_output_error"] for r in recs)
+    assert all(r["planner_steps"] >= 1 and r["last_output"] for r in recs)  # the model was asked, and answered
