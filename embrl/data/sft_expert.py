@@ -35,6 +35,14 @@ def _visible_summary(env) -> str:
     return f"I am at the {w.place}" + (f"; I can see {', '.join(items)}." if items else ".") + held
 
 
+def _solves(ep: Episode) -> bool:
+    env = ep.make_env(render=False)
+    for a in ep.expert_actions:
+        if env.step(a)[2]:
+            break
+    return env.success
+
+
 def expert_target(ep: Episode, space: ActionSpace, descs: List[str], env, start: int = 0) -> str:
     """The assistant turn: reasoning/visual/language fields from the annotations, the remaining expert plan."""
     plan = [{"action_id": space.id_of(a), "action_name": space.name_of(space.id_of(a))} for a in ep.expert_actions[start:]]
@@ -61,6 +69,10 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
                 ep = build_episode(rec, annotation=ann_idx)
             except (ExpertError, KeyError, ValueError) as e:
                 errors.append(f"{traj.source}: {e}")
+                counts["skipped"] += 1
+                break
+            if not _solves(ep):
+                errors.append(f"{traj.source}: the expert plan does not reach the goal (incomplete ALFRED trajectory)")
                 counts["skipped"] += 1
                 break
             env = ep.make_env(render=False)

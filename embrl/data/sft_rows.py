@@ -56,7 +56,8 @@ def read_sharegpt(path: str) -> Tuple[List[dict], List[str]]:
         if not any(m.get("role") == "assistant" for m in msgs):
             errors.append(f"{path}:{i}: no assistant turn")
             continue
-        rows.append({"messages": msgs, "images": images, "source": f"{path}:{i}"})
+        extra = {k: v for k, v in row.items() if k not in ("messages", "images")}
+        rows.append({**extra, "messages": msgs, "images": images, "source": f"{path}:{i}"})
     return rows, errors
 
 

@@ -1,0 +1,96 @@
+"""SFT rows (sharegpt and expert-rendered) and the SFT stage on the tiny VL model."""
+
+import json
+import os
+
+import pytest
+import torch
+
+from embrl.actions import ActionSpace
+from embrl.config import load_config
+from embrl.data.sft_expert import build_sft_expert
+from embrl.data.sft_rows import IGNORE, encode_row, read_sharegpt
+from embrl.envs.episode import build_episode
+from embrl.models.processor import load_processor
+from embrl.models.tiny import build_tiny_model
+from embrl.reward import RewardRules, score_response
+from tests.conftest import CONFIGS, SUBSET_TRAIN
+
+
+@pytest.fixture(scope="module")
+def vl_model(tmp_path_factory):
+    d = tmp_path_factory.mktemp("vl")
+    build_tiny_model("qwen2_5_vl", str(d), load_config(None).model.tiny, SUBSET_TRAIN)
+    return str(d)
+
+
+@pytest.fixture(scope="module")
+def expert_rows(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sft")
+    stats = build_sft_expert(SUBSET_TRAIN, str(d), load_config(None), progress=False)
+    return str(d), stats
+
+
+def test_every_expert_target_scores_the_maximum_format_reward(expert_rows):
+    path, stats = expert_rows
+    rows, errors = read_sharegpt(path)
+    # every trajectory gives a row except those whose ALFRED plan stops before the goal (they would teach wrong plans)
+    assert stats["rows"] == len(rows) == 280 - stats["skipped"] and stats["skipped"] <= 3 and not errors and len(stats["task_types"]) == 7
+    recs = {f"{r['task_dir']}/{r['trial']}": r for r in map(json.loads, open(SUBSET_TRAIN))}
+    for row in rows:
+        env = build_episode(recs[row["task_id"]]).make_env(render=False)
+        space: ActionSpace = env.action_space
+        target = row["messages"][1]["content"]
+        s = score_response(target, [], space.as_map(), RewardRules())
+        assert s.format_reward == pytest.approx(0.5) and s.reason == "ok", row["task_id"]
+        plan = json.loads(target)["executable_plan"]
+        for item in plan:  # the plan is the expert's, and it solves the episode
+            if env.step(item["action_id"])[2]:
+                break
+        assert env.success, row["task_id"]
+        assert json.loads(target)["language_plan"] and os.path.isfile(row["images"][0])
+
+
+def test_labels_cover_assistant_tokens_only(expert_rows, vl_model):
+    path, _ = expert_rows
+    rows, _ = read_sharegpt(path)
+    proc = load_processor(vl_model)
+    ex = encode_row(rows[0], proc, 8192, "truncate")
+    labelled = proc.tokenizer.decode([t for t, l in zip(ex.input_ids, ex.labels) if l != IGNORE])
+    assert labelled.startswith('{"reasoning_and_reflection"') and labelled.endswith("<|im_end|>\n")
+    assert "You are a robot" not in labelled
+    pad = proc.tokenizer.convert_tokens_to_ids("<|image_pad|>")
+    assert ex.input_ids.count(pad) > 0 and all(l == IGNORE for t, l in zip(ex.input_ids, ex.labels) if t == pad)
+    assert encode_row(rows[0], proc, 100, "drop") is None
+    assert encode_row(rows[0], proc, 100, "truncate") is None  # truncation would cut the image: unusable
+
+
+def test_sharegpt_errors_are_reported_by_line(tmp_path):
+    f = tmp_path / "rows.jsonl"
+    good = {"messages": [{"role": "user", "content": "hi"}, {"role": "assistant", "content": "{}"}], "images": []}
+    f.write_text("\n".join([json.dumps(good), "{bad", json.dumps({"messages": [{"role": "user", "content": "<image>x"}], "images": []}),
+                            json.dumps({"images": []})]) + "\n")
+    rows, errors = read_sharegpt(str(f))
+    assert len(rows) == 1
+    assert any(":2: not JSON" in e for e in errors) and any(":3: 1 '<image>' markers but 0 images" in e for e in errors)
+    assert any(":4: missing field 'messages'" in e for e in errors)
+
+
+@pytest.mark.slow
+def test_sft_lowers_loss_keeps_frozen_weights_and_saves_a_checkpoint(expert_rows, vl_model, tmp_path):
+    from safetensors.torch import load_file
+
+    from embrl.sft import run_sft
+
+    path, _ = expert_rows
+    cfg = load_config(os.path.join(CONFIGS, "sft_dry_run.yaml"), [
+        f"model.path={vl_model}", f"sft.dataset={path}", f"sft.output_dir={tmp_path}/out", "sft.max_samples=6", "sft.num_train_epochs=8",
+        "sft.per_device_batch_size=2", "sft.grad_accum_steps=1", "sft.learning_rate=3e-3", "sft.eval_fraction=0.0", "sft.warmup_ratio=0.0"])
+    res = run_sft(cfg, progress=False)
+    assert res["last_loss"] < 0.6 * res["first_loss"], res
+    before = load_file(os.path.join(vl_model, "model.safetensors"))
+    after = load_file(os.path.join(res["model"], "model.safetensors"))
+    frozen = [k for k in before if ".visual." in k or k.startswith("visual.") or "model.visual" in k]
+    assert frozen and all(torch.equal(before[k], after[k]) for k in frozen)  # vision tower and projector bit-identical
+    assert any(not torch.equal(before[k], after[k]) for k in before if k not in frozen)
+    assert os.path.isfile(os.path.join(res["model"], "preprocessor_config.json")) and os.path.isfile(os.path.join(res["model"], "tokenizer.json"))
