@@ -208,10 +208,40 @@ class RFTDriver:
         self.step += 1
         return self._metrics(gen, results, groups, samples, old, train_stats, versions, logprob_s, train_s, sync_s)
 
+    def _gpu_sync_path(self) -> str:
+        r = self.cfg.rollout
+        return r.sync_backend if (r.backend == "vllm" and self.cfg.resources.use_gpu) else "object_store"
+
+    def _init_nccl_group(self) -> None:
+        """Learner rank 0 + every engine worker (TP ranks included) in one group, rank 0 the learner."""
+        from actors.learner_group import _free_port
+
+        tp = self.cfg.rollout.tensor_parallel_size
+        world = 1 + len(self.engines) * tp
+        addr, port = ray.util.get_node_ip_address(), _free_port()
+        refs = [e.init_weight_group.remote(addr, port, 1 + i * tp, world) for i, e in enumerate(self.engines)]
+        refs.append(self.learner.ranks[0].init_weight_group.remote(addr, port, world))
+        ray.get(refs)
+        self._nccl_ready = True
+
     def sync_weights(self) -> List[int]:
-        """Learner rank 0 (ZeRO-3 shards gathered) -> object store -> every engine; engines report the version."""
-        state = ray.put(ray.get(self.learner.ranks[0].trainable_state.remote()))
-        versions = ray.get([e.update_weights.remote(state, self.version) for e in self.engines])
+        """Learner rank 0 (ZeRO-3 shards gathered) -> every engine, by the configured path; engines report the
+        version they hold, and a mismatch stops the run instead of training on a silent non-update."""
+        path = self._gpu_sync_path()
+        rank0 = self.learner.ranks[0]
+        if path == "nccl":
+            if not getattr(self, "_nccl_ready", False):
+                self._init_nccl_group()
+            meta = ray.get(rank0.weight_meta.remote())
+            recv = [e.receive_broadcast.remote(meta, self.version) for e in self.engines]
+            ray.get(rank0.broadcast_weights.remote())
+            versions = ray.get(recv)
+        elif path == "ipc":
+            handles = ray.get(rank0.ipc_handles.remote())
+            versions = ray.get([e.receive_ipc.remote(handles, self.version) for e in self.engines])
+        else:
+            state = ray.put(ray.get(rank0.trainable_state.remote()))
+            versions = ray.get([e.update_weights.remote(state, self.version) for e in self.engines])
         if any(v != self.version for v in versions):
             raise RuntimeError(f"weight sync: engines report versions {versions}, expected {self.version}")
         return versions

@@ -50,6 +50,27 @@ class LearnerRank:
     def checksum(self, trainable_only: bool = False) -> str:
         return self.learner.checksum(trainable_only)
 
+    # GPU weight-sync paths (rank 0 only); see embrl/learner/weight_sync.py
+    def init_weight_group(self, master_address: str, master_port: int, world_size: int) -> None:
+        from embrl.learner.weight_sync import NcclBroadcaster
+
+        self.broadcaster = NcclBroadcaster(master_address, master_port, world_size)
+
+    def weight_meta(self) -> List[tuple]:
+        from embrl.learner.weight_sync import param_meta
+
+        return param_meta([(n, p) for n, p in self.learner.model.named_parameters() if p.requires_grad])
+
+    def broadcast_weights(self) -> None:
+        from embrl.learner.weight_sync import gathered_params
+
+        self.broadcaster.broadcast(gathered_params(self.learner.model, self.learner.cfg.learner.zero_stage if self.learner.engine else 0))
+
+    def ipc_handles(self) -> Dict[str, Any]:
+        from embrl.learner.weight_sync import ipc_handles
+
+        return ipc_handles(self.learner.model)
+
     def frozen_checksum(self) -> str:
         return self.learner.frozen_checksum()
 

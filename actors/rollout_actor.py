@@ -51,6 +51,17 @@ class RolloutEngine:
         self.backend.load_weights(state, version)
         return self.backend.version
 
+    def init_weight_group(self, master_address: str, master_port: int, rank_offset: int, world_size: int) -> None:
+        self.backend.init_weight_group(master_address, master_port, rank_offset, world_size)
+
+    def receive_broadcast(self, meta: List[tuple], version: int) -> int:
+        self.backend.receive_broadcast(meta, version)
+        return self.backend.version
+
+    def receive_ipc(self, handles: Dict[str, Any], version: int) -> int:
+        self.backend.receive_ipc(handles, version)
+        return self.backend.version
+
     def version(self) -> int:
         return self.backend.version
 
