@@ -34,6 +34,8 @@ def init_ray(cfg: Any) -> bool:
     address = cfg.resources.ray_address or os.environ.get("RAY_ADDRESS")
     runtime_env = {"env_vars": actor_env(cfg)}
     if address:
+        # inside `ray job submit` the job's runtime env (launch/submit.py) and ours name the same variables
+        os.environ.setdefault("RAY_OVERRIDE_JOB_RUNTIME_ENV", "1")
         ray.init(address=address, runtime_env=runtime_env, log_to_driver=True)
         return False
     ray.init(num_cpus=cfg.resources.num_cpus, include_dashboard=False, _node_ip_address="127.0.0.1",

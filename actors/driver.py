@@ -241,7 +241,14 @@ class RFTDriver:
             versions = ray.get([e.receive_ipc.remote(handles, self.version) for e in self.engines])
         else:
             state = ray.put(ray.get(rank0.trainable_state.remote()))
-            versions = ray.get([e.update_weights.remote(state, self.version) for e in self.engines])
+            refs = [e.update_weights.remote(state, self.version) for e in self.engines]
+            versions = []
+            for i, ref in enumerate(refs):
+                try:
+                    versions.append(ray.get(ref))
+                except ray.exceptions.RayActorError:  # died since the last round: its replacement gets the new weights
+                    self._replace_engine(i)
+                    versions.append(ray.get(self.engines[i].version.remote()))
         if any(v != self.version for v in versions):
             raise RuntimeError(f"weight sync: engines report versions {versions}, expected {self.version}")
         return versions
@@ -365,9 +372,10 @@ def run_training(cfg: EmbrlConfig) -> Dict[str, Any]:
     def _stop(signum, frame):  # SIGTERM / `ray job stop`: finish the step, write a checkpoint, shut down
         driver.stop_requested = True
 
-    old = signal.signal(signal.SIGTERM, _stop)
+    old = signal.getsignal(signal.SIGTERM)
     try:
         driver.start()
+        signal.signal(signal.SIGTERM, _stop)  # after ray.init, which installs its own handler
         summary = driver.run()
         summary["history"] = driver.history
         return summary

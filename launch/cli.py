@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from typing import List, Optional
 
@@ -100,6 +101,15 @@ def cmd_eval(args) -> int:
     return 0
 
 
+def cmd_submit(args) -> int:
+    from launch.submit import submit
+
+    cfg = _cfg(args)  # validated here, before anything is uploaded
+    res = submit(args.address, args.config, args.overrides, wait=not args.no_wait, timeout_s=args.timeout, use_gpu=cfg.resources.use_gpu)
+    print(f"job {res['job_id']}: {res['status']}")
+    return 0 if res["status"] in ("SUCCEEDED", "PENDING") else EXIT_RUN
+
+
 def _default_preset(name: str) -> str:
     import os
 
@@ -151,6 +161,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("train", help="GRPO reinforcement fine-tuning on Ray")
     _add_config_args(p)
     p.set_defaults(func=cmd_train)
+
+    p = sub.add_parser("submit", help="submit `embrl train` to a Ray cluster as a job (ray job submit)")
+    p.add_argument("--address", default=os.environ.get("RAY_ADDRESS", "http://127.0.0.1:8265"), help="the cluster's dashboard address")
+    p.add_argument("--no-wait", action="store_true", help="return after submitting")
+    p.add_argument("--timeout", type=float, default=86400.0, help="seconds to wait for the job")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_submit)
 
     p = sub.add_parser("dry-run", help="a few RFT steps on this machine (CPU, tiny model, embedded defaults)")
     _add_config_args(p)

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import random
-from typing import Any, List, Optional, Sequence
+from typing import Any, List, Sequence
 
 from embrl.rollout.types import PromptRequest, SamplingParams
 

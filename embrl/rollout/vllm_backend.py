@@ -12,7 +12,7 @@ After any update the prefix cache is reset, so no cached KV from the old weights
 from __future__ import annotations
 
 import json
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List
 
 from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams, tensor_checksum
 
