@@ -56,11 +56,11 @@ def test_labels_cover_assistant_tokens_only(expert_rows, vl_model):
     rows, _ = read_sharegpt(path)
     proc = load_processor(vl_model)
     ex = encode_row(rows[0], proc, 8192, "truncate")
-    labelled = proc.tokenizer.decode([t for t, l in zip(ex.input_ids, ex.labels) if l != IGNORE])
+    labelled = proc.tokenizer.decode([t for t, lab in zip(ex.input_ids, ex.labels) if lab != IGNORE])
     assert labelled.startswith('{"reasoning_and_reflection"') and labelled.endswith("<|im_end|>\n")
     assert "You are a robot" not in labelled
     pad = proc.tokenizer.convert_tokens_to_ids("<|image_pad|>")
-    assert ex.input_ids.count(pad) > 0 and all(l == IGNORE for t, l in zip(ex.input_ids, ex.labels) if t == pad)
+    assert ex.input_ids.count(pad) > 0 and all(lab == IGNORE for t, lab in zip(ex.input_ids, ex.labels) if t == pad)
     assert encode_row(rows[0], proc, 100, "drop") is None
     assert encode_row(rows[0], proc, 100, "truncate") is None  # truncation would cut the image: unusable
 
