@@ -123,7 +123,7 @@ class RFTDriver:
         e = RolloutEngine.options(**self.engine_opts[i]).remote(self.cfg, self.model_path, i)
         wait_ready({f"replacement rollout engine {i}": e.ready.remote()}, self.cfg.rollout.start_timeout_s)
         if self.version > 0:
-            state = ray.put(ray.get(self.learner.ranks[0].trainable_state.remote()))
+            state = ray.put(self.learner.collective("trainable_state"))
             ray.get(e.update_weights.remote(state, self.version))
         self.engines[i] = e
 
@@ -234,13 +234,13 @@ class RFTDriver:
                 self._init_nccl_group()
             meta = ray.get(rank0.weight_meta.remote())
             recv = [e.receive_broadcast.remote(meta, self.version) for e in self.engines]
-            ray.get(rank0.broadcast_weights.remote())
+            self.learner.collective("broadcast_weights")
             versions = ray.get(recv)
         elif path == "ipc":
             handles = ray.get(rank0.ipc_handles.remote())
             versions = ray.get([e.receive_ipc.remote(handles, self.version) for e in self.engines])
         else:
-            state = ray.put(ray.get(rank0.trainable_state.remote()))
+            state = ray.put(self.learner.collective("trainable_state"))
             refs = [e.update_weights.remote(state, self.version) for e in self.engines]
             versions = []
             for i, ref in enumerate(refs):

@@ -62,9 +62,15 @@ class LearnerRank:
         return param_meta([(n, p) for n, p in self.learner.model.named_parameters() if p.requires_grad])
 
     def broadcast_weights(self) -> None:
+        """Every rank walks the parameters (gathering ZeRO-3 shards is collective); rank 0 broadcasts."""
         from embrl.learner.weight_sync import gathered_params
 
-        self.broadcaster.broadcast(gathered_params(self.learner.model, self.learner.cfg.learner.zero_stage if self.learner.engine else 0))
+        params = gathered_params(self.learner.model, self.learner.cfg.learner.zero_stage if self.learner.engine else 0)
+        if self.learner.rank == 0:
+            self.broadcaster.broadcast(params)
+        else:
+            for _ in params:
+                pass
 
     def ipc_handles(self) -> Dict[str, Any]:
         from embrl.learner.weight_sync import ipc_handles
@@ -78,8 +84,7 @@ class LearnerRank:
         return list(self.learner.frozen)
 
     def save(self, out_dir: str, src_path: str) -> None:
-        if self.learner.rank == 0:
-            self.learner.save_model(os.path.join(out_dir, "model"), src_path)
+        self.learner.save_model(os.path.join(out_dir, "model"), src_path)  # collective under ZeRO-3; rank 0 writes
         self.learner.save_state(out_dir)
 
     def load_state(self, ckpt_dir: str) -> None:
@@ -96,6 +101,10 @@ class LearnerGroup:
 
     def ready_refs(self):
         return [r.ready.remote() for r in self.ranks]
+
+    def collective(self, method: str, *args) -> Any:
+        """Calls a method on every rank (ZeRO-3 gathers are collective) and returns rank 0's answer."""
+        return ray.get([getattr(r, method).remote(*args) for r in self.ranks])[0]
 
     def shard(self, items: List[Any]) -> List[List[int]]:
         """Round-robin indices per rank (every rank gets a share, possibly empty)."""

@@ -252,7 +252,8 @@ class PolicyLearner(LogProbModel):
             return tensor_checksum({n: p for n, p in self.model.named_parameters() if p.requires_grad or not trainable_only})
 
     def frozen_checksum(self) -> str:
-        return tensor_checksum({n: p for n, p in self.model.named_parameters() if not p.requires_grad})
+        with self._gathered():
+            return tensor_checksum({n: p for n, p in self.model.named_parameters() if not p.requires_grad})
 
     def save_model(self, out_dir: str, src_path: str) -> None:
         """HF format (transformers and vLLM load it) plus the tokenizer/processor files."""
@@ -261,6 +262,7 @@ class PolicyLearner(LogProbModel):
         with self._gathered():
             if self.rank == 0:
                 self.model.save_pretrained(out_dir, safe_serialization=True)
+                os.makedirs(out_dir, exist_ok=True)
         if self.rank == 0:
             for name in os.listdir(src_path):
                 if name.startswith(("tokenizer", "special_tokens", "preprocessor", "chat_template", "embrl_model", "vocab", "merges")):
