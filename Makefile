@@ -42,7 +42,10 @@ lint: setup
 	$(BIN)/ruff check embrl actors launch tests bench
 
 bench: setup
-	$(BIN)/python -m bench.run_all
+	$(BIN)/python bench/run_all.py
 
 clean:
 	rm -rf runs .pytest_cache
+
+repro-mini: setup
+	$(BIN)/embrl repro mini

@@ -131,13 +131,22 @@ class RFTDriver:
         """Micro-batches of prompts go to whichever engine is free; finished groups go to the reward worker."""
         mb = self.cfg.rollout.micro_rollout_batch_size
         queue = [prompts[i: i + mb] for i in range(0, len(prompts), mb)]
-        free = list(range(len(self.engines)))
+        n = len(self.engines)
+        # static: chunk j belongs to engine j % n (the baseline); balanced: the next chunk goes to the first free engine
+        own = {i: [c for j, c in enumerate(queue) if j % n == i] for i in range(n)} if self.cfg.rollout.dispatch == "static" else None
+        free = list(range(n))
         inflight: Dict[Any, tuple] = {}
         reward_refs = []
         while queue or inflight:
             while queue and free:
                 i = free.pop(0)
-                chunk = queue.pop(0)
+                if own is not None:
+                    if not own[i]:
+                        continue
+                    chunk = own[i].pop(0)
+                    queue.remove(chunk)
+                else:
+                    chunk = queue.pop(0)
                 inflight[self.engines[i].generate.remote(chunk)] = (i, chunk)
             done, _ = ray.wait(list(inflight), num_returns=1)
             i, chunk = inflight.pop(done[0])
@@ -146,6 +155,8 @@ class RFTDriver:
             except ray.exceptions.RayActorError:
                 self._replace_engine(i)
                 queue.insert(0, chunk)  # re-sent once, so no group is lost or counted twice
+                if own is not None:
+                    own[i].insert(0, chunk)
                 free.append(i)
                 continue
             free.append(i)
@@ -166,7 +177,10 @@ class RFTDriver:
             if not prompts:
                 break
             self.counters["prompts_sent"] += len(prompts)
-            results += self.generate_round(prompts)
+            round_results = self.generate_round(prompts)
+            if self.cfg.filter.skip_rounds > 0:
+                self.feeder.mark_filtered([u for r in round_results for u in r["rejected_uids"]], self.cfg.filter.skip_rounds)
+            results += round_results
             rounds += 1
         return {"results": results, "rounds": rounds, "generate_seconds": time.time() - t0}
 
@@ -290,6 +304,7 @@ class RFTDriver:
             "filter/groups_kept": kept,
             "filter/generated_per_trained": (sum(len(r["stats"]["reward"]) for r in results) / len(trained)) if trained else 0.0,
             "filter/generation_rounds": gen["rounds"],
+            "filter/prompts_skipped": self.feeder.skipped,
             "rollout/policy_version": self.version,
             "rollout/logprob_mismatch": (mean(eng_lp) - mean(own_lp)) if eng_lp and all(lp <= 0 for lp in eng_lp) and len(eng_lp) == len(own_lp) else 0.0,
             "time/generate": gen["generate_seconds"],

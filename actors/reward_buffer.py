@@ -55,6 +55,7 @@ class RewardWorker:
             "groups": len(groups),
             "kept": len(batch.accepted),
             "kept_uids": [g.uid for g in batch.accepted],
+            "rejected_uids": [g.uid for g in batch.rejected],
             "versions": sorted({g.policy_version for g in groups}),
             "score_seconds": time.time() - t0,
         }

@@ -69,6 +69,7 @@ class DataConfig:
     max_samples: Optional[int] = None
     shuffle: bool = True
     seed: int = 42
+    sft_target: str = "annotated"  # annotated (reasoning/plan text from high_descs) | compact (short text fields)
 
 
 @dataclass
@@ -103,6 +104,7 @@ class RolloutConfig:
     max_model_len: Optional[int] = None
     seed: int = 1234
     start_timeout_s: float = 600.0
+    dispatch: str = "balanced"  # balanced (whichever engine is free) | static (a fixed split; the baseline in benchmarks)
     mock: MockEngineConfig = field(default_factory=MockEngineConfig)
 
 
@@ -156,6 +158,7 @@ class RFTConfig:
     loss_agg: str = "seq-mean-token-mean"  # seq-mean-token-mean | token-mean
     max_generation_rounds: int = 8  # per step: generation rounds before the filter is declared starving
     max_samples_len: int = 10000
+    length_grouping: bool = True  # micro-batches of similar length (less padding; the loss is the same)
     seed: int = 42
 
 
@@ -175,6 +178,7 @@ class FilterConfig:
     metric: str = "full_match_fraction"  # full_match_fraction | mean_accuracy
     lower: float = 0.1
     upper: float = 0.9
+    skip_rounds: int = 0  # >0: a prompt whose group was dropped is not re-sent for this many episodes (0 = the paper)
 
 
 @dataclass
@@ -236,6 +240,20 @@ class EvalConfig:
 
 
 @dataclass
+class ReproConfig:
+    """`embrl repro mini`: base -> SFT -> SFT->SFT and SFT->RFT on CPU, evaluated interactively."""
+
+    out_dir: str = "runs/repro_mini"
+    seeds: List[int] = field(default_factory=lambda: [0, 1, 2])
+    sft_trajectories: int = 140  # of the shipped train subset, for SFT (the rest feeds RFT / the extra SFT)
+    extra_trajectories: int = 140  # the same extra data for SFT->SFT (as SFT rows) and SFT->RFT (as RFT samples)
+    rft_action_space: str = "rft225"  # rft225 (the paper) | eb_alfred (the evaluation's vocabulary)
+    eval_episodes_per_subset: int = 10
+    eval_src: str = "data/alfred/alfred_subset_valid_seen.jsonl"
+    eval_splits: Optional[str] = None  # EmbodiedBench's eb_alfred_splits.json (then eval_src must be ALFRED valid_seen)
+
+
+@dataclass
 class EmbrlConfig:
     model: ModelConfig = field(default_factory=ModelConfig)
     data: DataConfig = field(default_factory=DataConfig)
@@ -250,6 +268,7 @@ class EmbrlConfig:
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     sft: SFTConfig = field(default_factory=SFTConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    repro: ReproConfig = field(default_factory=ReproConfig)
 
 
 # ---------------------------------------------------------------------------------------------- loading
@@ -263,8 +282,10 @@ _CHOICES = {
     "data.action_space": ("rft225", "eb_alfred"),
     "data.prompt_template": ("rft", "eb_alfred", "eb_habitat"),
     "data.overlong": ("drop", "truncate", "error"),
+    "data.sft_target": ("annotated", "compact"),
     "rollout.backend": ("mock", "hf", "vllm"),
     "rollout.sync_backend": ("nccl", "ipc", "object_store"),
+    "rollout.dispatch": ("balanced", "static"),
     "learner.backend": ("torch", "deepspeed"),
     "learner.lr_scheduler": ("constant", "constant_with_warmup", "cosine"),
     "rft.advantage_estimator": ("group_norm", "dr_grpo"),
@@ -275,6 +296,7 @@ _CHOICES = {
     "sft.overlong": ("truncate", "drop"),
     "sft.lr_scheduler": ("constant", "cosine"),
     "eval.policy": ("model", "expert", "random"),
+    "repro.rft_action_space": ("rft225", "eb_alfred"),
 }
 
 

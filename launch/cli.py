@@ -110,6 +110,21 @@ def cmd_submit(args) -> int:
     return 0 if res["status"] in ("SUCCEEDED", "PENDING") else EXIT_RUN
 
 
+def cmd_repro(args) -> int:
+    from launch.repro import run_repro
+
+    cfg = load_config(args.config or _default_preset("repro_mini.yaml"), args.overrides)
+    run_repro(cfg)
+    return 0
+
+
+def cmd_plot(args) -> int:
+    from embrl.plot import plot
+
+    print(plot(args.logdir, args.out, args.reference, args.smoothing, args.labels))
+    return 0
+
+
 def _default_preset(name: str) -> str:
     import os
 
@@ -168,6 +183,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--timeout", type=float, default=86400.0, help="seconds to wait for the job")
     _add_config_args(p)
     p.set_defaults(func=cmd_submit)
+
+    p_repro = sub.add_parser("repro", help="miniature reproductions")
+    repro_sub = p_repro.add_subparsers(dest="repro_command", required=True)
+    p = repro_sub.add_parser("mini", help="base -> SFT -> SFT->SFT / SFT->RFT on CPU, evaluated interactively")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_repro)
+
+    p = sub.add_parser("plot", help="training curves (reward, accuracy before/after filter, format, length) as PNG")
+    p.add_argument("--logdir", action="append", required=True, help="a run's output dir (metrics.jsonl or tensorboard/); repeatable")
+    p.add_argument("--out", required=True)
+    p.add_argument("--reference", default=None, help="the paper's decoded logs (tb_scalars_decoded.json) to draw beside")
+    p.add_argument("--smoothing", type=int, default=1)
+    p.add_argument("--labels", nargs="*", default=None)
+    p.set_defaults(func=cmd_plot)
 
     p = sub.add_parser("dry-run", help="a few RFT steps on this machine (CPU, tiny model, embedded defaults)")
     _add_config_args(p)

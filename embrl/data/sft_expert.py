@@ -43,9 +43,13 @@ def _solves(ep: Episode) -> bool:
     return env.success
 
 
-def expert_target(ep: Episode, space: ActionSpace, descs: List[str], env, start: int = 0) -> str:
-    """The assistant turn: reasoning/visual/language fields from the annotations, the remaining expert plan."""
+def expert_target(ep: Episode, space: ActionSpace, descs: List[str], env, start: int = 0, style: str = "annotated") -> str:
+    """The assistant turn: reasoning/visual/language fields from the annotations, the remaining expert plan.
+    `compact` keeps the four keys with short text, for CPU-sized models whose generation budget is small."""
     plan = [{"action_id": space.id_of(a), "action_name": space.name_of(space.id_of(a))} for a in ep.expert_actions[start:]]
+    if style == "compact":
+        return json.dumps({"reasoning_and_reflection": _sentence(ep.instruction), "visual_state_description": "",
+                           "language_plan": "", "executable_plan": plan})
     steps = " ".join(_sentence(d) for d in descs if str(d).strip())
     obj = {
         "reasoning_and_reflection": f"The instruction is: {_sentence(ep.instruction)} Following it takes these steps: {steps}".strip(),
@@ -77,14 +81,17 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
                 break
             env = ep.make_env(render=False)
             space = env.action_space
-            image = os.path.join("images", f"{traj.trial}_start.png")  # relative to the dataset, as LLaMA-Factory reads it
-            if not os.path.exists(os.path.join(out_dir, image)):
-                render_world(env.world).save(os.path.join(out_dir, image))
+            images = []
+            if cfg.data.render_observations:  # text-only models take the rows without the image
+                image = os.path.join("images", f"{traj.trial}_start.png")  # relative to the dataset, as LLaMA-Factory reads it
+                if not os.path.exists(os.path.join(out_dir, image)):
+                    render_world(env.world).save(os.path.join(out_dir, image))
+                images = [image]
             prompt = eval_prompt("eb_alfred", ep.instruction, space, examples=examples or ())
             rows.append({
-                "messages": [{"role": "user", "content": "<image>" + prompt},
-                             {"role": "assistant", "content": expert_target(ep, space, ann.get("high_descs", []), env)}],
-                "images": [image],
+                "messages": [{"role": "user", "content": "<image>" * len(images) + prompt},
+                             {"role": "assistant", "content": expert_target(ep, space, ann.get("high_descs", []), env, style=cfg.data.sft_target)}],
+                "images": images,
                 "task_id": ep.uid, "task_type": ep.task_type, "num_actions": len(ep.expert_actions),
             })
             counts[ep.task_type] += 1

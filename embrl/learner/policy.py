@@ -135,6 +135,8 @@ class PolicyLearner(LogProbModel):
         n_mb = 0
         t0 = time.time()
         idx = list(range(len(samples)))
+        if r.length_grouping:  # similar lengths share a micro-batch: less padding, the same loss (global denominators)
+            idx.sort(key=lambda i: len(samples[i].prompt_ids) + len(samples[i].response_ids))
         for _ in range(r.max_epochs):
             for mb_idx in micro_batches(idx, r.micro_train_batch_size):
                 mb = [samples[i] for i in mb_idx]

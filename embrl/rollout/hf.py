@@ -37,6 +37,8 @@ class HFBackend:
 
     @torch.no_grad()
     def generate(self, requests: List[PromptRequest], params: SamplingParams, engine_id: int) -> List[Group]:
+        if params.temperature == 0 and not isinstance(self.proc, VLProcessor) and len(requests) > 1:
+            return self._generate_greedy_batch(requests, params, engine_id)
         groups = []
         for req in requests:
             inputs = {k: v.to(self.device) for k, v in prompt_inputs(self.proc, req.message).items()}
@@ -53,19 +55,38 @@ class HFBackend:
             # out.scores are the processed (temperature-scaled) logits the tokens were drawn from
             logps = torch.stack([torch.log_softmax(s.float(), -1) for s in out.scores], 1) if out.scores else None
             prompt_ids = inputs["input_ids"][0].tolist()
-            samples = []
-            for i in range(req.n):
-                ids = seqs[i].tolist()
-                length, finish = len(ids), "length"
-                for j, t in enumerate(ids):
-                    if t in self.eos:
-                        length, finish = j + 1, "stop"
-                        break
-                ids = ids[:length]
-                lp = logps[i, torch.arange(length), seqs[i, :length]].tolist() if logps is not None else []
-                text = self.tok.decode(ids, skip_special_tokens=True)
-                samples.append(Sample(req.key, req.uid, i, prompt_ids, ids, text, lp, self.version, engine_id, list(req.label), req.images, finish))
+            samples = [self._decode(req, prompt_ids, seqs[i], logps[i] if logps is not None else None, engine_id, i) for i in range(req.n)]
             groups.append(Group(req.key, req.uid, samples))
+        return groups
+
+    def _decode(self, req: PromptRequest, prompt_ids: List[int], seq: torch.Tensor, lp_rows, engine_id: int, index: int) -> Sample:
+        ids = seq.tolist()
+        length, finish = len(ids), "length"
+        for j, t in enumerate(ids):
+            if t in self.eos:
+                length, finish = j + 1, "stop"
+                break
+        ids = ids[:length]
+        lp = lp_rows[torch.arange(length), seq[:length]].tolist() if lp_rows is not None else []
+        text = self.tok.decode(ids, skip_special_tokens=True)
+        return Sample(req.key, req.uid, index, prompt_ids, ids, text, lp, self.version, engine_id, list(req.label), req.images, finish)
+
+    def _generate_greedy_batch(self, requests: List[PromptRequest], params: SamplingParams, engine_id: int) -> List[Group]:
+        """Greedy text prompts in one left-padded batch (evaluation: many episodes plan at once)."""
+        enc = [prompt_inputs(self.proc, r.message)["input_ids"][0] for r in requests]
+        L = max(len(e) for e in enc)
+        pad = self.tok.pad_token_id
+        ids = torch.full((len(enc), L), pad, dtype=torch.long)
+        att = torch.zeros((len(enc), L), dtype=torch.long)
+        for i, e in enumerate(enc):
+            ids[i, L - len(e):] = e
+            att[i, L - len(e):] = 1
+        out = self.model.generate(input_ids=ids.to(self.device), attention_mask=att.to(self.device), do_sample=False,
+                                  max_new_tokens=params.max_new_tokens, pad_token_id=pad, eos_token_id=self.eos)
+        groups = []
+        for i, r in enumerate(requests):
+            s = self._decode(r, enc[i].tolist(), out[i, L:], None, engine_id, 0)
+            groups.append(Group(r.key, r.uid, [s]))
         return groups
 
     def load_weights(self, state: Dict[str, Any], version: int) -> None:

@@ -1,0 +1,238 @@
+"""`make bench`: every benchmark in one run, ratios side by side (these machines are noisy: compare within a run).
+
+Sections: reward scoring throughput; orchestration overhead (mock engines, zero and realistic latency); engine
+scaling and balanced vs static dispatch under stragglers; generation wasted by the filter with and without
+`filter.skip_rounds`; learner padding with and without length grouping; weight-sync seconds against model size.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import random
+import sys
+import tempfile
+import time
+from typing import Any, Dict, List
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+sys.path.insert(0, ROOT)
+os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+os.environ.setdefault("DS_ACCELERATOR", "cpu")
+
+ROWS: List[Dict[str, Any]] = []
+
+
+def row(section: str, what: str, value: float, unit: str, note: str = "") -> None:
+    ROWS.append({"section": section, "what": what, "value": value, "unit": unit, "note": note})
+    print(f"  {section:<14} {what:<46} {value:>12.3f} {unit:<12} {note}", flush=True)
+
+
+# ----------------------------------------------------------------------------------------- reward scoring
+def bench_scoring(n: int = 4000) -> None:
+    from embrl.actions import rft225
+    from embrl.reward import RewardRules, load_action_map, score_response
+
+    space, amap, rng = rft225(), load_action_map(), random.Random(0)
+    responses, labels = [], []
+    for _ in range(n):
+        gold = [space.actions[rng.randrange(225)] for _ in range(rng.randint(1, 10))]
+        plan = [{"action_id": space.id_of(g) if rng.random() < 0.7 else rng.randrange(225), "action_name": g} for g in gold]
+        text = json.dumps({"reasoning_and_reflection": "The robot should " + "think " * rng.randint(20, 200), "visual_state_description": "a kitchen",
+                           "language_plan": "do it", "executable_plan": plan})
+        if rng.random() < 0.1:
+            text = text[: len(text) // 2]
+        responses.append("<|im_start|>assistant\n```json\n" + text + "\n```<|im_end|>")
+        labels.append(gold)
+    t = time.perf_counter()
+    for r, g in zip(responses, labels):
+        score_response(r, g, amap, RewardRules())
+    dt = time.perf_counter() - t
+    row("scoring", f"score_response, realistic plans (n={n})", n / dt, "resp/s", f"mean {sum(map(len, responses)) // n} chars")
+
+
+# ----------------------------------------------------------------------------------------- orchestration
+def _driver(tmp: str, shared: str, *over: str):
+    from actors.driver import RFTDriver
+    from embrl.config import load_config
+
+    cfg = load_config(os.path.join(ROOT, "configs", "test_cpu.yaml"), [
+        f"model.path={shared}/tiny-text", f"data.dataset_dir={shared}/rft-text", f"logging.output_dir={tmp}",
+        f"data.src={ROOT}/data/alfred/alfred_subset_train.jsonl", "logging.progress_bar=false", "logging.tensorboard=false", *over])
+    d = RFTDriver(cfg)
+    d.start()
+    return d
+
+
+def _round_seconds(d, n_prompts: int) -> float:
+    prompts = d.feeder.next_batch(0)
+    while len(prompts) < n_prompts:
+        d.feeder.pos = 0
+        prompts += d.feeder.next_batch(0)
+    prompts = prompts[:n_prompts]
+    t = time.perf_counter()
+    d.generate_round(prompts)
+    return time.perf_counter() - t
+
+
+def bench_orchestration(shared: str) -> None:
+    n_prompts = 64
+    d = _driver(tempfile.mkdtemp(), shared, "rollout.num_engines=2", "rft.rollout_batch_size=64", "rollout.micro_rollout_batch_size=4",
+                "rollout.mock.latency_base_s=0.0")
+    try:
+        _round_seconds(d, 8)  # warm
+        dt = _round_seconds(d, n_prompts)
+        samples = n_prompts * d.cfg.rollout.n_samples_per_prompt
+        row("orchestration", "driver+actors per sample, zero-latency mock", dt / samples * 1e6, "us/sample", f"{samples} samples, 2 engines")
+    finally:
+        d.shutdown()
+    lat = 0.25
+    d = _driver(tempfile.mkdtemp(), shared, "rollout.num_engines=2", "rft.rollout_batch_size=64", "rollout.micro_rollout_batch_size=4",
+                f"rollout.mock.latency_base_s={lat}")
+    try:
+        dt = _round_seconds(d, n_prompts)
+        ideal = (n_prompts / 4) * lat / 2  # chunks x latency / engines
+        row("orchestration", f"share outside model compute ({lat}s/chunk)", (dt - ideal) / dt, "fraction", f"{dt:.2f}s vs ideal {ideal:.2f}s")
+    finally:
+        d.shutdown()
+
+
+def bench_scaling(shared: str) -> None:
+    """Mock engines with a per-token latency and stragglers (5x, p=0.2): throughput against ideal linear scaling,
+    and balanced dispatch against a static split at the same engine count."""
+    base = None
+    for n in (1, 4, 16):
+        res = {}
+        for mode in ("balanced", "static"):
+            d = _driver(tempfile.mkdtemp(), shared, f"rollout.num_engines={n}", "resources.actor_num_cpus=0.01", "rollout.micro_rollout_batch_size=2",
+                        "rollout.mock.latency_base_s=0.02", "rollout.mock.latency_per_token_s=0.0002", "rollout.mock.straggler_prob=0.2",
+                        "rollout.mock.straggler_factor=5", f"rollout.dispatch={mode}")
+            try:
+                res[mode] = _round_seconds(d, 16 * n)
+            finally:
+                d.shutdown()
+        tput = 16 * n / res["balanced"]
+        base = base or tput
+        row("scaling", f"{n:>2} engines: throughput / (n x 1-engine)", tput / (base * n), "ratio", f"{tput:.1f} prompts/s")
+        row("scaling", f"{n:>2} engines: static-split / balanced makespan", res["static"] / res["balanced"], "ratio",
+            f"{res['static']:.2f}s vs {res['balanced']:.2f}s")
+
+
+def bench_filter_waste(shared: str) -> None:
+    """A mock curriculum where many prompts are too easy or too hard: generated per trained sample, paper
+    behaviour (every prompt every episode) against filter.skip_rounds=2, for the same number of steps."""
+    out = {}
+    for skip in (0, 2):
+        d = _driver(tempfile.mkdtemp(), shared, "data.max_samples=48", "rft.num_episodes=50", "rft.max_steps=24", "rollout.n_samples_per_prompt=4",
+                    "rft.rollout_batch_size=8", "rft.train_batch_size=16", "rollout.mock.accuracy=0.5", "rollout.mock.per_prompt_spread=0.6",
+                    "rollout.mock.learn_rate=0.01", "filter.lower=0.25", "filter.upper=0.75", f"filter.skip_rounds={skip}",
+                    "rft.max_generation_rounds=20", "checkpoint.save_final=false")
+        try:
+            d.run()
+            c = d.counters
+            out[skip] = (c["samples_generated"] / c["samples_trained"], d.history[-1]["train/accuracy_rewards_original"])
+        finally:
+            d.shutdown()
+    row("filter waste", "generated/trained samples, paper (skip off)", out[0][0], "ratio", f"final acc {out[0][1]:.3f}")
+    row("filter waste", "generated/trained samples, skip_rounds=2", out[2][0], "ratio", f"final acc {out[2][1]:.3f}")
+    row("filter waste", "reduction of generation per trained sample", out[0][0] / out[2][0], "x", "same steps")
+
+
+def bench_learner(shared: str) -> None:
+    from embrl.config import load_config
+    from embrl.learner.batching import micro_batches
+    from embrl.learner.policy import PolicyLearner
+    from embrl.rollout.types import Sample
+
+    rng = random.Random(0)
+    samples = []
+    for i in range(64):
+        p = [rng.randrange(20, 2000) for _ in range(rng.randint(40, 400))]
+        r = [rng.randrange(20, 2000) for _ in range(rng.randint(8, 200))]
+        s = Sample((0, i), f"u{i // 4}", i % 4, p, r, "", [], 0, 0, [])
+        s.advantage = rng.uniform(-1, 1)
+        samples.append(s)
+    total = sum(len(s.prompt_ids) + len(s.response_ids) for s in samples)
+    for grouping in (False, True):
+        cfg = load_config(None, ["learner.backend=torch", "learner.num_gpus_per_node=1", "rft.train_batch_size=64", "rft.micro_train_batch_size=8",
+                                 "rollout.n_samples_per_prompt=4", f"rft.length_grouping={grouping}"])
+        lr = PolicyLearner(f"{shared}/tiny-text", cfg)
+        idx = sorted(range(64), key=lambda i: len(samples[i].prompt_ids) + len(samples[i].response_ids)) if grouping else list(range(64))
+        padded = sum(len(mb) * max(len(samples[i].prompt_ids) + len(samples[i].response_ids) for i in mb) for mb in micro_batches(idx, 8))
+        old = lr.logprobs(samples, 8)
+        t = time.perf_counter()
+        lr.train_round(samples, old, None, 64, sum(len(s.response_ids) for s in samples))
+        dt = time.perf_counter() - t
+        name = "length-grouped" if grouping else "naive"
+        row("learner", f"useful-token fraction, {name} micro-batches", total / padded, "fraction")
+        row("learner", f"train tokens/s, {name}", total / dt, "tok/s")
+
+
+def bench_sync() -> None:
+    import ray
+
+    from embrl.config import load_config
+    from embrl.models.tiny import build_tiny_model
+
+    @ray.remote(num_cpus=0)
+    class Holder:
+        def __init__(self, path):
+            from embrl.rollout.hf import HFBackend
+
+            self.b = HFBackend(path, load_config(None).model)
+
+        def load(self, state, v):
+            self.b.load_weights(state, v)
+            return v
+
+    for hidden, layers in ((128, 2), (256, 4), (512, 8)):
+        d = tempfile.mkdtemp()
+        size = load_config(None, [f"model.tiny.hidden_size={hidden}", f"model.tiny.num_hidden_layers={layers}", f"model.tiny.intermediate_size={hidden * 2}",
+                                  f"model.tiny.num_attention_heads={hidden // 32}", f"model.tiny.num_key_value_heads={hidden // 64}"]).model.tiny
+        build_tiny_model("qwen2", d, size, os.path.join(ROOT, "data", "alfred", "alfred_subset_train.jsonl"))
+        from transformers import AutoModelForCausalLM
+
+        state = {n: p.detach() for n, p in AutoModelForCausalLM.from_pretrained(d).named_parameters()}
+        mb = sum(t.numel() * 4 for t in state.values()) / 2**20
+        h = Holder.remote(d)
+        ray.get(h.load.remote(ray.put(state), 0))
+        t = time.perf_counter()
+        for v in range(3):
+            ray.get(h.load.remote(ray.put(state), v + 1))
+        dt = (time.perf_counter() - t) / 3
+        row("weight sync", f"object store -> hf engine, {mb:.1f} MB fp32", dt, "s", f"{mb / dt:.0f} MB/s")
+        ray.kill(h)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--only", nargs="*", default=None)
+    ap.add_argument("--json", default=os.path.join(ROOT, "runs", "bench.json"))
+    args = ap.parse_args()
+    import ray
+
+    from actors.driver import prepare_inputs
+    from embrl.config import load_config
+
+    shared = tempfile.mkdtemp(prefix="embrl-bench-")
+    prepare_inputs(load_config(os.path.join(ROOT, "configs", "test_cpu.yaml"), [f"model.path={shared}/tiny-text", f"data.dataset_dir={shared}/rft-text",
+                                                                                  f"data.src={ROOT}/data/alfred/alfred_subset_train.jsonl"]))
+    ray.init(num_cpus=4, include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False, configure_logging=False,
+             runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "DS_ACCELERATOR": "cpu", "TOKENIZERS_PARALLELISM": "false"}})
+    print(f"  {'section':<14} {'what':<46} {'value':>12} {'unit':<12} note")
+    sections = {"scoring": bench_scoring, "orchestration": lambda: bench_orchestration(shared), "scaling": lambda: bench_scaling(shared),
+                "filter": lambda: bench_filter_waste(shared), "learner": lambda: bench_learner(shared), "sync": bench_sync}
+    try:
+        for name, fn in sections.items():
+            if args.only is None or name in args.only:
+                fn()
+    finally:
+        ray.shutdown()
+    os.makedirs(os.path.dirname(args.json), exist_ok=True)
+    with open(args.json, "w") as f:
+        json.dump(ROWS, f, indent=2)
+
+
+if __name__ == "__main__":
+    main()

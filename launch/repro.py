@@ -1,0 +1,123 @@
+"""`embrl repro mini`: the paper's comparison in miniature, on CPU. Per seed: a small model from scratch (base),
+SFT on expert-rendered EB-ALFRED rows (SFT), more SFT on extra data (SFT->SFT), GRPO with the accuracy filter on
+the same extra data as per-step RFT samples (SFT->RFT); each evaluated interactively in the symbolic EB-ALFRED."""
+
+from __future__ import annotations
+
+import copy
+import json
+import os
+import statistics
+import time
+from typing import Any, Dict, List
+
+from embrl.config import EmbrlConfig
+
+
+def _split_source(src: str, out_dir: str, n_sft: int, n_extra: int) -> Dict[str, str]:
+    """Alternate rows, so both parts hold every task type (the shipped subset is ordered by type)."""
+    with open(src) as f:
+        rows = [line for line in f if line.strip()]
+    sft, extra = rows[0::2][:n_sft], rows[1::2][:n_extra]
+    os.makedirs(out_dir, exist_ok=True)
+    paths = {"sft": os.path.join(out_dir, "sft_trajectories.jsonl"), "extra": os.path.join(out_dir, "extra_trajectories.jsonl")}
+    for key, part in (("sft", sft), ("extra", extra)):
+        with open(paths[key], "w") as f:
+            f.writelines(part)
+    return paths
+
+
+def _with(cfg: EmbrlConfig, **kv) -> EmbrlConfig:
+    c = copy.deepcopy(cfg)
+    for dotted, value in kv.items():
+        obj = c
+        parts = dotted.split("__")
+        for p in parts[:-1]:
+            obj = getattr(obj, p)
+        setattr(obj, parts[-1], value)
+    return c
+
+
+def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
+    from actors.driver import run_training
+    from embrl.data.sft_expert import build_sft_expert
+    from embrl.evaluation.runner import evaluate
+    from embrl.models.tiny import build_tiny_model
+    from embrl.plot import plot
+    from embrl.sft import run_sft
+
+    R = cfg.repro
+    root = R.out_dir
+    t0 = time.time()
+    data = os.path.join(root, "data")
+    srcs = _split_source(cfg.data.src, data, R.sft_trajectories, R.extra_trajectories)
+    build_sft_expert(srcs["sft"], os.path.join(data, "sft_rows"), cfg, progress=False)
+    build_sft_expert(srcs["extra"], os.path.join(data, "extra_rows"), cfg, progress=False)
+    results: Dict[str, Dict[int, Any]] = {}
+    timings: Dict[str, float] = {}
+    rft_logs = []
+    for seed in R.seeds:
+        sd = os.path.join(root, f"seed{seed}")
+        size = copy.deepcopy(cfg.model.tiny)
+        size.seed = seed
+        t = time.time()
+        base = build_tiny_model(cfg.model.kind, os.path.join(sd, "base"), size, corpus_src=cfg.data.src)
+        sft = run_sft(_with(cfg, model__path=base, sft__dataset=os.path.join(data, "sft_rows"), sft__output_dir=os.path.join(sd, "sft"),
+                            sft__seed=seed), progress=False)["model"]
+        timings["sft"] = timings.get("sft", 0) + time.time() - t
+        t = time.time()
+        sft_sft = run_sft(_with(cfg, model__path=sft, sft__dataset=os.path.join(data, "extra_rows"), sft__output_dir=os.path.join(sd, "sft_sft"),
+                                sft__seed=seed, sft__warmup_ratio=0.0), progress=False)["model"]
+        timings["sft_sft"] = timings.get("sft_sft", 0) + time.time() - t
+        t = time.time()
+        space = R.rft_action_space
+        rft_cfg = _with(cfg, model__path=sft, model__build_tiny_if_missing=False, data__src=srcs["extra"],
+                        data__dataset_dir=os.path.join(data, f"rft_{space}"), data__action_space=space,
+                        data__prompt_template="rft" if space == "rft225" else "eb_alfred", logging__output_dir=os.path.join(sd, "rft"),
+                        rft__seed=seed, rollout__seed=1234 + seed, learner__seed=seed, checkpoint__save_dir=os.path.join(sd, "rft", "checkpoints"))
+        summary = run_training(rft_cfg)
+        rft = os.path.join(summary["checkpoint"], "model")
+        rft_logs.append(os.path.join(sd, "rft"))
+        timings["rft"] = timings.get("rft", 0) + time.time() - t
+        t = time.time()
+        for name, path in (("base", base), ("sft", sft), ("sft_sft", sft_sft), ("sft_rft", rft)):
+            ecfg = _with(cfg, model__path=path, eval__policy="model", eval__src=R.eval_src, eval__splits=R.eval_splits,
+                         eval__max_episodes=R.eval_episodes_per_subset, eval__out=os.path.join(sd, "eval", name), eval__seed=seed)
+            results.setdefault(name, {})[seed] = evaluate(ecfg)["summary"]
+        timings["eval"] = timings.get("eval", 0) + time.time() - t
+    table = aggregate(results)
+    out = {"models": table, "seeds": list(R.seeds), "per_seed": results, "timings_s": timings, "wall_s": time.time() - t0,
+           "rft_action_space": R.rft_action_space, "eval_src": R.eval_src, "eval_splits": R.eval_splits}
+    with open(os.path.join(root, "results.json"), "w") as f:
+        json.dump(out, f, indent=2)
+    with open(os.path.join(root, "results.md"), "w") as f:
+        f.write(markdown(table, out) + "\n")
+    plot(rft_logs, os.path.join(root, "rft_curves.png"), labels=[f"seed {s}" for s in R.seeds])
+    print(markdown(table, out))
+    return out
+
+
+def aggregate(results: Dict[str, Dict[int, Any]]) -> Dict[str, Dict[str, Dict[str, float]]]:
+    table: Dict[str, Dict[str, Dict[str, float]]] = {}
+    for model, by_seed in results.items():
+        subsets = sorted({s for summ in by_seed.values() for s in summ})
+        for sub in subsets:
+            vals = [summ[sub] for summ in by_seed.values() if sub in summ]
+            row = {}
+            for metric in ("success_rate", "progress_rate", "env_steps", "planner_output_errors"):
+                xs = [v[metric] for v in vals]
+                row[metric] = statistics.fmean(xs)
+                row[metric + "_std"] = statistics.pstdev(xs) if len(xs) > 1 else 0.0
+            row["episodes"] = vals[0]["episodes"]
+            table.setdefault(model, {})[sub] = row
+    return table
+
+
+def markdown(table, out) -> str:
+    lines = [f"seeds: {out['seeds']}; RFT action space: {out['rft_action_space']}; eval: {out['eval_splits'] or out['eval_src']}",
+             "", "| model | subset | episodes/seed | success rate | progress rate | env steps | output errors |", "|---|---|---|---|---|---|---|"]
+    for model, subs in table.items():
+        for sub, r in subs.items():
+            lines.append(f"| {model} | {sub} | {r['episodes']} | {r['success_rate']:.3f} ± {r['success_rate_std']:.3f} | "
+                         f"{r['progress_rate']:.3f} ± {r['progress_rate_std']:.3f} | {r['env_steps']:.1f} | {r['planner_output_errors']:.1f} |")
+    return "\n".join(lines)

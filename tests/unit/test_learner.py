@@ -1,0 +1,80 @@
+"""The learner on plain data: length-grouped micro-batches give the same update; old log-probs equal the
+learner's own; the feeder's skip of filtered prompts."""
+
+import copy
+import random
+
+import pytest
+import torch
+
+from embrl.config import load_config
+from embrl.data.feeder import PromptFeeder
+from embrl.learner.policy import PolicyLearner
+from embrl.models.tiny import build_tiny_model
+from embrl.rollout.types import Sample
+from tests.conftest import SUBSET_TRAIN
+
+
+@pytest.fixture(scope="module")
+def text_model(tmp_path_factory):
+    d = str(tmp_path_factory.mktemp("m"))
+    build_tiny_model("qwen2", d, load_config(None).model.tiny, SUBSET_TRAIN)
+    return d
+
+
+def _samples(n=12, seed=0):
+    rng = random.Random(seed)
+    out = []
+    for i in range(n):
+        p = [rng.randrange(20, 2000) for _ in range(rng.randrange(5, 60))]
+        r = [rng.randrange(20, 2000) for _ in range(rng.randrange(2, 40))]
+        s = Sample((0, i), f"u{i // 4}", i % 4, p, r, "", [], 0, 0, [])
+        s.advantage = rng.uniform(-1, 1)
+        out.append(s)
+    return out
+
+
+def _cfg(**kw):
+    over = ["learner.backend=torch", "learner.num_gpus_per_node=1", "rft.train_batch_size=12", "rft.micro_train_batch_size=4",
+            "rollout.n_samples_per_prompt=4", "learner.learning_rate=1e-3", "learner.lr_scheduler=constant"]
+    return load_config(None, over + [f"{k}={v}" for k, v in kw.items()])
+
+
+def test_length_grouping_changes_padding_not_the_update(text_model):
+    samples = _samples()
+    results = []
+    for grouping in (False, True):
+        torch.manual_seed(0)
+        lr = PolicyLearner(text_model, _cfg(**{"rft.length_grouping": grouping}))
+        # plain SGD, so the weights move by exactly lr x gradient (Adam's first step would amplify float noise)
+        lr.optimizer = torch.optim.SGD([p for p in lr.model.parameters() if p.requires_grad], lr=1.0)
+        old = lr.logprobs(samples, 4)
+        stats = lr.train_round(samples, old, None, len(samples), sum(len(s.response_ids) for s in samples))
+        results.append((stats, {n: p.detach().clone() for n, p in lr.model.named_parameters()}))
+    (a, wa), (b, wb) = results
+    assert a["grad_norm"] == pytest.approx(b["grad_norm"], rel=1e-5)
+    assert all(torch.allclose(wa[k], wb[k], atol=1e-6) for k in wa)
+
+
+def test_old_logprobs_are_the_learners_own_and_independent_of_batching(text_model):
+    samples = _samples(8, 1)
+    lr = PolicyLearner(text_model, _cfg())
+    one = lr.logprobs(samples, 1)
+    four = lr.logprobs(samples, 4)
+    for x, y, s in zip(one, four, samples):
+        assert len(x) == len(s.response_ids) and x == pytest.approx(y, abs=1e-5)
+
+
+def test_feeder_skips_filtered_prompts_for_the_configured_episodes():
+    rows = [{"id": f"p{i}", "message": "[]", "label": ["goto bed"]} for i in range(4)]
+    f2 = PromptFeeder(rows, batch_size=2, episodes=3, n_samples=2, seed=0, rollout_seed=0, shuffle=False)
+    seen = [r.key[0] for r in f2.next_batch(0) + f2.next_batch(0)]
+    assert seen == [0, 0, 0, 0]
+    f2.mark_filtered(["p1"], rounds=1)  # rests during episode 1, back in episode 2
+    keys = [(r.key[0], r.uid) for _ in range(4) for r in f2.next_batch(0)]
+    assert [u for e, u in keys if e == 1] == ["p0", "p2", "p3"] and [u for e, u in keys if e == 2] == ["p0", "p1", "p2", "p3"]
+    assert f2.skipped == 1
+    state = copy.deepcopy(f2.state_dict())
+    f3 = PromptFeeder(rows, batch_size=2, episodes=3, n_samples=2, seed=0, rollout_seed=0, shuffle=False)
+    f3.load_state_dict(state)
+    assert f3.skip_until == {"p1": 2} and f3.exhausted
