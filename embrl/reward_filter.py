@@ -36,7 +36,12 @@ class ScoredBatch:
 class GroupScorer:
     def __init__(self, cfg: Any):
         self.rules = RewardRules.from_config(cfg.reward)
-        self.action_map = load_action_map(cfg.reward.action_map)
+        if cfg.reward.action_map is None and cfg.data.action_space == "eb_alfred":
+            from embrl.actions import eb_alfred
+
+            self.action_map = eb_alfred().as_map()  # EB-ALFRED's global ids (per-scene instances past 161 do not match)
+        else:
+            self.action_map = load_action_map(cfg.reward.action_map)
         self.user_fn = load_reward_file(cfg.reward.reward_file) if cfg.reward.reward_file else None
         self.filter = cfg.filter
         self.estimator = cfg.rft.advantage_estimator

@@ -23,6 +23,26 @@ from embrl.data.alfred import (
 from embrl.prompts import check_length, eval_prompt, rft_prompt, user_message
 
 
+def _eb_alfred_steps(traj):
+    """(expert EB-ALFRED actions, ALFRED step -> action span, the scene's action space), or None when the
+    translated plan does not reach the goal."""
+    from embrl.envs.episode import ExpertError, build_episode
+
+    rec = {"task_dir": traj.task_dir, "trial": traj.trial, "task_type": traj.task_type, "pddl_params": traj.pddl_params,
+           "scene": traj.scene, "anns": traj.anns, "high_pddl": traj.high_pddl}
+    try:
+        ep = build_episode(rec)
+    except (ExpertError, KeyError, ValueError):
+        return None
+    env = ep.make_env(max_steps=10_000, render=False)
+    for a in ep.expert_actions:
+        if env.step(a)[2]:
+            break
+    if not env.success:
+        return None
+    return ep.expert_actions, ep.step_spans, env.action_space
+
+
 def _token_counter(tokenizer_path: Optional[str]) -> Optional[Callable[[str], int]]:
     if not tokenizer_path:
         return None
@@ -68,6 +88,13 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
             report.skipped[e.reason] += 1
             report.errors.append(str(e))
             continue
+        eb_steps = None
+        if d.action_space == "eb_alfred":  # labels in the evaluation's vocabulary: the expert's EB-ALFRED actions
+            eb_steps = _eb_alfred_steps(traj)
+            if eb_steps is None:
+                report.skipped["expert_incomplete"] += 1
+                report.errors.append(f"{traj.source}: no EB-ALFRED expert plan reaches the goal")
+                continue
         anns = choose_annotations(traj, d.annotation, d.seed)
         if not anns:
             report.skipped["no_annotation"] += 1
@@ -80,6 +107,14 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
             instruction = str(ann["task_desc"]).strip()
             for n in range(len(actions)):
                 history, label = actions[:n], actions[n:]
+                eb_space = None
+                if eb_steps is not None:
+                    eb_actions, spans, eb_space = eb_steps
+                    if n >= len(spans):
+                        continue
+                    history, label = eb_actions[: spans[n][0]], eb_actions[spans[n][0]:]
+                    if not label:
+                        continue
                 image = step_image(traj, n, images_root)
                 if image is not None:
                     image_source["frames"] += 1
@@ -93,7 +128,8 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
                 if d.prompt_template == "rft":
                     text = rft_prompt(instruction, history, space)
                 else:
-                    text = eval_prompt(d.prompt_template, instruction, space)
+                    done = [{"action_id": (eb_space or space).id_of(a), "action_name": a, "env_feedback": "Last action executed successfully."} for a in history]
+                    text = eval_prompt(d.prompt_template, instruction, eb_space or space, done)
                 text, chk = check_length(text, count_tokens, d.prompt_max_len, d.overlong)
                 if not chk.kept:
                     length["dropped"] += 1
