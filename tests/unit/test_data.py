@@ -120,3 +120,25 @@ def test_cli_data_alfred_writes_a_loadable_dataset(tmp_path):
     assert len(ds) == stats["samples"] == 40 and stats["images"] == {"rendered": 40}
     assert os.path.isfile(ds[0]["image"]) and (out / "train.parquet").exists()
     assert set(["id", "task_id", "trial", "task_type", "step", "instruction", "history", "label", "image", "message", "action_space"]) <= set(ds.column_names)
+
+
+def test_original_alfred_tree_layout_with_frames(tmp_path):
+    """<split>/<task_dir>/<trial>/traj_data.json, as ALFRED ships it; step n's image is its first frame."""
+    rec = json.loads(open(SUBSET_TRAIN).readline())
+    traj = {"task_id": rec["trial"], "task_type": rec["task_type"], "pddl_params": rec["pddl_params"],
+            "turk_annotations": {"anns": [dict(a, assignment_id="x", votes=[1]) for a in rec["anns"]]},
+            "plan": {"high_pddl": rec["high_pddl"], "low_actions": []}, "scene": {"floor_plan": "FloorPlan301", "scene_num": 301},
+            "images": [{"high_idx": h, "image_name": f"{h:09d}.png"} for h in range(len(rec["high_pddl"])) for _ in range(2)]}
+    d = tmp_path / "train" / rec["task_dir"] / rec["trial"]
+    (d / "raw_images").mkdir(parents=True)
+    (d / "traj_data.json").write_text(json.dumps(traj))
+    frames = tmp_path / "frames"
+    (frames / "train" / rec["task_dir"] / rec["trial"] / "raw_images").mkdir(parents=True)
+    for h in range(len(rec["high_pddl"])):
+        (frames / "train" / rec["task_dir"] / rec["trial"] / "raw_images" / f"{h:09d}.jpg").write_bytes(b"jpg")
+    cfg = load_config(None, ["data.render_observations=false"])
+    rows, stats = build_rft_samples(str(tmp_path / "train"), cfg, images_root=str(frames), progress=False)
+    assert stats["trajectories_converted"] == 1 and stats["images"] == {"frames": len(rows)}
+    assert [r["step"] for r in rows] == list(range(len(rows))) and rows[0]["task_id"] == f"{rec['task_dir']}/{rec['trial']}"
+    assert rows[2]["image"].endswith(f"{2:09d}.jpg") and os.path.isfile(rows[2]["image"])
+    assert rows[0]["instruction"] == rec["anns"][0]["task_desc"].strip()
