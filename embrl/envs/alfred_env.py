@@ -87,6 +87,12 @@ class SymbolicWorld:
             return [self.ent(token)]
         return self.scene.of_type(token)
 
+    def _existing(self, token: str, verb: str) -> List[Entity]:
+        ents = self._resolve(token)
+        if not ents:
+            raise InvalidAction(f"Cannot {verb} {token}: there is no {token} in the scene.")
+        return ents
+
     def _close_candidates(self, token: str) -> List[Entity]:
         cands = [e for e in self._resolve(token) if self.is_close(e.name)]
         if self.focus is not None:  # the one just found comes first
@@ -102,9 +108,7 @@ class SymbolicWorld:
         raise InvalidAction(f"'{name}' is not an action the robot can perform.")
 
     def _do_find(self, token: str) -> str:
-        ents = self._resolve(token)
-        if not ents:
-            raise InvalidAction(f"Cannot find {token}: there is no {token} in the scene.")
+        ents = self._existing(token, "find")
         free = [e for e in ents if not self._in_held(e)]
         if not free:
             raise InvalidAction(f"The {token} is in the robot's hand already.")
@@ -114,9 +118,7 @@ class SymbolicWorld:
         return OK
 
     def _do_pickup(self, token: str) -> str:
-        ents = self._resolve(token)
-        if not ents:
-            raise InvalidAction(f"Cannot pick up {token}: there is no {token} in the scene.")
+        ents = self._existing(token, "pick up")
         if ents[0].type not in _PICKABLE:
             raise InvalidAction(f"The {token} cannot be picked up.")
         if self.holding is not None:
@@ -168,9 +170,7 @@ class SymbolicWorld:
         return OK
 
     def _one_close(self, token: str, what: str, pred) -> Entity:
-        ents = self._resolve(token)
-        if not ents:
-            raise InvalidAction(f"Cannot {what} {token}: there is no {token} in the scene.")
+        ents = self._existing(token, what)
         if not pred(ents[0]):
             past = {"open": "opened", "close": "closed", "turn on": "turned on", "turn off": "turned off"}[what]
             raise InvalidAction(f"The {token} cannot be {past}.")
@@ -230,9 +230,7 @@ class SymbolicWorld:
         return OK
 
     def _do_slice(self, token: str) -> str:
-        ents = self._resolve(token)
-        if not ents:
-            raise InvalidAction(f"Cannot slice {token}: there is no {token} in the scene.")
+        ents = self._existing(token, "slice")
         if ents[0].type not in SLICEABLE:
             raise InvalidAction(f"The {token} is not sliceable.")
         if self.holding is None or self.ent(self.holding).type not in CUTTERS:
