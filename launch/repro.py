@@ -9,7 +9,7 @@ import json
 import os
 import statistics
 import time
-from typing import Any, Dict, List
+from typing import Any, Dict
 
 from embrl.config import EmbrlConfig
 
