@@ -115,6 +115,7 @@ def bench_scaling(shared: str) -> None:
         tput = 16 * n / res["balanced"]
         base = base or tput
         row("scaling", f"{n:>2} engines: throughput / (n x 1-engine)", tput / (base * n), "ratio", f"{tput:.1f} prompts/s")
+        # the mock tokenizes its responses: CPU work that 2 cores share, so many engines stop scaling here
         row("scaling", f"{n:>2} engines: static-split / balanced makespan", res["static"] / res["balanced"], "ratio",
             f"{res['static']:.2f}s vs {res['balanced']:.2f}s")
 
@@ -131,11 +132,13 @@ def bench_filter_waste(shared: str) -> None:
         try:
             d.run()
             c = d.counters
-            out[skip] = (c["samples_generated"] / c["samples_trained"], d.history[-1]["train/accuracy_rewards_original"])
+            gen = [h for h in d.history if h["filter/groups_scored"] > 0]  # steps served from the buffer alone generate nothing
+            late = gen[len(gen) // 2:]
+            out[skip] = (c["samples_generated"] / c["samples_trained"], sum(h["train/accuracy_rewards_original"] for h in late) / len(late))
         finally:
             d.shutdown()
-    row("filter waste", "generated/trained samples, paper (skip off)", out[0][0], "ratio", f"final acc {out[0][1]:.3f}")
-    row("filter waste", "generated/trained samples, skip_rounds=2", out[2][0], "ratio", f"final acc {out[2][1]:.3f}")
+    row("filter waste", "generated/trained samples, paper (skip off)", out[0][0], "ratio", f"acc, 2nd half {out[0][1]:.3f}")
+    row("filter waste", "generated/trained samples, skip_rounds=2", out[2][0], "ratio", f"acc, 2nd half {out[2][1]:.3f}")
     row("filter waste", "reduction of generation per trained sample", out[0][0] / out[2][0], "x", "same steps")
 
 
