@@ -29,19 +29,21 @@ def _records(src: str) -> Dict[str, dict]:
 
 
 def load_tasks(src: Optional[str], splits: Optional[str], subsets: List[str], max_episodes: Optional[int]) -> List[EvalTask]:
+    from embrl.config import ConfigError
+
     if not src:
-        raise ValueError("'eval.src' must name ALFRED trajectories (JSON lines or tree); with 'eval.splits' they are the valid_seen ones")
+        raise ConfigError("'eval.src' must name ALFRED trajectories (JSON lines or tree); with 'eval.splits' they are the valid_seen ones")
     recs = _records(src)
     tasks: List[EvalTask] = []
     if splits:
         if not os.path.isfile(splits):
-            raise FileNotFoundError(f"'eval.splits' file not found: {splits}")
+            raise ConfigError(f"'eval.splits' file not found: {splits}")
         with open(splits) as f:
             data = json.load(f)
         names = subsets or list(data)
         for name in names:
             if name not in data:
-                raise ValueError(f"'eval.subsets' names '{name}', which {splits} does not have (it has {', '.join(data)})")
+                raise ConfigError(f"'eval.subsets' names '{name}', which {splits} does not have (it has {', '.join(data)})")
             missing = [t["task"] for t in data[name] if t["task"] not in recs]
             if missing:
                 raise ValueError(f"{splits}: subset '{name}' needs trajectories that {src} lacks, e.g. {missing[:3]}")
