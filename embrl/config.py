@@ -395,10 +395,6 @@ def to_dict(cfg: EmbrlConfig) -> dict:
     return OmegaConf.to_container(OmegaConf.structured(cfg), resolve=True)
 
 
-def from_dict(data: dict) -> EmbrlConfig:
-    return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(EmbrlConfig), data))
-
-
 # ------------------------------------------------------------------------------------------- validation
 
 

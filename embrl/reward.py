@@ -56,10 +56,6 @@ def load_action_map(path: Optional[str] = None) -> Dict[int, str]:
     return _load_action_map_cached(os.path.abspath(path or PACKAGED_ACTION_MAP))
 
 
-def normalize_action_map(action_map: Mapping[Any, str]) -> Dict[int, str]:
-    return {int(k): normalize_name(v) for k, v in action_map.items()}
-
-
 def format_reward(obj: Optional[dict], action_map: Mapping[int, str], weights: Sequence[float]) -> tuple:
     """Returns (reward, reason). eq. 7: structure + valid fraction + id/name match fraction."""
     if obj is None:

@@ -9,7 +9,7 @@ import json
 import os
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Dict, Iterator, List, Optional, Tuple
+from typing import Iterator, List, Optional, Tuple
 
 from embrl.actions import ALFRED_VERBS, ActionSpace
 
@@ -168,14 +168,3 @@ def step_image(traj: Trajectory, step: int, images_root: Optional[str]) -> Optio
             path = os.path.join(images_root, traj.split, traj.task_dir, traj.trial, "raw_images", im["image_name"].replace(".png", ".jpg"))
             return path if os.path.exists(path) else os.path.join(images_root, traj.split, traj.task_dir, traj.trial, "raw_images", im["image_name"])
     return None
-
-
-def read_records(src: str) -> Dict[str, dict]:
-    """uid -> raw compact record (for evaluation, which needs the scene)."""
-    out = {}
-    with open(src) as f:
-        for line in f:
-            if line.strip():
-                r = json.loads(line)
-                out[f"{r['task_dir']}/{r['trial']}"] = r
-    return out

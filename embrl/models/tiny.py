@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import json
 import os
-from typing import Any, Iterator, List, Optional
+from typing import Any, Iterator, Optional
 
 QWEN_SPECIAL_TOKENS = [
     "<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|object_ref_start|>", "<|object_ref_end|>", "<|box_start|>",
@@ -145,7 +145,3 @@ def load_model(path: str, dtype: str = "float32", attn_implementation: str = "ea
     if model_kind(path) == "qwen2_5_vl":
         return Qwen2_5_VLForConditionalGeneration.from_pretrained(path, **kw)
     return AutoModelForCausalLM.from_pretrained(path, **kw)
-
-
-def list_special(tok) -> List[str]:
-    return [t for t in QWEN_SPECIAL_TOKENS if t in tok.get_vocab()]
