@@ -96,18 +96,14 @@ class RFTDriver:
     def shutdown(self) -> None:
         from ray.util.placement_group import remove_placement_group
 
-        for name in ("engines", "reference", "reward", "buffer"):
-            for a in (getattr(self, name, None) or []) if name == "engines" else [getattr(self, name, None)]:
-                if a is not None:
-                    try:
-                        ray.kill(a)
-                    except Exception:
-                        pass
-        for r in getattr(getattr(self, "learner", None), "ranks", []):
-            try:
-                ray.kill(r)
-            except Exception:
-                pass
+        actors = list(getattr(self, "engines", []) or []) + list(getattr(getattr(self, "learner", None), "ranks", []))
+        actors += [getattr(self, name, None) for name in ("reference", "reward", "buffer")]
+        for a in actors:
+            if a is not None:
+                try:
+                    ray.kill(a)
+                except Exception:  # already dead: nothing to stop
+                    pass
         for pg in self._pgs.values():
             try:
                 remove_placement_group(pg)
@@ -214,13 +210,13 @@ class RFTDriver:
         train_s = time.time() - t
         t = time.time()
         self.version += 1
-        versions = self.sync_weights()
+        self.sync_weights()
         sync_s = time.time() - t
         self.trained_groups += [{"step": self.step + 1, "uid": g.uid, "metric": g.metric, "version": g.policy_version} for g in groups]
         self.counters["groups_trained"] += len(groups)
         self.counters["samples_trained"] += len(samples)
         self.step += 1
-        return self._metrics(gen, results, groups, samples, old, train_stats, versions, logprob_s, train_s, sync_s)
+        return self._metrics(gen, results, groups, samples, old, train_stats, logprob_s, train_s, sync_s)
 
     def _gpu_sync_path(self) -> str:
         r = self.cfg.rollout
@@ -267,7 +263,7 @@ class RFTDriver:
             raise RuntimeError(f"weight sync: engines report versions {versions}, expected {self.version}")
         return versions
 
-    def _metrics(self, gen, results, groups, samples, old, train_stats, versions, logprob_s, train_s, sync_s) -> Dict[str, Any]:
+    def _metrics(self, gen, results, groups, samples, old, train_stats, logprob_s, train_s, sync_s) -> Dict[str, Any]:
         stats: Dict[str, List[float]] = {}
         reasons = Counter()
         for r in results:
