@@ -71,6 +71,10 @@ class RFTDriver:
         self.stop_requested = False
         self._owns_ray = False
         self._pgs: Dict[str, Any] = {}
+        self.timeline: List[Dict[str, Any]] = []  # generate/train intervals (wall clock): what overlapped what
+        self._pool = None  # async mode: one thread that fills the next round while this one trains
+        self._pending = None
+        self._prefetched: Optional[Dict[str, Any]] = None
 
     # ------------------------------------------------------------------ actors
     def start(self) -> None:
@@ -95,6 +99,9 @@ class RFTDriver:
 
     def shutdown(self) -> None:
         from ray.util.placement_group import remove_placement_group
+
+        if self._pool is not None:
+            self._pool.shutdown(wait=False, cancel_futures=True)
 
         actors = list(getattr(self, "engines", []) or []) + list(getattr(getattr(self, "learner", None), "ranks", []))
         actors += [getattr(self, name, None) for name in ("reference", "reward", "buffer")]
@@ -161,15 +168,18 @@ class RFTDriver:
             reward_refs.append(self.reward.process.remote(groups))
         return ray.get(reward_refs)
 
-    def fill_round(self) -> Dict[str, Any]:
-        """Dynamic sampling: generation rounds until the buffer holds a training round (or the cap)."""
+    def fill_round(self, version: int, train_version: int) -> Dict[str, Any]:
+        """Dynamic sampling: generation rounds until the buffer holds a training round (or the cap). `version` is
+        the policy the engines hold; `train_version` the learner's when the round trains (one more in async mode):
+        only groups the staleness bound will still admit then count towards the round."""
         need = self.cfg.rft.train_batch_size
+        min_version = train_version - self.cfg.rft.max_staleness
         results, rounds = [], 0
         t0 = time.time()
-        while ray.get(self.buffer.num_samples.remote()) < need:
+        while ray.get(self.buffer.fresh_samples.remote(min_version)) < need:
             if rounds >= self.cfg.rft.max_generation_rounds or self.feeder.exhausted:
                 break
-            prompts = self.feeder.next_batch(self.version)
+            prompts = self.feeder.next_batch(version)
             if not prompts:
                 break
             self.counters["prompts_sent"] += len(prompts)
@@ -178,26 +188,61 @@ class RFTDriver:
                 self.feeder.mark_filtered([u for r in round_results for u in r["rejected_uids"]], self.cfg.filter.skip_rounds)
             results += round_results
             rounds += 1
-        return {"results": results, "rounds": rounds, "generate_seconds": time.time() - t0}
+        t1 = time.time()
+        self.timeline.append({"phase": "generate", "version": version, "start": t0, "end": t1})
+        return {"results": results, "rounds": rounds, "generate_seconds": t1 - t0, "exhausted": self.feeder.exhausted,
+                "prompts_skipped": self.feeder.skipped}
+
+    def _take_fill(self) -> Dict[str, Any]:
+        """The round generated while the previous one trained (async mode), else one generated now."""
+        if self._prefetched is not None:
+            gen, self._prefetched = self._prefetched, None
+            return gen
+        return self.fill_round(self.version, self.version)
+
+    def _start_prefetch(self) -> None:
+        from concurrent.futures import ThreadPoolExecutor
+
+        if self._pool is None:
+            self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="embrl-prefetch")
+        # engines hold `version` until this fill ends: the sync that follows training waits for it, so every group
+        # of the next round is exactly one version behind the learner that trains on it (and runs are reproducible)
+        self._pending = self._pool.submit(self.fill_round, self.version, self.version + 1)
+
+    def _finish_prefetch(self) -> float:
+        if self._pending is None:
+            return 0.0
+        t = time.time()
+        self._prefetched = self._pending.result()
+        self._pending = None
+        return time.time() - t
 
     # ------------------------------------------------------------------ one step
     def train_step(self) -> Optional[Dict[str, Any]]:
         cfg = self.cfg
-        gen = self.fill_round()
+        t_step = time.time()
+        gen = self._take_fill()
+        stale = ray.get(self.buffer.drop_stale.remote(self.version - cfg.rft.max_staleness))
+        self.counters["groups_stale_dropped"] += stale["groups"]
+        self.counters["samples_stale_dropped"] += stale["samples"]
         groups: List[Group] = ray.get(self.buffer.pop_round.remote(cfg.rft.train_batch_size))
         results = gen["results"]
         scored = sum(r["groups"] for r in results)
         kept = sum(r["kept"] for r in results)
         self.counters["groups_scored"] += scored
         self.counters["groups_kept"] += kept
+        self.counters["samples_scored"] += sum(r["samples"] for r in results)
+        self.counters["samples_kept"] += sum(r["kept_samples"] for r in results)
         if not groups:
-            if self.feeder.exhausted and not results:
+            if gen["exhausted"] and not results:
                 return None  # the data ran out
             raise FilterStarvation(
                 f"the accuracy filter kept 0 of {scored} prompt groups in {gen['rounds']} generation rounds "
                 f"('rft.max_generation_rounds'={cfg.rft.max_generation_rounds}); training is starved. Widen "
                 f"'filter.lower'/'filter.upper' (now {cfg.filter.lower}/{cfg.filter.upper}), change 'filter.metric', "
                 f"start from a better policy (SFT), or set filter.enabled=false")
+        if cfg.rft.async_rollout and self.step + 1 < self.total_steps:  # also when stopping: the checkpoint keeps it
+            self._start_prefetch()
         samples = [s for g in groups for s in g.samples]
         t = time.time()
         mb = cfg.rollout.micro_rollout_batch_size
@@ -208,15 +253,22 @@ class RFTDriver:
         t = time.time()
         train_stats = self.learner.train_round(samples, old, ref)
         train_s = time.time() - t
+        self.timeline.append({"phase": "train", "version": self.version, "start": t, "end": t + train_s})
+        wait_s = self._finish_prefetch()
         t = time.time()
         self.version += 1
         self.sync_weights()
         sync_s = time.time() - t
-        self.trained_groups += [{"step": self.step + 1, "uid": g.uid, "metric": g.metric, "version": g.policy_version} for g in groups]
+        self.trained_groups += [{"step": self.step + 1, "uid": g.uid, "key": list(g.key), "metric": g.metric, "version": g.policy_version,
+                                 "samples": len(g.samples)} for g in groups]
         self.counters["groups_trained"] += len(groups)
         self.counters["samples_trained"] += len(samples)
         self.step += 1
-        return self._metrics(gen, results, groups, samples, old, train_stats, logprob_s, train_s, sync_s)
+        timing = {"generate": gen["generate_seconds"], "logprobs": logprob_s, "train": train_s, "sync": sync_s, "wait_generation": wait_s,
+                  "step": time.time() - t_step}
+        m = self._metrics(gen, results, groups, samples, old, train_stats, timing)
+        m["buffer/stale_dropped"] = stale["groups"]
+        return m
 
     def _gpu_sync_path(self) -> str:
         r = self.cfg.rollout
@@ -263,7 +315,7 @@ class RFTDriver:
             raise RuntimeError(f"weight sync: engines report versions {versions}, expected {self.version}")
         return versions
 
-    def _metrics(self, gen, results, groups, samples, old, train_stats, logprob_s, train_s, sync_s) -> Dict[str, Any]:
+    def _metrics(self, gen, results, groups, samples, old, train_stats, timing) -> Dict[str, Any]:
         stats: Dict[str, List[float]] = {}
         reasons = Counter()
         for r in results:
@@ -276,7 +328,7 @@ class RFTDriver:
         eng_lp = [lp for s in trained for lp in s.engine_logprobs]
         own_lp = [lp for o in old for lp in o]
         tokens = sum(len(s.response_ids) for s in trained)
-        step_s = gen["generate_seconds"] + logprob_s + train_s + sync_s
+        step_s = timing["step"]  # wall clock: in async mode generation overlaps the rest
         m = {
             "train/reward": mean([s.reward for s in trained]),
             "train/accuracy_rewards": mean([s.accuracy_reward for s in trained]),
@@ -295,19 +347,22 @@ class RFTDriver:
             "train/ratio_max": train_stats.get("ratio_max", 1.0),
             "train/entropy": train_stats.get("entropy", 0.0),
             "train/grad_norm": train_stats.get("grad_norm", 0.0),
+            "train/is_weight_mean": train_stats.get("is_weight_mean", 1.0),
+            "train/is_capped_fraction": train_stats.get("is_capped_fraction", 0.0),
             "filter/pass_rate": kept / scored if scored else 0.0,
             "filter/groups_scored": scored,
             "filter/groups_kept": kept,
             "filter/generated_per_trained": (sum(len(r["stats"]["reward"]) for r in results) / len(trained)) if trained else 0.0,
             "filter/generation_rounds": gen["rounds"],
-            "filter/prompts_skipped": self.feeder.skipped,
+            "filter/prompts_skipped": gen["prompts_skipped"],
             "rollout/policy_version": self.version,
             "rollout/logprob_mismatch": (mean(eng_lp) - mean(own_lp)) if eng_lp and all(lp <= 0 for lp in eng_lp) and len(eng_lp) == len(own_lp) else 0.0,
-            "time/generate": gen["generate_seconds"],
+            "time/generate": timing["generate"],
             "time/score": sum(r["score_seconds"] for r in results),
-            "time/logprobs": logprob_s,
-            "time/train": train_s,
-            "time/sync": sync_s,
+            "time/logprobs": timing["logprobs"],
+            "time/train": timing["train"],
+            "time/sync": timing["sync"],
+            "time/wait_generation": timing["wait_generation"],
             "time/step": step_s,
             "perf/samples_per_s": len(trained) / step_s if step_s else 0.0,
             "perf/tokens_per_s": tokens / step_s if step_s else 0.0,
@@ -325,6 +380,7 @@ class RFTDriver:
         state = {
             "step": self.step, "version": self.version, "feeder": self.feeder.state_dict(), "counters": dict(self.counters),
             "buffer": ray.get(self.buffer.state_dict.remote()), "python_rng": list(random.getstate()[1]), "config": to_dict(self.cfg),
+            "prefetched": self._prefetched,  # async mode: the next round's generation statistics (its groups are in the buffer)
         }
         with open(os.path.join(tmp, "driver_state.json"), "w") as f:
             json.dump(state, f)
@@ -338,6 +394,7 @@ class RFTDriver:
         self.step, self.version = st["step"], st["version"]
         self.feeder.load_state_dict(st["feeder"])
         self.counters = Counter(st["counters"])
+        self._prefetched = st.get("prefetched")
         ray.get(self.buffer.load_state_dict.remote(st["buffer"]))
         ray.get([r.load_state.remote(path) for r in self.learner.ranks])
         self.sync_weights()

@@ -24,6 +24,13 @@ class BufferActor:
     def num_samples(self) -> int:
         return self.buffer.num_samples
 
+    def fresh_samples(self, min_version: int) -> int:
+        return self.buffer.fresh_samples(min_version)
+
+    def drop_stale(self, min_version: int) -> Dict[str, int]:
+        stale = self.buffer.drop_stale(min_version)
+        return {"groups": len(stale), "samples": sum(len(g.samples) for g in stale)}
+
     def pop_round(self, num_samples: int) -> List[Group]:
         return self.buffer.pop_round(num_samples)
 
@@ -54,6 +61,8 @@ class RewardWorker:
             "reasons": dict(batch.reasons),
             "groups": len(groups),
             "kept": len(batch.accepted),
+            "samples": sum(len(g.samples) for g in groups),
+            "kept_samples": sum(len(g.samples) for g in batch.accepted),
             "kept_uids": [g.uid for g in batch.accepted],
             "rejected_uids": [g.uid for g in batch.rejected],
             "versions": sorted({g.policy_version for g in groups}),

@@ -2,7 +2,8 @@
 
 Sections: reward scoring throughput; orchestration overhead (mock engines, zero and realistic latency); engine
 scaling and balanced vs static dispatch under stragglers; generation wasted by the filter with and without
-`filter.skip_rounds`; learner padding with and without length grouping; weight-sync seconds against model size.
+`filter.skip_rounds`; learner padding with and without length grouping; weight-sync seconds against model size;
+the synchronous loop against the asynchronous (one-step off-policy) mode; TRL's GRPOTrainer against embrl.
 """
 
 from __future__ import annotations
@@ -208,6 +209,96 @@ def bench_sync() -> None:
         ray.kill(h)
 
 
+# ----------------------------------------------------------------------------------------- async overlap
+def bench_async(shared: str) -> None:
+    """Synchronous loop against the one-step off-policy mode at the same steps: mock engines whose latency is of
+    the order of the real learner's step, and a mock policy that improves with its version (so staleness shows
+    up in the reward curve)."""
+    out = {}
+    for mode in ("false", "true"):
+        d = _driver(tempfile.mkdtemp(), shared, "rft.max_steps=8", "rollout.mock.latency_base_s=0.3", "rollout.mock.learn_rate=0.03",
+                    "rollout.mock.accuracy=0.35", f"rft.async_rollout={mode}", "rft.max_generation_rounds=8", "checkpoint.save_final=false")
+        try:
+            t = time.perf_counter()
+            d.run()
+            wall = time.perf_counter() - t
+            h = d.history
+            out[mode] = (wall / len(h), [x["train/accuracy_rewards_original"] for x in h], d.counters["samples_stale_dropped"],
+                         d.counters["samples_generated"] / d.counters["samples_trained"])
+        finally:
+            d.shutdown()
+    for mode, name in (("false", "sync"), ("true", "async")):
+        step_s, acc, stale, ratio = out[mode]
+        row("async", f"seconds per step, {name}", step_s, "s", f"acc by step {' '.join(f'{a:.2f}' for a in acc)}")
+        row("async", f"generated/trained samples, {name}", ratio, "ratio", f"{stale} stale samples dropped")
+    row("async", "speed-up of async over sync", out["false"][0] / out["true"][0], "x", "same 8 steps")
+    late = lambda m: sum(out[m][1][4:]) / len(out[m][1][4:])  # noqa: E731
+    row("async", "original accuracy, steps 5-8: async - sync", late("true") - late("false"), "delta", "cost of one-step staleness")
+
+
+# ----------------------------------------------------------------------------------------- TRL side by side
+def _reinit_ray(threads: int) -> None:
+    import ray
+
+    ray.shutdown()
+    ray.init(num_cpus=4, include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False, configure_logging=False,
+             runtime_env={"env_vars": {"OMP_NUM_THREADS": str(threads), "DS_ACCELERATOR": "cpu", "TOKENIZERS_PARALLELISM": "false"}})
+
+
+def bench_trl(shared: str) -> None:
+    """TRL's GRPOTrainer and embrl on the same tiny model, prompts, reward, group size (4), batch (16 samples =
+    4 prompts x 4), completion length (32), learning rate and steps, on this CPU; embrl with 1 hf engine + 1 learner."""
+    try:
+        import trl
+        from trl import GRPOConfig, GRPOTrainer
+    except ImportError:
+        print("  trl            not installed (pip install -e '.[bench]'): TRL side by side skipped", flush=True)
+        return
+    import torch
+    from datasets import Dataset
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
+    from embrl.data.rft_dataset import load_rft_dataset
+    from embrl.reward import RewardRules, load_action_map, score_response
+    from embrl.rollout.mock import text_prompt
+
+    steps, lr, max_len = 4, 1e-5, 32
+    rows = load_rft_dataset(f"{shared}/rft-text").to_list()[:64]
+    amap, rules = load_action_map(), RewardRules()
+
+    def plan_reward(prompts, completions, label, **kw):
+        return [score_response(c if isinstance(c, str) else c[-1]["content"], lab, amap, rules).total for c, lab in zip(completions, label)]
+
+    ds = Dataset.from_list([{"prompt": [{"role": "user", "content": text_prompt(r["message"])}], "label": list(r["label"])} for r in rows])
+    tok = AutoTokenizer.from_pretrained(f"{shared}/tiny-text")
+    model = AutoModelForCausalLM.from_pretrained(f"{shared}/tiny-text", dtype=torch.float32)
+    args = GRPOConfig(output_dir=tempfile.mkdtemp(), per_device_train_batch_size=16, num_generations=4, max_completion_length=max_len, max_steps=steps,
+                      learning_rate=lr, lr_scheduler_type="constant", warmup_steps=0, beta=0.0, loss_type="grpo", scale_rewards="group", temperature=1.0,
+                      use_cpu=True, bf16=False, report_to=[], logging_steps=1, save_strategy="no", seed=0, dataloader_num_workers=0, disable_tqdm=True)
+    torch.set_num_threads(2)
+    trainer = GRPOTrainer(model=model, reward_funcs=plan_reward, args=args, train_dataset=ds, processing_class=tok)
+    t = time.perf_counter()
+    trainer.train()
+    trl_sps = steps * 16 / (time.perf_counter() - t)
+    row("trl", f"TRL {trl.__version__} GRPOTrainer, samples/s", trl_sps, "samples/s", f"{steps} steps x 16, 2 threads")
+    for mode, threads in (("false", 2), ("true", 1)):
+        _reinit_ray(threads)  # sync: each phase has both cores; async: engine and learner run at once, one core each
+        d = _driver(tempfile.mkdtemp(), shared, "rollout.backend=hf", "rollout.num_engines=1", "rft.rollout_batch_size=4", "rft.train_batch_size=16",
+                    "rft.micro_train_batch_size=16", f"rollout.generate_max_len={max_len}", "rollout.temperature=1.0", "filter.enabled=false",
+                    f"rft.max_steps={steps}", f"learner.learning_rate={lr}", "data.max_samples=64", f"rft.async_rollout={mode}",
+                    "checkpoint.save_final=false")
+        try:
+            t = time.perf_counter()
+            d.run()
+            sps = d.counters["samples_trained"] / (time.perf_counter() - t)
+        finally:
+            d.shutdown()
+        name = "async" if mode == "true" else "sync"
+        row("trl", f"embrl ({name}), samples/s", sps, "samples/s", f"{threads} thread(s) per actor")
+        row("trl", f"embrl ({name}) / TRL", sps / trl_sps, "ratio", "same model, data, group, batch, steps")
+    _reinit_ray(1)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--only", nargs="*", default=None)
@@ -225,7 +316,8 @@ def main() -> None:
              runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "DS_ACCELERATOR": "cpu", "TOKENIZERS_PARALLELISM": "false"}})
     print(f"  {'section':<14} {'what':<46} {'value':>12} {'unit':<12} note")
     sections = {"scoring": bench_scoring, "orchestration": lambda: bench_orchestration(shared), "scaling": lambda: bench_scaling(shared),
-                "filter": lambda: bench_filter_waste(shared), "learner": lambda: bench_learner(shared), "sync": bench_sync}
+                "filter": lambda: bench_filter_waste(shared), "learner": lambda: bench_learner(shared), "sync": bench_sync,
+                "async": lambda: bench_async(shared), "trl": lambda: bench_trl(shared)}
     try:
         for name, fn in sections.items():
             if args.only is None or name in args.only:

@@ -159,6 +159,11 @@ class RFTConfig:
     max_generation_rounds: int = 8  # per step: generation rounds before the filter is declared starving
     max_samples_len: int = 10000
     length_grouping: bool = True  # micro-batches of similar length (less padding; the loss is the same)
+    # one-step off-policy overlap: round k+1 is generated (by policy k) while round k trains
+    async_rollout: bool = False
+    max_staleness: int = 1  # groups more than this many policy versions behind the learner are dropped, not trained
+    importance_correction: str = "none"  # none | tis: tokens weighted by min(pi_learner_old / pi_engine, tis_cap)
+    tis_cap: float = 2.0
     seed: int = 42
 
 
@@ -291,6 +296,7 @@ _CHOICES = {
     "rft.advantage_estimator": ("group_norm", "dr_grpo"),
     "rft.kl_estimator": ("k1", "k2", "k3"),
     "rft.loss_agg": ("seq-mean-token-mean", "token-mean"),
+    "rft.importance_correction": ("none", "tis"),
     "reward.accuracy_curve": ("progressive", "linear"),
     "filter.metric": ("full_match_fraction", "mean_accuracy"),
     "sft.overlong": ("truncate", "drop"),
@@ -458,6 +464,13 @@ def validate(cfg: EmbrlConfig) -> None:
         raise ConfigError("'rollout.n_samples_per_prompt' must be >= 2 for group advantages (a group of one has A = 0)")
     if not 0.0 <= r.eps_clip_low < 1.0 or r.eps_clip_high < 0.0:
         raise ConfigError("'rft.eps_clip_low' must be in [0, 1) and 'rft.eps_clip_high' >= 0")
+    if r.max_staleness < 0:
+        raise ConfigError(f"'rft.max_staleness' must be >= 0 (got {r.max_staleness})")
+    if r.async_rollout and r.max_staleness < 1:
+        raise ConfigError("'rft.async_rollout'=true trains on groups one policy version old; it needs 'rft.max_staleness' >= 1 "
+                          f"(got {r.max_staleness})")
+    if r.importance_correction == "tis" and r.tis_cap <= 0:
+        raise ConfigError(f"'rft.tis_cap' must be > 0 (got {r.tis_cap})")
     if r.init_kl_coef < 0:
         raise ConfigError(f"'rft.init_kl_coef' must be >= 0 (got {r.init_kl_coef})")
     if ro.temperature < 0 or not 0 < ro.top_p <= 1:

@@ -48,10 +48,12 @@ def policy_loss(
     kl_estimator: str = "k3",
     agg: str = "seq-mean-token-mean",
     denominator: Optional[float] = None,
+    is_weights: Optional[torch.Tensor] = None,
 ) -> Tuple[torch.Tensor, Dict[str, float]]:
-    """l_t = -min(ratio_t A, clip(ratio_t, 1-eps_low, 1+eps_high) A) + beta KL_t, over response tokens.
+    """l_t = -w_t min(ratio_t A, clip(ratio_t, 1-eps_low, 1+eps_high) A) + beta KL_t, over response tokens.
 
-    Shapes: logp/old_logp/mask/ref_logp [B, T]; advantages [B] (one per response) or [B, T].
+    Shapes: logp/old_logp/mask/ref_logp [B, T]; advantages [B] (one per response) or [B, T]; `is_weights` [B, T]
+    (w_t = 1 without them) are constants that correct for tokens sampled by an older policy than `old_logp`'s.
     """
     if advantages.dim() == 1:
         advantages = advantages.unsqueeze(-1).expand_as(logp)
@@ -60,6 +62,8 @@ def policy_loss(
     ratio = torch.exp(log_ratio)
     clipped = ratio.clamp(1 - eps_low, 1 + eps_high)
     surrogate = torch.min(ratio * advantages, clipped * advantages)
+    if is_weights is not None:
+        surrogate = surrogate * is_weights.detach().to(surrogate.dtype)
     per_token = -surrogate
     kl = None
     if beta > 0:
@@ -82,6 +86,12 @@ def policy_loss(
             "kl": float(kl[m].sum() / n) if kl is not None else 0.0,
         }
     return loss, stats
+
+
+def tis_weights(old_logp: torch.Tensor, behaviour_logp: torch.Tensor, cap: float) -> torch.Tensor:
+    """Truncated importance sampling: min(pi_old / pi_behaviour, cap) per token. The behaviour policy is the one that
+    sampled the tokens (the engine, possibly a version behind); truncation bounds the variance it adds."""
+    return torch.exp(old_logp - behaviour_logp).clamp(max=cap)
 
 
 def token_logprobs(logits: torch.Tensor, tokens: torch.Tensor, temperature: float = 1.0) -> torch.Tensor:

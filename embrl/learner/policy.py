@@ -12,7 +12,7 @@ import torch
 
 from embrl.learner.batching import collate, micro_batches, response_logps, to_padded
 from embrl.learner.freeze import apply_freezing
-from embrl.loss import entropy_from_logits, policy_loss, token_logprobs
+from embrl.loss import entropy_from_logits, policy_loss, tis_weights, token_logprobs
 from embrl.models.processor import load_processor, tokenizer_of
 from embrl.models.tiny import load_model
 from embrl.rollout.types import Sample, tensor_checksum
@@ -148,7 +148,12 @@ class PolicyLearner(LogProbModel):
                 ref = to_padded([ref_logps[i] for i in mb_idx], mb, T).to(self.device) if ref_logps is not None else None
                 adv = torch.tensor([s.advantage for s in mb], dtype=torch.float32, device=self.device)
                 mask = batch["response_mask"].to(self.device)
-                loss, stats = policy_loss(logp, old, adv, mask, r.eps_clip_low, r.eps_clip_high, ref, r.init_kl_coef, r.kl_estimator, r.loss_agg, denom)
+                w = self._is_weights(mb, old, T) if r.importance_correction == "tis" else None
+                loss, stats = policy_loss(logp, old, adv, mask, r.eps_clip_low, r.eps_clip_high, ref, r.init_kl_coef, r.kl_estimator, r.loss_agg, denom, w)
+                if w is not None:
+                    m = mask.bool()
+                    stats["is_weight_mean"] = float(w[m].mean()) if m.any() else 1.0
+                    stats["is_capped_fraction"] = float((w[m] >= r.tis_cap).float().mean()) if m.any() else 0.0
                 stats["entropy"] = entropy_from_logits(logits.detach(), mask)
                 if self.engine is not None:
                     # DeepSpeed divides by its accumulation steps; our denominators already make the global mean
@@ -167,6 +172,14 @@ class PolicyLearner(LogProbModel):
         out["train_seconds"] = time.time() - t0
         self.step += 1
         return out
+
+    def _is_weights(self, mb: Sequence[Sample], old: torch.Tensor, T: int) -> torch.Tensor:
+        for s in mb:
+            if len(s.engine_logprobs) != len(s.response_ids):
+                raise ValueError(f"'rft.importance_correction'=tis needs the engine's per-token log-probs; sample {s.uid}#{s.index} "
+                                 f"has {len(s.engine_logprobs)} for {len(s.response_ids)} tokens")
+        behaviour = to_padded([s.engine_logprobs for s in mb], mb, T).to(self.device)
+        return tis_weights(old, behaviour, self.cfg.rft.tis_cap)
 
     def sft_round(self, micro: Sequence[Sequence[Any]]) -> Dict[str, float]:
         """One optimizer step of SFT over gradient-accumulation micro-batches of SFTExamples: token-mean
@@ -207,7 +220,7 @@ class PolicyLearner(LogProbModel):
         self.model.train(was)
         return total / max(n, 1)
 
-    def _sft_batch(self, examples: Sequence[Any]):
+    def _sft_batch(self, examples: Sequence[Any], keep_mask: bool = False):
         from embrl.data.sft_rows import IGNORE
 
         T = max(len(ex.input_ids) for ex in examples)
@@ -219,6 +232,10 @@ class PolicyLearner(LogProbModel):
             att[i, : len(ex.input_ids)] = 1
             lab[i, : len(ex.labels)] = torch.tensor(ex.labels)
         batch = {"input_ids": ids, "attention_mask": att}
+        if not keep_mask:
+            # right padding under a causal mask: no real token can see a pad, and pads carry no label, so the
+            # mask changes nothing but costs SDPA its fused causal path (measured 1.6x slower with it on CPU)
+            del batch["attention_mask"]
         images = [im for ex in examples for im in ex.images]
         if images:
             batch["pixel_values"], batch["image_grid_thw"] = self.proc.images(images)

@@ -13,8 +13,8 @@ from tests.integration.conftest import mock_cfg
 pytestmark = pytest.mark.ray
 
 
-def _run(cfg, keep=False):
-    d = RFTDriver(cfg)
+def _run(cfg, keep_buffer=False, driver_cls=RFTDriver):
+    d = driver_cls(cfg)
     d.start()
     try:
         before = ray.get(d.learner.ranks[0].checksum.remote())
@@ -27,6 +27,9 @@ def _run(cfg, keep=False):
         summary["history"] = d.history
         summary["trained_groups"] = d.trained_groups
         summary["has_reference"] = d.reference is not None
+        summary["timeline"] = d.timeline
+        if keep_buffer:
+            summary["buffer_left"] = ray.get(d.buffer.num_samples.remote())
         return summary
     finally:
         d.shutdown()

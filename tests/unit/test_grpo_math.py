@@ -7,7 +7,7 @@ import torch
 
 from embrl.advantage import group_advantages
 from embrl.filter import filter_group, group_metric
-from embrl.loss import aggregate, entropy_from_logits, kl_estimate, policy_loss
+from embrl.loss import aggregate, entropy_from_logits, kl_estimate, policy_loss, tis_weights
 
 
 def test_group_norm_matches_the_formula():
@@ -22,8 +22,8 @@ def test_group_norm_matches_the_formula():
         group_advantages(r, "ppo")
 
 
-def _reference_loss(logp, old, adv, mask, eps_low, eps_high, ref, beta, est, agg):
-    """A straightforward float64 loop, token by token."""
+def _reference_loss(logp, old, adv, mask, eps_low, eps_high, ref, beta, est, agg, behaviour=None, cap=None):
+    """A straightforward float64 loop, token by token (truncated importance weights when `behaviour` is given)."""
     B, T = len(logp), len(logp[0])
     per_seq, tok_sum, tok_n = [], 0.0, 0
     for b in range(B):
@@ -35,6 +35,8 @@ def _reference_loss(logp, old, adv, mask, eps_low, eps_high, ref, beta, est, agg
             clipped = min(max(ratio, 1 - eps_low), 1 + eps_high)
             a = adv[b]
             loss_t = -min(ratio * a, clipped * a)
+            if behaviour is not None:
+                loss_t *= min(math.exp(old[b][t] - behaviour[b][t]), cap)
             if beta:
                 d = logp[b][t] - ref[b][t]
                 kl = {"k1": d, "k2": d * d / 2, "k3": math.exp(-d) + d - 1}[est]
@@ -62,6 +64,29 @@ def test_loss_matches_float64_reference(agg, beta, est):
     want = _reference_loss(logp.tolist(), old.tolist(), adv.tolist(), mask.tolist(), 0.2, 0.28, ref.tolist(), beta, est, agg)
     assert float(loss) == pytest.approx(want, abs=1e-6)
     assert 0.0 < stats["clip_fraction"] < 1.0  # clipping is active in this draw
+
+
+@pytest.mark.parametrize("agg", ["seq-mean-token-mean", "token-mean"])
+def test_truncated_importance_weights_match_the_reference(agg):
+    g = torch.Generator().manual_seed(1)
+    B, T = 4, 7
+    logp = (-torch.rand(B, T, generator=g, dtype=torch.float64) * 3).requires_grad_()
+    old = logp.detach() + torch.randn(B, T, generator=g, dtype=torch.float64) * 0.3
+    behaviour = old + torch.randn(B, T, generator=g, dtype=torch.float64) * 0.8  # an older policy sampled these tokens
+    adv = torch.randn(B, generator=g, dtype=torch.float64)
+    mask = torch.rand(B, T, generator=g) > 0.2
+    w = tis_weights(old, behaviour, 1.5)
+    assert float(w.max()) == pytest.approx(1.5) and float(w.min()) < 1.0  # the cap binds somewhere, and weights go below 1
+    loss, _ = policy_loss(logp, old, adv, mask, 0.2, 0.2, agg=agg, is_weights=w)
+    want = _reference_loss(logp.tolist(), old.tolist(), adv.tolist(), mask.tolist(), 0.2, 0.2, None, 0.0, "k3", agg, behaviour.tolist(), 1.5)
+    assert float(loss) == pytest.approx(want, abs=1e-9)
+    loss.backward()
+    g1 = logp.grad.clone()
+    logp.grad = None
+    plain, _ = policy_loss(logp, old, adv, mask, 0.2, 0.2, agg=agg)
+    plain.backward()
+    # the weights scale each token's gradient and are not differentiated through
+    assert torch.allclose(g1, logp.grad * w, atol=1e-12)
 
 
 def test_micro_batch_denominators_recover_the_global_mean():

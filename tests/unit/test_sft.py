@@ -94,3 +94,24 @@ def test_sft_lowers_loss_keeps_frozen_weights_and_saves_a_checkpoint(expert_rows
     assert frozen and all(torch.equal(before[k], after[k]) for k in frozen)  # vision tower and projector bit-identical
     assert any(not torch.equal(before[k], after[k]) for k in before if k not in frozen)
     assert os.path.isfile(os.path.join(res["model"], "preprocessor_config.json")) and os.path.isfile(os.path.join(res["model"], "tokenizer.json"))
+
+
+def test_unmasked_right_padded_batch_gives_the_masked_loss(expert_rows, vl_model):
+    from embrl.learner.policy import PolicyLearner, _forward_logits
+    from embrl.sft import _learner_cfg
+
+    path, _ = expert_rows
+    rows, _ = read_sharegpt(path)
+    cfg = load_config(os.path.join(CONFIGS, "sft_dry_run.yaml"), [f"model.path={vl_model}"])
+    learner = PolicyLearner(vl_model, _learner_cfg(cfg))
+    examples = [encode_row(r, learner.proc, 8192, "truncate") for r in rows[:3]]
+    assert len({len(ex.input_ids) for ex in examples}) == 3  # different lengths: the batch is padded
+
+    def loss(keep_mask):
+        batch, labels = learner._sft_batch(examples, keep_mask=keep_mask)
+        assert ("attention_mask" in batch) == keep_mask
+        logits = _forward_logits(learner.model, batch, "cpu")
+        return torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1), ignore_index=IGNORE)
+
+    with torch.no_grad():
+        assert float(loss(False)) == pytest.approx(float(loss(True)), rel=1e-5)
