@@ -42,6 +42,7 @@ lint: setup
 	$(BIN)/ruff check embrl actors launch tests bench
 
 bench: setup
+	$(BIN)/python -c "import trl" 2>/dev/null || $(BIN)/pip install -q -c constraints-cpu.txt -e ".[bench]"
 	$(BIN)/python bench/run_all.py
 
 clean:

@@ -216,7 +216,7 @@ def bench_async(shared: str) -> None:
     up in the reward curve)."""
     out = {}
     for mode in ("false", "true"):
-        d = _driver(tempfile.mkdtemp(), shared, "rft.max_steps=8", "rollout.mock.latency_base_s=0.3", "rollout.mock.learn_rate=0.03",
+        d = _driver(tempfile.mkdtemp(), shared, "rft.max_steps=8", "rollout.mock.latency_base_s=0.5", "rollout.mock.learn_rate=0.03",
                     "rollout.mock.accuracy=0.35", f"rft.async_rollout={mode}", "rft.max_generation_rounds=8", "checkpoint.save_final=false")
         try:
             t = time.perf_counter()
@@ -267,7 +267,7 @@ def bench_trl(shared: str) -> None:
     amap, rules = load_action_map(), RewardRules()
 
     def plan_reward(prompts, completions, label, **kw):
-        return [score_response(c if isinstance(c, str) else c[-1]["content"], lab, amap, rules).total for c, lab in zip(completions, label)]
+        return [score_response(c if isinstance(c, str) else c[-1]["content"], lab, amap, rules).reward for c, lab in zip(completions, label)]
 
     ds = Dataset.from_list([{"prompt": [{"role": "user", "content": text_prompt(r["message"])}], "label": list(r["label"])} for r in rows])
     tok = AutoTokenizer.from_pretrained(f"{shared}/tiny-text")

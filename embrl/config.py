@@ -70,6 +70,9 @@ class DataConfig:
     shuffle: bool = True
     seed: int = 42
     sft_target: str = "annotated"  # annotated (reasoning/plan text from high_descs) | compact (short text fields)
+    # `embrl data sft-expert`: extra rows per trajectory that replan mid-task (history of expert steps, then a failed
+    # action and its feedback, as the evaluation shows them); 0 = first planning step only
+    sft_replan_rows: int = 0
 
 
 @dataclass

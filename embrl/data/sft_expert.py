@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import random
 from collections import Counter
 from typing import Any, Dict, List, Optional
 
@@ -35,12 +36,13 @@ def _visible_summary(env) -> str:
     return f"I am at the {w.place}" + (f"; I can see {', '.join(items)}." if items else ".") + held
 
 
-def _solves(ep: Episode) -> bool:
+def _solve_length(ep: Episode) -> int:
+    """How many of the expert's actions reach the goal (0: they never do)."""
     env = ep.make_env(render=False)
-    for a in ep.expert_actions:
+    for i, a in enumerate(ep.expert_actions):
         if env.step(a)[2]:
-            break
-    return env.success
+            return i + 1 if env.success else 0
+    return len(ep.expert_actions) if env.success else 0
 
 
 def expert_target(ep: Episode, space: ActionSpace, descs: List[str], env, start: int = 0, style: str = "annotated") -> str:
@@ -60,6 +62,32 @@ def expert_target(ep: Episode, space: ActionSpace, descs: List[str], env, start:
     return json.dumps(obj)
 
 
+def _history_entry(info: Dict[str, Any], fallback: str) -> Dict[str, Any]:
+    return {"action_id": info["action_id"], "action_name": info["action_description"] or fallback, "env_feedback": info["env_feedback"]}
+
+
+def replan_state(ep: Episode, k: int, rng: random.Random, attempts: int = 12):
+    """The environment after the expert's first k actions and one action that fails there (what the evaluation
+    replans after), with the history as the planner sees it; the failed action changes nothing but the feedback."""
+    env = ep.make_env(render=False)
+    history = []
+    for a in ep.expert_actions[:k]:
+        _, _, _, info = env.step(a)
+        history.append(_history_entry(info, str(a)))
+    space = env.action_space
+    for _ in range(attempts):
+        probe = ep.make_env(render=False)
+        for a in ep.expert_actions[:k]:
+            probe.step(a)
+        wrong = rng.randrange(len(space))
+        _, _, _, info = probe.step(wrong)
+        if not info["last_action_success"]:
+            env.step(wrong)  # the same failure on the kept environment: its invalid-action count matches the history
+            history.append(_history_entry(info, space.name_of(wrong)))
+            break
+    return env, history
+
+
 def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str]] = None, progress: bool = True):
     """One row per trajectory (its first planning step) or, with data.annotation=all, one per annotation."""
     os.makedirs(os.path.join(out_dir, "images"), exist_ok=True)
@@ -75,7 +103,8 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
                 errors.append(f"{traj.source}: {e}")
                 counts["skipped"] += 1
                 break
-            if not _solves(ep):
+            solve_len = _solve_length(ep)
+            if not solve_len:
                 errors.append(f"{traj.source}: the expert plan does not reach the goal (incomplete ALFRED trajectory)")
                 counts["skipped"] += 1
                 break
@@ -95,8 +124,25 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
                 "task_id": ep.uid, "task_type": ep.task_type, "num_actions": len(ep.expert_actions),
             })
             counts[ep.task_type] += 1
-    return rows, {"rows": len(rows), "task_types": {k: v for k, v in counts.items() if k != "skipped"},
-                  "skipped": counts["skipped"], "errors": errors[:100]}
+            n_steps = solve_len  # replanning after the goal is reached means nothing
+            rng = random.Random(f"{cfg.data.seed}:{ep.uid}:{ann_idx}")
+            for k in sorted(rng.sample(range(1, n_steps), min(cfg.data.sft_replan_rows, n_steps - 1))) if n_steps > 1 else []:
+                renv, history = replan_state(ep, k, rng)
+                descs = ann.get("high_descs", [])
+                descs = descs[k:] if len(descs) == n_steps else descs  # aligned with the plan only when one per action
+                r_images = []
+                if images:  # the observation where the replanning happens
+                    r_images = [os.path.join("images", f"{traj.trial}_{ann_idx}_replan{k}.png")]
+                    render_world(renv.world).save(os.path.join(out_dir, r_images[0]))
+                prompt = eval_prompt("eb_alfred", ep.instruction, space, history, examples=examples or ())
+                rows.append({
+                    "messages": [{"role": "user", "content": "<image>" * len(r_images) + prompt},
+                                 {"role": "assistant", "content": expert_target(ep, space, descs, renv, start=k, style=cfg.data.sft_target)}],
+                    "images": r_images, "task_id": ep.uid, "task_type": ep.task_type, "num_actions": n_steps - k, "replan_from": k,
+                })
+                counts["replan_rows"] += 1
+    return rows, {"rows": len(rows), "task_types": {k: v for k, v in counts.items() if k not in ("skipped", "replan_rows")},
+                  "replan_rows": counts["replan_rows"], "skipped": counts["skipped"], "errors": errors[:100]}
 
 
 def build_sft_expert(src: str, out: str, cfg: Any, examples_path: Optional[str] = None, progress: bool = True) -> Dict[str, Any]:

@@ -14,6 +14,9 @@ from embrl.actions import ActionSpace
 from embrl.envs.episode import Episode
 from embrl.plan import is_int_id, parse_response, plan_items
 from embrl.prompts import eval_prompt, user_message
+from embrl.reward import RewardRules, score_response
+
+_RULES = RewardRules()  # the paper's format reward: 0.5 for a well-formed plan of known actions
 
 
 @dataclass
@@ -31,6 +34,7 @@ class EpisodeState:
     done: bool = False
     info: Dict[str, Any] = field(default_factory=dict)
     outputs: List[str] = field(default_factory=list)
+    format_rewards: List[float] = field(default_factory=list)  # of each planner output, under the scene's action space
     started: float = field(default_factory=time.time)
 
     def message(self) -> str:
@@ -84,6 +88,7 @@ def run_protocol(states: List[EpisodeState], policy: Any, max_planner_steps: int
         for st, text in zip(live, outputs):
             st.planner_steps += 1
             st.outputs.append(text)
+            st.format_rewards.append(score_response(text, [], st.env.action_space.as_map(), _RULES).format_reward)
             actions = plan_actions(text, st.env.action_space)
             if not actions:
                 st.planner_output_error += 1
@@ -98,12 +103,19 @@ def episode_record(st: EpisodeState) -> Dict[str, Any]:
     """In the shape of EmbodiedBench's per-episode results."""
     env = st.env
     return {
-        "task": st.episode.uid, "subset": st.subset, "instruction": st.episode.instruction, "task_type": st.episode.task_type,
+        "task": st.episode.uid, "subset": st.subset, "index": int(st.key.rsplit("/", 1)[1]), "instruction": st.episode.instruction, "task_type": st.episode.task_type,
         "task_success": float(env.success), "task_progress": float(env.progress), "num_steps": env.env_step,
         "planner_steps": st.planner_steps, "planner_output_error": st.planner_output_error,
         "num_invalid_actions": env.num_invalid, "episode_elapsed_seconds": time.time() - st.started,
-        "trajectory": st.history, "last_output": st.outputs[-1] if st.outputs else "",
+        "trajectory": st.history, "last_output": st.outputs[-1] if st.outputs else "", "format_rewards": st.format_rewards,
     }
+
+
+def _output_quality(format_rewards: List[float], outputs: int, unreadable: int) -> Dict[str, float]:
+    """How well-formed the planner's outputs were: the fraction from which a plan could be read, and the mean
+    format reward (0.5 = a JSON object with all four keys and a plan of known actions)."""
+    return {"parseable_fraction": (outputs - unreadable) / outputs if outputs else 0.0,
+            "format_reward_mean": sum(format_rewards) / len(format_rewards) if format_rewards else 0.0}
 
 
 def summarize(records: List[Dict[str, Any]]) -> Dict[str, Dict[str, float]]:
@@ -122,5 +134,7 @@ def summarize(records: List[Dict[str, Any]]) -> Dict[str, Dict[str, float]]:
             "invalid_action_ratio": (sum(r["num_invalid_actions"] for r in rs) / steps) if steps else 0.0,
             "planner_output_errors": sum(r["planner_output_error"] for r in rs),
             "planner_steps": sum(r["planner_steps"] for r in rs) / n,
+            **_output_quality([x for r in rs for x in r.get("format_rewards", [])], sum(r["planner_steps"] for r in rs),
+                              sum(r["planner_output_error"] for r in rs)),
         }
     return out

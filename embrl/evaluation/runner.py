@@ -61,7 +61,7 @@ def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: int = 
         try:
             ep = build_episode(t.record, instruction=t.instruction)
         except (ExpertError, KeyError, ValueError) as err:
-            records.append({"task": t.uid, "subset": t.subset, "instruction": t.instruction, "task_type": t.record.get("task_type"),
+            records.append({"task": t.uid, "subset": t.subset, "index": t.index, "instruction": t.instruction, "task_type": t.record.get("task_type"),
                             "task_success": 0.0, "task_progress": 0.0, "num_steps": 0, "planner_steps": 0, "planner_output_error": 0,
                             "num_invalid_actions": 0, "trajectory": [], "build_error": str(err)})
             continue
@@ -70,11 +70,12 @@ def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: int = 
     for i in range(0, len(states), batch_size):
         run_protocol(states[i: i + batch_size], policy)
     records += [episode_record(s) for s in states]
-    records.sort(key=lambda r: (r["subset"], r["task"]))
+    records.sort(key=lambda r: (r["subset"], r["index"]))
     for r in records:
         d = os.path.join(e.out, "episodes", r["subset"])
         os.makedirs(d, exist_ok=True)
-        with open(os.path.join(d, f"{r['task'].replace('/', '__')}.json"), "w") as f:
+        # a subset may hold one trajectory twice (two instructions): the position in the subset keeps both records
+        with open(os.path.join(d, f"{r['index']:03d}__{r['task'].replace('/', '__')}.json"), "w") as f:
             json.dump(r, f, indent=1)
     summary = summarize(records)
     failures = Counter(failure_cause(r, e.policy) for r in records if not r["task_success"])
@@ -87,11 +88,11 @@ def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: int = 
 
 
 def summary_table(summary: Dict[str, Dict[str, float]]) -> str:
-    lines = ["| subset | episodes | success rate | progress rate | env steps | invalid-action ratio | output errors |",
-             "|---|---|---|---|---|---|---|"]
+    lines = ["| subset | episodes | success rate | progress rate | env steps | invalid-action ratio | output errors | parseable | format reward |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for name, s in summary.items():
         lines.append(f"| {name} | {s['episodes']} | {s['success_rate']:.3f} | {s['progress_rate']:.3f} | {s['env_steps']:.2f} | "
-                     f"{s['invalid_action_ratio']:.3f} | {s['planner_output_errors']} |")
+                     f"{s['invalid_action_ratio']:.3f} | {s['planner_output_errors']} | {s['parseable_fraction']:.3f} | {s['format_reward_mean']:.3f} |")
     return "\n".join(lines)
 
 

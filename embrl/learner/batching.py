@@ -11,7 +11,13 @@ from embrl.models.processor import VLProcessor
 from embrl.rollout.types import Sample
 
 
-def collate(samples: Sequence[Sample], proc: Any, pad_id: int) -> Dict[str, torch.Tensor]:
+def response_start(samples: Sequence[Sample]) -> int:
+    """The first position whose logits any response needs (position t predicts token t + 1): the learner computes
+    the LM head and log-softmax from here on only, not over the prompts."""
+    return min(len(s.prompt_ids) for s in samples) - 1
+
+
+def collate(samples: Sequence[Sample], proc: Any, pad_id: int, keep_mask: bool = False) -> Dict[str, torch.Tensor]:
     seqs = [list(s.prompt_ids) + list(s.response_ids) for s in samples]
     T = max(len(x) for x in seqs)
     B = len(seqs)
@@ -24,6 +30,10 @@ def collate(samples: Sequence[Sample], proc: Any, pad_id: int) -> Dict[str, torc
         p, r = len(s.prompt_ids), len(s.response_ids)
         mask[i, p - 1: p - 1 + r] = True
     batch = {"input_ids": input_ids, "attention_mask": attention, "response_mask": mask}
+    if not keep_mask:
+        # right padding under a causal mask: no real token sees a pad and pads are masked out of every loss, so the
+        # attention mask changes nothing but costs SDPA its fused causal kernel (1.6x slower measured on CPU)
+        del batch["attention_mask"]
     images = [im for s in samples for im in s.images]
     if images:
         if not isinstance(proc, VLProcessor):
@@ -37,19 +47,19 @@ def micro_batches(items: List[Any], size: int) -> List[List[Any]]:
     return [items[i: i + size] for i in range(0, len(items), size)]
 
 
-def response_logps(per_token: torch.Tensor, batch: Dict[str, torch.Tensor], samples: Sequence[Sample]) -> List[List[float]]:
-    """Per-sample lists of the response tokens' log-probs, out of a [B, T-1] tensor."""
+def response_logps(per_token: torch.Tensor, batch: Dict[str, torch.Tensor], samples: Sequence[Sample], start: int = 0) -> List[List[float]]:
+    """Per-sample lists of the response tokens' log-probs, out of a [B, T-1-start] tensor of positions start.."""
     out = []
     for i, s in enumerate(samples):
-        p, r = len(s.prompt_ids), len(s.response_ids)
-        out.append(per_token[i, p - 1: p - 1 + r].tolist())
+        p, r = len(s.prompt_ids) - 1 - start, len(s.response_ids)
+        out.append(per_token[i, p: p + r].tolist())
     return out
 
 
-def to_padded(values: Sequence[Sequence[float]], samples: Sequence[Sample], T: int) -> torch.Tensor:
-    """Inverse of response_logps: lists of per-response values back into [B, T-1] positions."""
-    t = torch.zeros((len(samples), T - 1), dtype=torch.float32)
+def to_padded(values: Sequence[Sequence[float]], samples: Sequence[Sample], T: int, start: int = 0) -> torch.Tensor:
+    """Inverse of response_logps: lists of per-response values back into [B, T-1-start] positions."""
+    t = torch.zeros((len(samples), T - 1 - start), dtype=torch.float32)
     for i, (s, v) in enumerate(zip(samples, values)):
-        p = len(s.prompt_ids)
-        t[i, p - 1: p - 1 + len(v)] = torch.tensor(v, dtype=torch.float32)
+        p = len(s.prompt_ids) - 1 - start
+        t[i, p: p + len(v)] = torch.tensor(v, dtype=torch.float32)
     return t

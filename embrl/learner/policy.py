@@ -10,7 +10,7 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import torch
 
-from embrl.learner.batching import collate, micro_batches, response_logps, to_padded
+from embrl.learner.batching import collate, micro_batches, response_logps, response_start, to_padded
 from embrl.learner.freeze import apply_freezing
 from embrl.loss import entropy_from_logits, policy_loss, tis_weights, token_logprobs
 from embrl.models.processor import load_processor, tokenizer_of
@@ -24,8 +24,11 @@ def _dist():
     return dist if dist.is_available() and dist.is_initialized() else None
 
 
-def _forward_logits(model, batch: Dict[str, torch.Tensor], device) -> torch.Tensor:
+def _forward_logits(model, batch: Dict[str, torch.Tensor], device, start: int = 0) -> torch.Tensor:
+    """Logits of positions start .. T-2 (each predicts the next token); the LM head runs on those positions only."""
     kw = {k: v.to(device) for k, v in batch.items() if k in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw")}
+    if start > 0:
+        kw["logits_to_keep"] = batch["input_ids"].shape[1] - start
     return model(**kw).logits[:, :-1]
 
 
@@ -45,10 +48,10 @@ class LogProbModel:
     def logprobs(self, samples: Sequence[Sample], micro_batch_size: int) -> List[List[float]]:
         out: List[List[float]] = []
         for mb in micro_batches(list(samples), micro_batch_size):
-            batch = collate(mb, self.proc, self.pad_id)
-            logits = _forward_logits(self.model, batch, self.device)
-            lp = token_logprobs(logits, batch["input_ids"][:, 1:].to(self.device), self.temperature)
-            out += response_logps(lp.cpu(), batch, mb)
+            batch, start = collate(mb, self.proc, self.pad_id), response_start(mb)
+            logits = _forward_logits(self.model, batch, self.device, start)
+            lp = token_logprobs(logits, batch["input_ids"][:, start + 1:].to(self.device), self.temperature)
+            out += response_logps(lp.cpu(), batch, mb, start)
         return out
 
 
@@ -118,10 +121,10 @@ class PolicyLearner(LogProbModel):
         try:
             out: List[List[float]] = []
             for mb in micro_batches(list(samples), micro_batch_size):
-                batch = collate(mb, self.proc, self.pad_id)
-                logits = _forward_logits(self._module(), batch, self.device)
-                lp = token_logprobs(logits, batch["input_ids"][:, 1:].to(self.device), self.temperature)
-                out += response_logps(lp.cpu(), batch, mb)
+                batch, start = collate(mb, self.proc, self.pad_id), response_start(mb)
+                logits = _forward_logits(self._module(), batch, self.device, start)
+                lp = token_logprobs(logits, batch["input_ids"][:, start + 1:].to(self.device), self.temperature)
+                out += response_logps(lp.cpu(), batch, mb, start)
             return out
         finally:
             self.model.train(was)
@@ -140,15 +143,15 @@ class PolicyLearner(LogProbModel):
         for _ in range(r.max_epochs):
             for mb_idx in micro_batches(idx, r.micro_train_batch_size):
                 mb = [samples[i] for i in mb_idx]
-                batch = collate(mb, self.proc, self.pad_id)
+                batch, start = collate(mb, self.proc, self.pad_id), response_start(mb)
                 T = batch["input_ids"].shape[1]
-                logits = _forward_logits(self._module(), batch, self.device)
-                logp = token_logprobs(logits, batch["input_ids"][:, 1:].to(self.device), self.temperature)
-                old = to_padded([old_logps[i] for i in mb_idx], mb, T).to(self.device)
-                ref = to_padded([ref_logps[i] for i in mb_idx], mb, T).to(self.device) if ref_logps is not None else None
+                logits = _forward_logits(self._module(), batch, self.device, start)
+                logp = token_logprobs(logits, batch["input_ids"][:, start + 1:].to(self.device), self.temperature)
+                old = to_padded([old_logps[i] for i in mb_idx], mb, T, start).to(self.device)
+                ref = to_padded([ref_logps[i] for i in mb_idx], mb, T, start).to(self.device) if ref_logps is not None else None
                 adv = torch.tensor([s.advantage for s in mb], dtype=torch.float32, device=self.device)
-                mask = batch["response_mask"].to(self.device)
-                w = self._is_weights(mb, old, T) if r.importance_correction == "tis" else None
+                mask = batch["response_mask"][:, start:].to(self.device)
+                w = self._is_weights(mb, old, T, start) if r.importance_correction == "tis" else None
                 loss, stats = policy_loss(logp, old, adv, mask, r.eps_clip_low, r.eps_clip_high, ref, r.init_kl_coef, r.kl_estimator, r.loss_agg, denom, w)
                 if w is not None:
                     m = mask.bool()
@@ -173,12 +176,12 @@ class PolicyLearner(LogProbModel):
         self.step += 1
         return out
 
-    def _is_weights(self, mb: Sequence[Sample], old: torch.Tensor, T: int) -> torch.Tensor:
+    def _is_weights(self, mb: Sequence[Sample], old: torch.Tensor, T: int, start: int) -> torch.Tensor:
         for s in mb:
             if len(s.engine_logprobs) != len(s.response_ids):
                 raise ValueError(f"'rft.importance_correction'=tis needs the engine's per-token log-probs; sample {s.uid}#{s.index} "
                                  f"has {len(s.engine_logprobs)} for {len(s.response_ids)} tokens")
-        behaviour = to_padded([s.engine_logprobs for s in mb], mb, T).to(self.device)
+        behaviour = to_padded([s.engine_logprobs for s in mb], mb, T, start).to(self.device)
         return tis_weights(old, behaviour, self.cfg.rft.tis_cap)
 
     def sft_round(self, micro: Sequence[Sequence[Any]]) -> Dict[str, float]:

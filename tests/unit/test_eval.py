@@ -53,6 +53,9 @@ def test_replanning_after_an_invalid_action(tmp_path):
     s = res["summary"]["base"]
     assert s["success_rate"] == 1.0 and s["env_steps"] == pytest.approx(sum(r["num_steps"] for r in recs) / 12)
     assert s["invalid_action_ratio"] == pytest.approx(12 / sum(r["num_steps"] for r in recs))
+    # both plans parse; the first names an unknown action, so it loses that part of the format reward
+    assert all(len(r["format_rewards"]) == 2 and r["format_rewards"][0] < r["format_rewards"][1] for r in recs)
+    assert s["parseable_fraction"] == 1.0 and s["format_reward_mean"] == pytest.approx(sum(sum(r["format_rewards"]) for r in recs) / 24)
 
 
 def test_expert_and_random_policies_through_the_cli(tmp_path):
@@ -73,6 +76,8 @@ def test_expert_on_the_six_eb_alfred_subsets(tmp_path):
     subsets = {"base", "common_sense", "complex_instruction", "long_horizon", "spatial", "visual_appearance"}
     assert subsets <= set(res["summary"])
     assert all(res["summary"][k]["success_rate"] >= 0.99 for k in subsets) and res["summary"]["all"]["episodes"] == 300
+    # subsets repeat trajectories under other instructions: every episode keeps its own record
+    assert sum(len(os.listdir(tmp_path / "eval" / "episodes" / k)) for k in subsets) == 300
 
 
 def test_model_policy_runs_batched_and_summary_matches_records(tmp_path):
@@ -86,3 +91,6 @@ def test_model_policy_runs_batched_and_summary_matches_records(tmp_path):
     assert s["progress_rate"] == pytest.approx(sum(r["task_progress"] for r in recs) / 6)
     assert s["planner_output_errors"] == sum(r["planner_output_error"] for r in recs)
     assert all(r["planner_steps"] >= 1 and r["last_output"] for r in recs)  # the model was asked, and answered
+    outputs = sum(r["planner_steps"] for r in recs)
+    assert s["parseable_fraction"] == pytest.approx((outputs - s["planner_output_errors"]) / outputs)
+    assert s["format_reward_mean"] == pytest.approx(sum(x for r in recs for x in r["format_rewards"]) / outputs)

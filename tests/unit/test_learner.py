@@ -78,3 +78,22 @@ def test_feeder_skips_filtered_prompts_for_the_configured_episodes():
     f3 = PromptFeeder(rows, batch_size=2, episodes=3, n_samples=2, seed=0, rollout_seed=0, shuffle=False)
     f3.load_state_dict(state)
     assert f3.skip_until == {"p1": 2} and f3.exhausted
+
+
+def test_windowed_unmasked_logprobs_equal_the_full_masked_forward(text_model):
+    from embrl.learner.batching import collate, response_start
+    from embrl.loss import token_logprobs
+
+    samples = _samples(8, 2)
+    assert response_start(samples) > 3  # the window really skips prompt positions
+    lr = PolicyLearner(text_model, _cfg())
+    got = lr.logprobs(samples, 8)
+    batch = collate(samples, lr.proc, lr.pad_id, keep_mask=True)
+    assert "attention_mask" in batch and "attention_mask" not in collate(samples, lr.proc, lr.pad_id)
+    with torch.no_grad():
+        lr.model.eval()
+        logits = lr.model(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"]).logits[:, :-1]
+        full = token_logprobs(logits, batch["input_ids"][:, 1:])
+    for i, (s, lp) in enumerate(zip(samples, got)):
+        p = len(s.prompt_ids)
+        assert lp == pytest.approx(full[i, p - 1: p - 1 + len(s.response_ids)].tolist(), abs=1e-5)

@@ -115,3 +115,34 @@ def test_unmasked_right_padded_batch_gives_the_masked_loss(expert_rows, vl_model
 
     with torch.no_grad():
         assert float(loss(False)) == pytest.approx(float(loss(True)), rel=1e-5)
+
+
+def test_replan_rows_continue_the_expert_plan_after_a_failed_action(tmp_path):
+    import re
+
+    cfg = load_config(None, ["data.sft_replan_rows=2", "data.render_observations=false", "data.sft_target=compact"])
+    stats = build_sft_expert(SUBSET_TRAIN, str(tmp_path), cfg, progress=False)
+    rows, _ = read_sharegpt(str(tmp_path))
+    replans = [r for r in rows if "replan_from" in r]
+    assert stats["replan_rows"] == len(replans) and len(replans) >= 1.8 * (len(rows) - len(replans))  # ~2 per trajectory
+    recs = {f"{r['task_dir']}/{r['trial']}": r for r in map(json.loads, open(SUBSET_TRAIN))}
+    failed = 0
+    for row in replans[:60]:
+        ep = build_episode(recs[row["task_id"]])
+        k = row["replan_from"]
+        prompt, target = row["messages"][0]["content"], row["messages"][1]["content"]
+        steps = re.findall(r"^Step (\d+), action id (\d+), (.*), env feedback: (.*)$", prompt, re.M)
+        env = ep.make_env(render=False)
+        space = env.action_space
+        assert [int(s[1]) for s in steps[:k]] == [space.id_of(a) for a in ep.expert_actions[:k]]  # the expert's first k steps
+        failed += len(steps) == k + 1 and "invalid" in steps[-1][3].lower()
+        assert score_response(target, [], space.as_map(), RewardRules()).format_reward == pytest.approx(0.5)
+        for a in ep.expert_actions[:k]:
+            env.step(a)
+        if len(steps) == k + 1:
+            env.step(int(steps[-1][1]))  # the failed action: it must change nothing the plan depends on
+        for item in json.loads(target)["executable_plan"]:
+            if env.step(item["action_id"])[2]:
+                break
+        assert env.success, (row["task_id"], k)
+    assert failed >= 50  # nearly every replan row shows a failed action and its feedback
