@@ -213,27 +213,30 @@ def bench_sync() -> None:
 def bench_async(shared: str) -> None:
     """Synchronous loop against the one-step off-policy mode at the same steps: mock engines whose latency is of
     the order of the real learner's step, and a mock policy that improves with its version (so staleness shows
-    up in the reward curve)."""
+    up in the reward curve). With max_staleness=1 the leftovers of an over-full round are dropped; with 2 they train."""
     out = {}
-    for mode in ("false", "true"):
+    modes = (("sync", "false", 1), ("async", "true", 1), ("async, max_staleness=2", "true", 2))
+    for name, flag, stale_bound in modes:
         d = _driver(tempfile.mkdtemp(), shared, "rft.max_steps=8", "rollout.mock.latency_base_s=0.5", "rollout.mock.learn_rate=0.03",
-                    "rollout.mock.accuracy=0.35", f"rft.async_rollout={mode}", "rft.max_generation_rounds=8", "checkpoint.save_final=false")
+                    "rollout.mock.accuracy=0.35", f"rft.async_rollout={flag}", f"rft.max_staleness={stale_bound}", "rft.max_generation_rounds=8",
+                    "checkpoint.save_final=false")
         try:
             t = time.perf_counter()
             d.run()
             wall = time.perf_counter() - t
             h = d.history
-            out[mode] = (wall / len(h), [x["train/accuracy_rewards_original"] for x in h], d.counters["samples_stale_dropped"],
+            out[name] = (wall / len(h), [x["train/accuracy_rewards_original"] for x in h], d.counters["samples_stale_dropped"],
                          d.counters["samples_generated"] / d.counters["samples_trained"])
         finally:
             d.shutdown()
-    for mode, name in (("false", "sync"), ("true", "async")):
-        step_s, acc, stale, ratio = out[mode]
+    for name, _, _ in modes:
+        step_s, acc, stale, ratio = out[name]
         row("async", f"seconds per step, {name}", step_s, "s", f"acc by step {' '.join(f'{a:.2f}' for a in acc)}")
         row("async", f"generated/trained samples, {name}", ratio, "ratio", f"{stale} stale samples dropped")
-    row("async", "speed-up of async over sync", out["false"][0] / out["true"][0], "x", "same 8 steps")
     late = lambda m: sum(out[m][1][4:]) / len(out[m][1][4:])  # noqa: E731
-    row("async", "original accuracy, steps 5-8: async - sync", late("true") - late("false"), "delta", "cost of one-step staleness")
+    for name, _, _ in modes[1:]:
+        row("async", f"speed-up over sync, {name}", out["sync"][0] / out[name][0], "x", "same 8 steps")
+        row("async", f"original accuracy, steps 5-8, {name} - sync", late(name) - late("sync"), "delta", "cost of staleness")
 
 
 # ----------------------------------------------------------------------------------------- TRL side by side
