@@ -230,6 +230,9 @@ class SFTConfig:
     freeze_language_model: bool = False
     eval_fraction: float = 0.05
     seed: int = 42
+    save_steps: Optional[int] = None  # a resumable checkpoint every N steps under <output_dir>/checkpoints (None: the final model only)
+    resume: Optional[str] = None  # auto (the newest complete checkpoint) | a checkpoint path | None
+    max_keep: int = 2
 
 
 @dataclass
@@ -467,6 +470,8 @@ def validate(cfg: EmbrlConfig) -> None:
         raise ConfigError("'rollout.n_samples_per_prompt' must be >= 2 for group advantages (a group of one has A = 0)")
     if not 0.0 <= r.eps_clip_low < 1.0 or r.eps_clip_high < 0.0:
         raise ConfigError("'rft.eps_clip_low' must be in [0, 1) and 'rft.eps_clip_high' >= 0")
+    if cfg.sft.save_steps is not None and cfg.sft.save_steps <= 0:
+        raise ConfigError(f"config key 'sft.save_steps' must be > 0 or null (got {cfg.sft.save_steps})")
     if r.max_staleness < 0:
         raise ConfigError(f"'rft.max_staleness' must be >= 0 (got {r.max_staleness})")
     if r.async_rollout and r.max_staleness < 1:

@@ -4,6 +4,7 @@ model, freezing, DeepSpeed and checkpoints; the output directory is an HF checkp
 from __future__ import annotations
 
 import copy
+import json
 import math
 import os
 import random
@@ -12,6 +13,7 @@ from typing import Any, Dict
 
 from tqdm import tqdm
 
+from embrl import checkpoint as ckpt
 from embrl.data.sft_rows import encode_row, read_sharegpt
 from embrl.learner.batching import micro_batches
 from embrl.metrics import MetricsLogger
@@ -32,6 +34,18 @@ def _learner_cfg(cfg: Any) -> Any:
     c.rft.train_batch_size = s.per_device_batch_size * s.grad_accum_steps
     c.model.image_max_pixels = min(c.model.image_max_pixels, s.image_max_pixels)
     return c
+
+
+def _save(learner: Any, model_path: str, root: str, step: int, max_keep: int) -> str:
+    """Model (HF), optimizer, schedule and step under a temporary name, renamed when complete."""
+    tmp = ckpt.tmp_dir(root, step)
+    learner.save_model(os.path.join(tmp, "model"), model_path)
+    learner.save_state(tmp)
+    with open(os.path.join(tmp, "sft_state.json"), "w") as f:
+        json.dump({"step": step}, f)
+    final = ckpt.finalize(tmp, root, step, {"step": step})
+    ckpt.prune(root, max_keep)
+    return final
 
 
 def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
@@ -68,15 +82,25 @@ def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
     learner = PolicyLearner(model_path, lcfg, total_steps=total, device=device, freeze_language=s.freeze_language_model)
     logger = MetricsLogger(s.output_dir, cfg.logging.tensorboard, cfg.logging.jsonl)
     first_eval = learner.sft_eval_loss(eval_set, s.per_device_batch_size) if eval_set else None
+    ckpt_root = os.path.join(s.output_dir, "checkpoints")
+    resume_from = ckpt.resolve_resume(s.resume, ckpt_root)
+    done = 0
+    if resume_from:
+        learner.load_state(resume_from)
+        with open(os.path.join(resume_from, "sft_state.json")) as f:
+            done = json.load(f)["step"]
     history, t0 = [], time.time()
-    bar = tqdm(total=total, desc="sft", disable=not (progress and cfg.logging.progress_bar), unit="step")
+    bar = tqdm(total=total, initial=done, desc="sft", disable=not (progress and cfg.logging.progress_bar), unit="step")
     order = list(range(len(train_set)))
     step = 0
     while step < total:
-        rng.shuffle(order)
+        rng.shuffle(order)  # replayed from the seed on resume, so the data order continues where it stopped
         for i in range(0, len(order), per_step):
             if step >= total:
                 break
+            if step < done:
+                step += 1
+                continue
             window = [train_set[j] for j in order[i: i + per_step]]
             st = learner.sft_round(micro_batches(window, s.per_device_batch_size))
             step += 1
@@ -85,6 +109,8 @@ def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
             history.append(st)
             bar.update(1)
             bar.set_postfix(loss=f"{st['loss']:.3f}")
+            if s.save_steps and step % s.save_steps == 0 and step < total:
+                _save(learner, model_path, ckpt_root, step, s.max_keep)
     bar.close()
     final_eval = learner.sft_eval_loss(eval_set, s.per_device_batch_size) if eval_set else None
     if final_eval is not None:
@@ -93,6 +119,7 @@ def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
     out = os.path.join(s.output_dir, "model")
     learner.save_model(out, model_path)
     return {"model": out, "steps": step, "examples": len(train_set), "eval_examples": len(eval_set), "dropped_for_length": dropped,
-            "bad_rows": len(errors), "first_loss": history[0]["loss"], "last_loss": history[-1]["loss"],
+            "bad_rows": len(errors), "resumed_from": resume_from, "losses": [h["loss"] for h in history],
+            "first_loss": history[0]["loss"] if history else None, "last_loss": history[-1]["loss"] if history else None,
             "eval_loss_before": first_eval, "eval_loss_after": final_eval, "seconds": time.time() - t0,
             "frozen_parameters": len(learner.frozen)}

@@ -146,3 +146,23 @@ def test_replan_rows_continue_the_expert_plan_after_a_failed_action(tmp_path):
                 break
         assert env.success, (row["task_id"], k)
     assert failed >= 50  # nearly every replan row shows a failed action and its feedback
+
+
+def test_sft_resume_continues_the_uninterrupted_run(expert_rows, vl_model, tmp_path):
+    from safetensors.torch import load_file
+
+    from embrl.sft import run_sft
+
+    path, _ = expert_rows
+    common = [f"model.path={vl_model}", f"sft.dataset={path}", "sft.max_samples=6", "sft.num_train_epochs=2", "sft.per_device_batch_size=2",
+              "sft.grad_accum_steps=1", "sft.learning_rate=3e-3", "sft.eval_fraction=0.0", "sft.warmup_ratio=0.0"]
+    full = run_sft(load_config(os.path.join(CONFIGS, "sft_dry_run.yaml"), common + [f"sft.output_dir={tmp_path}/a"]), progress=False)
+    run_sft(load_config(os.path.join(CONFIGS, "sft_dry_run.yaml"), common + [f"sft.output_dir={tmp_path}/b", "sft.save_steps=3"]), progress=False)
+    assert os.path.isfile(os.path.join(tmp_path, "b", "checkpoints", "step_000003", "COMPLETE"))
+    resumed = run_sft(load_config(os.path.join(CONFIGS, "sft_dry_run.yaml"), common + [f"sft.output_dir={tmp_path}/b", "sft.resume=auto"]),
+                      progress=False)
+    assert full["steps"] == resumed["steps"] == 6 and resumed["resumed_from"].endswith("step_000003")
+    assert len(resumed["losses"]) == 3 and resumed["losses"] == pytest.approx(full["losses"][3:], rel=1e-5)
+    a = load_file(os.path.join(full["model"], "model.safetensors"))
+    b = load_file(os.path.join(resumed["model"], "model.safetensors"))
+    assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
