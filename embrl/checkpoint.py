@@ -46,13 +46,13 @@ def latest_checkpoint(root: str) -> Optional[str]:
     return done[-1][1] if done else None
 
 
-def resolve_resume(resume: Optional[str], root: str) -> Optional[str]:
+def resolve_resume(resume: Optional[str], root: str, key: str = "checkpoint.resume") -> Optional[str]:
     if not resume:
         return None
     if resume == "auto":
         return latest_checkpoint(root)
     if not os.path.isfile(os.path.join(resume, COMPLETE)):
-        raise FileNotFoundError(f"'checkpoint.resume' {resume} is not a complete embrl checkpoint (no {COMPLETE} marker)")
+        raise FileNotFoundError(f"'{key}' {resume} is not a complete embrl checkpoint (no {COMPLETE} marker)")
     return resume
 
 

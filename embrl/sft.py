@@ -4,7 +4,6 @@ model, freezing, DeepSpeed and checkpoints; the output directory is an HF checkp
 from __future__ import annotations
 
 import copy
-import json
 import math
 import os
 import random
@@ -40,9 +39,7 @@ def _save(learner: Any, model_path: str, root: str, step: int, max_keep: int) ->
     """Model (HF), optimizer, schedule and step under a temporary name, renamed when complete."""
     tmp = ckpt.tmp_dir(root, step)
     learner.save_model(os.path.join(tmp, "model"), model_path)
-    learner.save_state(tmp)
-    with open(os.path.join(tmp, "sft_state.json"), "w") as f:
-        json.dump({"step": step}, f)
+    learner.save_state(tmp)  # its step counts SFT rounds: the resume point
     final = ckpt.finalize(tmp, root, step, {"step": step})
     ckpt.prune(root, max_keep)
     return final
@@ -83,12 +80,10 @@ def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
     logger = MetricsLogger(s.output_dir, cfg.logging.tensorboard, cfg.logging.jsonl)
     first_eval = learner.sft_eval_loss(eval_set, s.per_device_batch_size) if eval_set else None
     ckpt_root = os.path.join(s.output_dir, "checkpoints")
-    resume_from = ckpt.resolve_resume(s.resume, ckpt_root)
-    done = 0
+    resume_from = ckpt.resolve_resume(s.resume, ckpt_root, "sft.resume")
     if resume_from:
         learner.load_state(resume_from)
-        with open(os.path.join(resume_from, "sft_state.json")) as f:
-            done = json.load(f)["step"]
+    done = learner.step
     history, t0 = [], time.time()
     bar = tqdm(total=total, initial=done, desc="sft", disable=not (progress and cfg.logging.progress_bar), unit="step")
     order = list(range(len(train_set)))

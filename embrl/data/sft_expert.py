@@ -4,6 +4,7 @@ a JSON plan in the EB-ALFRED vocabulary, its text fields written from the trajec
 
 from __future__ import annotations
 
+import copy
 import json
 import os
 import random
@@ -76,15 +77,12 @@ def replan_state(ep: Episode, k: int, rng: random.Random, attempts: int = 12):
         history.append(_history_entry(info, str(a)))
     space = env.action_space
     for _ in range(attempts):
-        probe = ep.make_env(render=False)
-        for a in ep.expert_actions[:k]:
-            probe.step(a)
+        probe = copy.deepcopy(env)  # an action that succeeds would change the state: try it on a copy
         wrong = rng.randrange(len(space))
         _, _, _, info = probe.step(wrong)
         if not info["last_action_success"]:
-            env.step(wrong)  # the same failure on the kept environment: its invalid-action count matches the history
             history.append(_history_entry(info, space.name_of(wrong)))
-            break
+            return probe, history
     return env, history
 
 

@@ -17,6 +17,13 @@ def response_start(samples: Sequence[Sample]) -> int:
     return min(len(s.prompt_ids) for s in samples) - 1
 
 
+def drop_right_padding_mask(batch: Dict[str, torch.Tensor]) -> Dict[str, torch.Tensor]:
+    """Right padding under a causal mask: no real token sees a pad and pads are out of every loss, so the attention
+    mask changes nothing but costs SDPA its fused causal kernel (1.6x slower measured on CPU)."""
+    batch.pop("attention_mask", None)
+    return batch
+
+
 def collate(samples: Sequence[Sample], proc: Any, pad_id: int, keep_mask: bool = False) -> Dict[str, torch.Tensor]:
     seqs = [list(s.prompt_ids) + list(s.response_ids) for s in samples]
     T = max(len(x) for x in seqs)
@@ -31,9 +38,7 @@ def collate(samples: Sequence[Sample], proc: Any, pad_id: int, keep_mask: bool =
         mask[i, p - 1: p - 1 + r] = True
     batch = {"input_ids": input_ids, "attention_mask": attention, "response_mask": mask}
     if not keep_mask:
-        # right padding under a causal mask: no real token sees a pad and pads are masked out of every loss, so the
-        # attention mask changes nothing but costs SDPA its fused causal kernel (1.6x slower measured on CPU)
-        del batch["attention_mask"]
+        drop_right_padding_mask(batch)
     images = [im for s in samples for im in s.images]
     if images:
         if not isinstance(proc, VLProcessor):

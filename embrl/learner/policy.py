@@ -10,7 +10,14 @@ from typing import Any, Dict, List, Optional, Sequence
 
 import torch
 
-from embrl.learner.batching import collate, micro_batches, response_logps, response_start, to_padded
+from embrl.learner.batching import (
+    collate,
+    drop_right_padding_mask,
+    micro_batches,
+    response_logps,
+    response_start,
+    to_padded,
+)
 from embrl.learner.freeze import apply_freezing
 from embrl.loss import entropy_from_logits, policy_loss, tis_weights, token_logprobs
 from embrl.models.processor import load_processor, tokenizer_of
@@ -236,9 +243,7 @@ class PolicyLearner(LogProbModel):
             lab[i, : len(ex.labels)] = torch.tensor(ex.labels)
         batch = {"input_ids": ids, "attention_mask": att}
         if not keep_mask:
-            # right padding under a causal mask: no real token can see a pad, and pads carry no label, so the
-            # mask changes nothing but costs SDPA its fused causal path (measured 1.6x slower with it on CPU)
-            del batch["attention_mask"]
+            drop_right_padding_mask(batch)
         images = [im for ex in examples for im in ex.images]
         if images:
             batch["pixel_values"], batch["image_grid_thw"] = self.proc.images(images)
