@@ -137,7 +137,8 @@ class ReferenceModel:
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
         from embrl.learner.policy import LogProbModel
 
-        self.model = LogProbModel(model_path, cfg.model, cfg.rollout.temperature, "cuda" if cfg.resources.use_gpu else "cpu")
+        self.model = LogProbModel(model_path, cfg.model, cfg.rollout.temperature, "cuda" if cfg.resources.use_gpu else "cpu",
+                                  cfg.learner.share_prefix)
 
     def ready(self) -> bool:
         return True

@@ -173,6 +173,40 @@ def bench_learner(shared: str) -> None:
         row("learner", f"train tokens/s, {name}", total / dt, "tok/s")
 
 
+def bench_prefix(shared: str) -> None:
+    """A GRPO round as the learner sees it: every prompt opens with the same ~1,800-token system text and action
+    list, and a group's 4 samples share their whole prompt; share_prefix runs those tokens once per micro-batch."""
+    from embrl.config import load_config
+    from embrl.learner.policy import PolicyLearner
+    from embrl.rollout.types import Sample
+
+    rng = random.Random(0)
+    system = [rng.randrange(20, 2000) for _ in range(1800)]
+    samples = []
+    for g in range(8):
+        prompt = system + [rng.randrange(20, 2000) for _ in range(rng.randint(60, 300))]
+        for k in range(4):
+            s = Sample((0, g), f"u{g}", k, prompt, [rng.randrange(20, 2000) for _ in range(rng.randint(30, 150))], "", [], 0, 0, [])
+            s.advantage = rng.uniform(-1, 1)
+            samples.append(s)
+    resp = sum(len(s.response_ids) for s in samples)
+    base = {}
+    for share in (False, True):
+        cfg = load_config(None, ["learner.backend=torch", "learner.num_gpus_per_node=1", "rft.train_batch_size=32", "rft.micro_train_batch_size=4",
+                                 "rollout.n_samples_per_prompt=4", f"learner.share_prefix={share}"])
+        lr = PolicyLearner(f"{shared}/tiny-text", cfg)
+        t = time.perf_counter()
+        old = lr.logprobs(samples, 4)
+        t_lp = time.perf_counter() - t
+        t = time.perf_counter()
+        lr.train_round(samples, old, None, 32, resp)
+        t_tr = time.perf_counter() - t
+        name = "shared prefix" if share else "plain"
+        row("prefix", f"log-prob pass, {name}", len(samples) / t_lp, "samples/s", "" if not share else f"{base['lp'] / t_lp:.2f}x plain")
+        row("prefix", f"train step, {name}", len(samples) / t_tr, "samples/s", "" if not share else f"{base['tr'] / t_tr:.2f}x plain")
+        base = {"lp": t_lp, "tr": t_tr}
+
+
 def bench_sync() -> None:
     import ray
 
@@ -319,7 +353,7 @@ def main() -> None:
              runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "DS_ACCELERATOR": "cpu", "TOKENIZERS_PARALLELISM": "false"}})
     print(f"  {'section':<14} {'what':<46} {'value':>12} {'unit':<12} note")
     sections = {"scoring": bench_scoring, "orchestration": lambda: bench_orchestration(shared), "scaling": lambda: bench_scaling(shared),
-                "filter": lambda: bench_filter_waste(shared), "learner": lambda: bench_learner(shared), "sync": bench_sync,
+                "filter": lambda: bench_filter_waste(shared), "learner": lambda: bench_learner(shared), "prefix": lambda: bench_prefix(shared), "sync": bench_sync,
                 "async": lambda: bench_async(shared), "trl": lambda: bench_trl(shared)}
     try:
         for name, fn in sections.items():

@@ -57,6 +57,7 @@ sft:
   bf16: false
   zero_stage: 0
   eval_fraction: 0.0
+  group_by_prompt: true
 eval:
   max_new_tokens: 256
 logging:
@@ -68,5 +69,5 @@ repro:
   seeds: [0, 1, 2]
   sft_trajectories: 140
   extra_trajectories: 140
-  rft_action_space: rft225
+  rft_action_space: eb_alfred  # rft225 is the paper's; a model from scratch cannot carry one vocabulary over to another
   eval_episodes_per_subset: 10

@@ -126,6 +126,7 @@ class LearnerConfig:
     weight_decay: float = 0.0
     max_norm: float = 1.0
     seed: int = 42
+    share_prefix: bool = True  # run a micro-batch's common leading tokens once (embrl/learner/prefix.py)
 
 
 @dataclass
@@ -233,6 +234,8 @@ class SFTConfig:
     save_steps: Optional[int] = None  # a resumable checkpoint every N steps under <output_dir>/checkpoints (None: the final model only)
     resume: Optional[str] = None  # auto (the newest complete checkpoint) | a checkpoint path | None
     max_keep: int = 2
+    user_from: Optional[str] = None  # cut user turns to start at this marker (short-context warm-up)
+    group_by_prompt: bool = False  # windows of rows that share their prompt's opening (the shared prefix runs once)
 
 
 @dataclass
@@ -262,6 +265,14 @@ class ReproConfig:
     eval_episodes_per_subset: int = 10
     eval_src: str = "data/alfred/alfred_subset_valid_seen.jsonl"
     eval_splits: Optional[str] = None  # EmbodiedBench's eb_alfred_splits.json (then eval_src must be ALFRED valid_seen)
+    # a model from scratch first learns to read instruction and history on the prompts' tails (short, ~10x cheaper),
+    # then SFT on the full prompts; 0 = no warm-up
+    warmup_epochs: float = 0.0
+    warmup_user_from: str = "## Now the human instruction is:"
+    warmup_learning_rate: float = 1.0e-3
+    # one base + SFT model (built with the first seed) for every seed; the seeds then vary SFT->SFT, RFT and the
+    # evaluation. The SFT of a from-scratch model is the costly stage on CPU.
+    shared_sft: bool = False
 
 
 @dataclass
@@ -479,6 +490,8 @@ def validate(cfg: EmbrlConfig) -> None:
                           f"(got {r.max_staleness})")
     if r.importance_correction == "tis" and r.tis_cap <= 0:
         raise ConfigError(f"'rft.tis_cap' must be > 0 (got {r.tis_cap})")
+    if cfg.repro.warmup_epochs < 0:
+        raise ConfigError(f"'repro.warmup_epochs' must be >= 0 (got {cfg.repro.warmup_epochs}; 0 = no warm-up)")
     if r.init_kl_coef < 0:
         raise ConfigError(f"'rft.init_kl_coef' must be >= 0 (got {r.init_kl_coef})")
     if ro.temperature < 0 or not 0 < ro.top_p <= 1:

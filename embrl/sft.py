@@ -8,7 +8,7 @@ import math
 import os
 import random
 import time
-from typing import Any, Dict
+from typing import Any, Dict, List
 
 from tqdm import tqdm
 
@@ -45,6 +45,44 @@ def _save(learner: Any, model_path: str, root: str, step: int, max_keep: int) ->
     return final
 
 
+def cut_user_turns(row: dict, marker: str) -> dict:
+    """The row with each user turn starting at `marker` (its image markers kept): a short-context warm-up that
+    teaches a model from scratch to read the instruction and history before it meets the ~2,300-token prompt."""
+    from embrl.data.sft_rows import IMAGE_MARKER
+
+    msgs = []
+    for m in row["messages"]:
+        text = str(m.get("content", ""))
+        if m.get("role") == "user" and marker in text:
+            text = IMAGE_MARKER * text.count(IMAGE_MARKER) + text[text.index(marker):]
+        msgs.append({**m, "content": text})
+    return {**row, "messages": msgs}
+
+
+def _prompt_of(ex: Any) -> tuple:
+    from embrl.data.sft_rows import IGNORE
+
+    first = next((i for i, x in enumerate(ex.labels) if x != IGNORE), len(ex.labels))
+    return tuple(ex.input_ids[:first])
+
+
+def epoch_batches(train_set: List[Any], per_step: int, rng: random.Random, group_by_prompt: bool) -> List[List[int]]:
+    """One epoch's optimizer-step windows. With group_by_prompt the rows are sorted by prompt, so each window holds
+    rows that open alike (one scene's action list) and the learner runs their shared prefix once; the windows are
+    then shuffled, and a random offset per epoch moves their boundaries."""
+    order = list(range(len(train_set)))
+    rng.shuffle(order)  # replayed from the seed on resume, so the data order continues where it stopped
+    if not group_by_prompt:
+        return [order[i: i + per_step] for i in range(0, len(order), per_step)]
+    keys = {i: _prompt_of(train_set[i]) for i in order}
+    order.sort(key=keys.__getitem__)  # stable: equal prompts keep the shuffled order
+    off = rng.randrange(per_step)
+    cuts = [order[:off]] if off else []
+    cuts += [order[i: i + per_step] for i in range(off, len(order), per_step)]
+    rng.shuffle(cuts)
+    return cuts
+
+
 def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
     from embrl.learner.policy import PolicyLearner
     from embrl.models.processor import load_processor
@@ -57,6 +95,8 @@ def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
         print(f"warning: {e}")
     if s.max_samples:
         rows = rows[: s.max_samples]
+    if s.user_from:
+        rows = [cut_user_turns(r, s.user_from) for r in rows]
     proc = load_processor(model_path, cfg.model)
     examples, dropped = [], 0
     for row in rows:
@@ -86,17 +126,15 @@ def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
     done = learner.step
     history, t0 = [], time.time()
     bar = tqdm(total=total, initial=done, desc="sft", disable=not (progress and cfg.logging.progress_bar), unit="step")
-    order = list(range(len(train_set)))
     step = 0
     while step < total:
-        rng.shuffle(order)  # replayed from the seed on resume, so the data order continues where it stopped
-        for i in range(0, len(order), per_step):
+        for idx in epoch_batches(train_set, per_step, rng, s.group_by_prompt):
             if step >= total:
                 break
             if step < done:
                 step += 1
                 continue
-            window = [train_set[j] for j in order[i: i + per_step]]
+            window = [train_set[j] for j in idx]
             st = learner.sft_round(micro_batches(window, s.per_device_batch_size))
             step += 1
             st["tokens_per_s"] = st["tokens"] / st["seconds"] if st["seconds"] else 0.0

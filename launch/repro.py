@@ -38,11 +38,27 @@ def _with(cfg: EmbrlConfig, **kv) -> EmbrlConfig:
     return c
 
 
+def _base_and_sft(cfg: EmbrlConfig, R: Any, data: str, sd: str, seed: int):
+    from embrl.models.tiny import build_tiny_model
+    from embrl.sft import run_sft
+
+    size = copy.deepcopy(cfg.model.tiny)
+    size.seed = seed
+    base = build_tiny_model(cfg.model.kind, os.path.join(sd, "base"), size, corpus_src=cfg.data.src)
+    start = base
+    if R.warmup_epochs > 0:
+        start = run_sft(_with(cfg, model__path=base, sft__dataset=os.path.join(data, "sft_rows"), sft__output_dir=os.path.join(sd, "sft_warmup"),
+                              sft__seed=seed, sft__user_from=R.warmup_user_from, sft__num_train_epochs=R.warmup_epochs,
+                              sft__learning_rate=R.warmup_learning_rate, sft__group_by_prompt=False), progress=False)["model"]
+    sft = run_sft(_with(cfg, model__path=start, sft__dataset=os.path.join(data, "sft_rows"), sft__output_dir=os.path.join(sd, "sft"),
+                        sft__seed=seed), progress=False)["model"]
+    return base, sft
+
+
 def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
     from actors.driver import run_training
     from embrl.data.sft_expert import build_sft_expert
     from embrl.evaluation.runner import evaluate
-    from embrl.models.tiny import build_tiny_model
     from embrl.plot import plot
     from embrl.sft import run_sft
 
@@ -56,15 +72,16 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
     results: Dict[str, Dict[int, Any]] = {}
     timings: Dict[str, float] = {}
     rft_logs = []
+    shared = None
     for seed in R.seeds:
         sd = os.path.join(root, f"seed{seed}")
-        size = copy.deepcopy(cfg.model.tiny)
-        size.seed = seed
         t = time.time()
-        base = build_tiny_model(cfg.model.kind, os.path.join(sd, "base"), size, corpus_src=cfg.data.src)
-        sft = run_sft(_with(cfg, model__path=base, sft__dataset=os.path.join(data, "sft_rows"), sft__output_dir=os.path.join(sd, "sft"),
-                            sft__seed=seed), progress=False)["model"]
-        timings["sft"] = timings.get("sft", 0) + time.time() - t
+        if R.shared_sft and shared is not None:
+            base, sft = shared
+        else:
+            base, sft = _base_and_sft(cfg, R, data, sd, seed)
+            shared = (base, sft)
+            timings["sft"] = timings.get("sft", 0) + time.time() - t
         t = time.time()
         sft_sft = run_sft(_with(cfg, model__path=sft, sft__dataset=os.path.join(data, "extra_rows"), sft__output_dir=os.path.join(sd, "sft_sft"),
                                 sft__seed=seed, sft__warmup_ratio=0.0), progress=False)["model"]

@@ -19,6 +19,7 @@ from embrl.learner.batching import (
     to_padded,
 )
 from embrl.learner.freeze import apply_freezing
+from embrl.learner.prefix import forward_logits
 from embrl.loss import entropy_from_logits, policy_loss, tis_weights, token_logprobs
 from embrl.models.processor import load_processor, tokenizer_of
 from embrl.models.tiny import load_model
@@ -31,19 +32,12 @@ def _dist():
     return dist if dist.is_available() and dist.is_initialized() else None
 
 
-def _forward_logits(model, batch: Dict[str, torch.Tensor], device, start: int = 0) -> torch.Tensor:
-    """Logits of positions start .. T-2 (each predicts the next token); the LM head runs on those positions only."""
-    kw = {k: v.to(device) for k, v in batch.items() if k in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw")}
-    if start > 0:
-        kw["logits_to_keep"] = batch["input_ids"].shape[1] - start
-    return model(**kw).logits[:, :-1]
-
-
 class LogProbModel:
     """A model that only scores: the reference (frozen initial policy)."""
 
-    def __init__(self, model_path: str, model_cfg: Any, temperature: float, device: str = "cpu"):
+    def __init__(self, model_path: str, model_cfg: Any, temperature: float, device: str = "cpu", share_prefix: bool = True):
         self.model = load_model(model_path, model_cfg.dtype, model_cfg.attn_implementation).to(device).eval()
+        self.share_prefix = share_prefix
         for p in self.model.parameters():
             p.requires_grad_(False)
         self.proc = load_processor(model_path, model_cfg)
@@ -56,7 +50,7 @@ class LogProbModel:
         out: List[List[float]] = []
         for mb in micro_batches(list(samples), micro_batch_size):
             batch, start = collate(mb, self.proc, self.pad_id), response_start(mb)
-            logits = _forward_logits(self.model, batch, self.device, start)
+            logits = forward_logits(self.model, batch, self.device, start, self.share_prefix)
             lp = token_logprobs(logits, batch["input_ids"][:, start + 1:].to(self.device), self.temperature)
             out += response_logps(lp.cpu(), batch, mb, start)
         return out
@@ -78,6 +72,8 @@ class PolicyLearner(LogProbModel):
         self.pad_id = tokenizer_of(self.proc).pad_token_id
         self.temperature = cfg.rollout.temperature if cfg.rollout.temperature > 0 else 1.0
         self.device = device
+        # gradient checkpointing turns the KV cache off in training, and the shared prefix lives in it
+        self.share_prefix = cfg.learner.share_prefix and not cfg.model.gradient_checkpointing
         ln = cfg.learner
         params = [p for p in self.model.parameters() if p.requires_grad]
         self.optimizer = torch.optim.AdamW(params, lr=ln.learning_rate, betas=tuple(ln.adam_betas), weight_decay=ln.weight_decay)
@@ -129,7 +125,7 @@ class PolicyLearner(LogProbModel):
             out: List[List[float]] = []
             for mb in micro_batches(list(samples), micro_batch_size):
                 batch, start = collate(mb, self.proc, self.pad_id), response_start(mb)
-                logits = _forward_logits(self._module(), batch, self.device, start)
+                logits = forward_logits(self._module(), batch, self.device, start, self.share_prefix)
                 lp = token_logprobs(logits, batch["input_ids"][:, start + 1:].to(self.device), self.temperature)
                 out += response_logps(lp.cpu(), batch, mb, start)
             return out
@@ -146,13 +142,16 @@ class PolicyLearner(LogProbModel):
         t0 = time.time()
         idx = list(range(len(samples)))
         if r.length_grouping:  # similar lengths share a micro-batch: less padding, the same loss (global denominators)
-            idx.sort(key=lambda i: len(samples[i].prompt_ids) + len(samples[i].response_ids))
+            if self.share_prefix:  # and a group's samples stay together, so their whole prompt runs once
+                idx.sort(key=lambda i: (len(samples[i].prompt_ids), samples[i].uid, len(samples[i].response_ids)))
+            else:
+                idx.sort(key=lambda i: len(samples[i].prompt_ids) + len(samples[i].response_ids))
         for _ in range(r.max_epochs):
             for mb_idx in micro_batches(idx, r.micro_train_batch_size):
                 mb = [samples[i] for i in mb_idx]
                 batch, start = collate(mb, self.proc, self.pad_id), response_start(mb)
                 T = batch["input_ids"].shape[1]
-                logits = _forward_logits(self._module(), batch, self.device, start)
+                logits = forward_logits(self._module(), batch, self.device, start, self.share_prefix)
                 logp = token_logprobs(logits, batch["input_ids"][:, start + 1:].to(self.device), self.temperature)
                 old = to_padded([old_logps[i] for i in mb_idx], mb, T, start).to(self.device)
                 ref = to_padded([ref_logps[i] for i in mb_idx], mb, T, start).to(self.device) if ref_logps is not None else None
@@ -199,8 +198,8 @@ class PolicyLearner(LogProbModel):
         total = sum(sum(1 for x in ex.labels[1:] if x != IGNORE) for mb in micro for ex in mb)
         loss_sum, t0 = 0.0, time.time()
         for mb in micro:
-            batch, labels = self._sft_batch(mb)
-            logits = _forward_logits(self._module(), batch, self.device)
+            batch, labels, start = self._sft_batch(mb)
+            logits = forward_logits(self._module(), batch, self.device, start, self.share_prefix)
             ce = torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]).float(), labels.reshape(-1).to(self.device),
                                                    ignore_index=IGNORE, reduction="sum")
             loss = ce / max(total, 1)
@@ -222,8 +221,8 @@ class PolicyLearner(LogProbModel):
         self.model.eval()
         total, n = 0.0, 0
         for mb in micro_batches(list(examples), micro_batch_size):
-            batch, labels = self._sft_batch(mb)
-            logits = _forward_logits(self._module(), batch, self.device)
+            batch, labels, start = self._sft_batch(mb)
+            logits = forward_logits(self._module(), batch, self.device, start, self.share_prefix)
             total += float(torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]).float(), labels.reshape(-1).to(self.device),
                                                              ignore_index=IGNORE, reduction="sum"))
             n += int((labels != IGNORE).sum())
@@ -247,7 +246,11 @@ class PolicyLearner(LogProbModel):
         images = [im for ex in examples for im in ex.images]
         if images:
             batch["pixel_values"], batch["image_grid_thw"] = self.proc.images(images)
-        return batch, lab[:, 1:]
+        lab = lab[:, 1:]
+        # logits from the first position any label needs (position t predicts token t + 1)
+        has = lab != IGNORE
+        start = int(has.to(torch.int8).argmax(dim=1)[has.any(dim=1)].min()) if bool(has.any()) else 0
+        return batch, lab[:, start:], start
 
     def _optimizer_step(self) -> float:
         if self.engine is not None:

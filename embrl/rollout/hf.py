@@ -27,8 +27,9 @@ def prompt_inputs(proc, message: str) -> Dict[str, Any]:
 
 
 class HFBackend:
-    def __init__(self, model_path: str, model_cfg: Any, device: str = "cpu"):
+    def __init__(self, model_path: str, model_cfg: Any, device: str = "cpu", share_prompt: bool = True):
         self.model = load_model(model_path, model_cfg.dtype, model_cfg.attn_implementation).to(device).eval()
+        self.share_prompt = share_prompt
         self.proc = load_processor(model_path, model_cfg)
         self.tok = tokenizer_of(self.proc)
         self.device = device
@@ -44,10 +45,19 @@ class HFBackend:
             inputs = {k: v.to(self.device) for k, v in prompt_inputs(self.proc, req.message).items()}
             torch.manual_seed(req.seed)  # the request's seed alone decides its samples
             sample = params.temperature > 0
+            n = req.n
+            if self.share_prompt and n > 1 and "pixel_values" not in inputs and inputs["input_ids"].shape[1] > 1:
+                # the group's samples share the prompt: prefill it once and start every sample from its KV cache
+                # (generate would otherwise expand the prompt n times before the prefill)
+                ids = inputs["input_ids"]
+                cache = self.model(input_ids=ids[:, :-1], use_cache=True, logits_to_keep=1).past_key_values
+                cache.batch_repeat_interleave(n)
+                inputs = {"input_ids": ids.repeat(n, 1), "attention_mask": inputs["attention_mask"].repeat(n, 1), "past_key_values": cache}
+                n = 1
             out = self.model.generate(
                 **inputs, do_sample=sample, temperature=params.temperature if sample else None, top_p=params.top_p if sample else None,
                 top_k=params.top_k if (sample and params.top_k > 0) else None, max_new_tokens=params.max_new_tokens,
-                num_return_sequences=req.n, return_dict_in_generate=True, output_scores=True,
+                num_return_sequences=n, return_dict_in_generate=True, output_scores=True,
                 pad_token_id=self.tok.pad_token_id, eos_token_id=self.eos,
             )
             plen = inputs["input_ids"].shape[1]

@@ -97,3 +97,54 @@ def test_windowed_unmasked_logprobs_equal_the_full_masked_forward(text_model):
     for i, (s, lp) in enumerate(zip(samples, got)):
         p = len(s.prompt_ids)
         assert lp == pytest.approx(full[i, p - 1: p - 1 + len(s.response_ids)].tolist(), abs=1e-5)
+
+
+def _shared_prefix_samples(n=6, prefix=80, seed=2):
+    """Rows that open with the same tokens (the system text / a group's prompt), then differ in length."""
+    rng = random.Random(seed)
+    head = [rng.randrange(20, 2000) for _ in range(prefix)]
+    out = []
+    for i in range(n):
+        p = head + [rng.randrange(20, 2000) for _ in range(rng.randrange(0, 30))]
+        r = [rng.randrange(20, 2000) for _ in range(rng.randrange(2, 40))]
+        s = Sample((0, i), f"u{i // 3}", i % 3, p, r, "", [], 0, 0, [])
+        s.advantage = rng.uniform(-1, 1)
+        out.append(s)
+    return out
+
+
+def test_shared_prefix_forward_gives_the_plain_logits_and_gradients(text_model):
+    from embrl.learner.batching import collate, response_start
+    from embrl.learner.prefix import MIN_SHARED_PREFIX, forward_logits, shared_prefix_len
+
+    samples = _shared_prefix_samples()
+    lr = PolicyLearner(text_model, _cfg())
+    batch, start = collate(samples, lr.proc, lr.pad_id), response_start(samples)
+    assert shared_prefix_len(batch["input_ids"]) >= 80 and start >= 80 > MIN_SHARED_PREFIX
+    grads = []
+    for share in (False, True):
+        lr.model.zero_grad()
+        logits = forward_logits(lr.model, batch, "cpu", start, share_prefix=share)
+        w = torch.randn(logits.shape, generator=torch.Generator().manual_seed(0))
+        (logits * w).sum().backward()
+        grads.append((logits.detach(), {n: p.grad.clone() for n, p in lr.model.named_parameters() if p.grad is not None}))
+    (la, ga), (lb, gb) = grads
+    assert la.shape == lb.shape and torch.allclose(la, lb, atol=1e-4, rtol=1e-4)
+    assert ga.keys() == gb.keys()
+    assert max(float((ga[k] - gb[k]).norm() / ga[k].norm().clamp_min(1e-12)) for k in ga) < 1e-5  # float32 sums in another order
+
+
+def test_shared_prefix_changes_cost_not_the_update(text_model):
+    samples = _shared_prefix_samples(8, seed=3)
+    results = []
+    for share in (False, True):
+        torch.manual_seed(0)
+        lr = PolicyLearner(text_model, _cfg(**{"learner.share_prefix": share, "rft.train_batch_size": 8}))
+        lr.optimizer = torch.optim.SGD([p for p in lr.model.parameters() if p.requires_grad], lr=1.0)
+        old = lr.logprobs(samples, 4)
+        stats = lr.train_round(samples, old, None, len(samples), sum(len(s.response_ids) for s in samples))
+        results.append((old, stats, {n: p.detach().clone() for n, p in lr.model.named_parameters()}))
+    (oa, a, wa), (ob, b, wb) = results
+    assert all(x == pytest.approx(y, abs=1e-5) for x, y in zip(oa, ob))
+    assert a["grad_norm"] == pytest.approx(b["grad_norm"], rel=1e-4)
+    assert all(torch.allclose(wa[k], wb[k], atol=1e-5) for k in wa)

@@ -59,3 +59,28 @@ def test_head_dim_below_32_is_refused(tmp_path):
     p = subprocess.run([sys.executable, "-m", "launch.cli", "model", "tiny", "--kind", "qwen2", "--out", str(tmp_path), "model.tiny.num_attention_heads=8"],
                        cwd=ROOT, capture_output=True, text=True)
     assert p.returncode != 0 and "head_dim" in p.stderr
+
+
+def test_hf_engine_prefills_a_groups_prompt_once_with_the_same_samples(built):
+    import json
+
+    from embrl.config import load_config
+    from embrl.rollout.hf import HFBackend
+    from embrl.rollout.types import PromptRequest, SamplingParams
+
+    msg = json.dumps([{"role": "user", "content": "## The available actions: find a Apple, pick up the Apple. ## Now the human instruction is: "
+                                                 "put an apple on the table"}])
+    params = SamplingParams(temperature=1.0, max_new_tokens=12)
+    groups = []
+    for share in (False, True):
+        eng = HFBackend(built["qwen2"], load_config(None).model, share_prompt=share)
+        calls = []
+        hook = eng.model.register_forward_pre_hook(lambda m, a, kw: calls.append(kw["input_ids"].shape), with_kwargs=True)
+        groups.append(eng.generate([PromptRequest((0,), "u0", msg, [], 4, 7)], params, 0)[0])
+        hook.remove()
+        prefill_rows = max(c[0] * c[1] for c in calls)
+        assert prefill_rows == (len(groups[-1].samples[0].prompt_ids) - 1 if share else 4 * len(groups[-1].samples[0].prompt_ids))
+    plain, shared = groups
+    assert [s.response_ids for s in shared.samples] == [s.response_ids for s in plain.samples]
+    for a, b in zip(plain.samples, shared.samples):
+        assert a.prompt_ids == b.prompt_ids and a.engine_logprobs == pytest.approx(b.engine_logprobs, abs=1e-4)

@@ -97,7 +97,8 @@ def test_sft_lowers_loss_keeps_frozen_weights_and_saves_a_checkpoint(expert_rows
 
 
 def test_unmasked_right_padded_batch_gives_the_masked_loss(expert_rows, vl_model):
-    from embrl.learner.policy import PolicyLearner, _forward_logits
+    from embrl.learner.policy import PolicyLearner
+    from embrl.learner.prefix import forward_logits
     from embrl.sft import _learner_cfg
 
     path, _ = expert_rows
@@ -108,9 +109,9 @@ def test_unmasked_right_padded_batch_gives_the_masked_loss(expert_rows, vl_model
     assert len({len(ex.input_ids) for ex in examples}) == 3  # different lengths: the batch is padded
 
     def loss(keep_mask):
-        batch, labels = learner._sft_batch(examples, keep_mask=keep_mask)
+        batch, labels, start = learner._sft_batch(examples, keep_mask=keep_mask)
         assert ("attention_mask" in batch) == keep_mask
-        logits = _forward_logits(learner.model, batch, "cpu")
+        logits = forward_logits(learner.model, batch, "cpu", start)
         return torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]), labels.reshape(-1), ignore_index=IGNORE)
 
     with torch.no_grad():
@@ -166,3 +167,45 @@ def test_sft_resume_continues_the_uninterrupted_run(expert_rows, vl_model, tmp_p
     a = load_file(os.path.join(full["model"], "model.safetensors"))
     b = load_file(os.path.join(resumed["model"], "model.safetensors"))
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
+
+
+def test_prompt_grouped_windows_cover_the_epoch_and_share_long_prefixes():
+    import random
+
+    from embrl.data.sft_rows import SFTExample
+    from embrl.learner.prefix import shared_prefix_len
+    from embrl.sft import epoch_batches
+
+    rng = random.Random(0)
+    scenes = [[rng.randrange(50, 900) for _ in range(200)] for _ in range(6)]  # six action lists
+    train = []
+    for i in range(60):
+        prompt = [1] + scenes[i % 6] + [rng.randrange(50, 900) for _ in range(rng.randrange(5, 20))]
+        target = [rng.randrange(50, 900) for _ in range(8)]
+        train.append(SFTExample(prompt + target, [IGNORE] * len(prompt) + target, [], f"r{i}"))
+    plain, grouped = (epoch_batches(train, 8, random.Random(1), g) for g in (False, True))
+    for windows in (plain, grouped):  # every row once per epoch
+        assert sorted(j for w in windows for j in w) == list(range(60))
+
+    def scenes_per_window(windows):
+        return [len({j % 6 for j in w}) for w in windows]
+
+    # sorted by prompt, a window holds one scene or straddles one boundary; 5 boundaries between 6 scenes
+    assert max(scenes_per_window(grouped)) <= 2 and sum(n > 1 for n in scenes_per_window(grouped)) <= 5
+    assert sum(n >= 3 for n in scenes_per_window(plain)) >= len(plain) // 2
+    single = [w for w in grouped if len(w) > 1 and len({j % 6 for j in w}) == 1]
+    assert single and all(shared_prefix_len(torch.tensor([train[j].input_ids[:201] for j in w])) == 201 for w in single)
+    again = epoch_batches(train, 8, random.Random(1), True)
+    assert again == grouped  # seeded: a resumed run replays the same windows
+    assert epoch_batches(train, 8, random.Random(2), True) != grouped
+
+
+def test_user_turns_cut_at_the_marker_keep_images_and_targets():
+    from embrl.sft import cut_user_turns
+
+    row = {"messages": [{"role": "user", "content": "<image>## long rules ... action list\n## Now the human instruction is: put a mug away"},
+                        {"role": "assistant", "content": '{"executable_plan": []}'}], "images": ["a.png"], "source": "x:1"}
+    cut = cut_user_turns(row, "## Now the human instruction is:")
+    assert cut["messages"][0]["content"] == "<image>## Now the human instruction is: put a mug away"
+    assert cut["messages"][1] == row["messages"][1] and cut["images"] == ["a.png"]
+    assert cut_user_turns(row, "no such marker")["messages"] == row["messages"]
