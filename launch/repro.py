@@ -104,7 +104,8 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
         timings["eval"] = timings.get("eval", 0) + time.time() - t
     table = aggregate(results)
     out = {"models": table, "seeds": list(R.seeds), "per_seed": results, "timings_s": timings, "wall_s": time.time() - t0,
-           "rft_action_space": R.rft_action_space, "eval_src": R.eval_src, "eval_splits": R.eval_splits}
+           "rft_action_space": R.rft_action_space, "eval_src": R.eval_src, "eval_splits": R.eval_splits,
+           "shared_sft": R.shared_sft, "warmup_epochs": R.warmup_epochs}
     with open(os.path.join(root, "results.json"), "w") as f:
         json.dump(out, f, indent=2)
     with open(os.path.join(root, "results.md"), "w") as f:
@@ -131,7 +132,8 @@ def aggregate(results: Dict[str, Dict[int, Any]]) -> Dict[str, Dict[str, Dict[st
 
 
 def markdown(table, out) -> str:
-    lines = [f"seeds: {out['seeds']}; RFT action space: {out['rft_action_space']}; eval: {out['eval_splits'] or out['eval_src']}",
+    sft = "one SFT model for all seeds" if out.get("shared_sft") else "SFT per seed"
+    lines = [f"seeds: {out['seeds']} ({sft}); RFT action space: {out['rft_action_space']}; eval: {out['eval_splits'] or out['eval_src']}",
              "", "| model | subset | episodes/seed | success rate | progress rate | env steps | output errors |", "|---|---|---|---|---|---|---|"]
     for model, subs in table.items():
         for sub, r in subs.items():

@@ -26,6 +26,7 @@ def test_repro_mini_fast_variant(tmp_path):
     assert p.returncode == 0, p.stderr[-3000:]
     res = json.loads((out / "results.json").read_text())
     assert set(res["models"]) == {"base", "sft", "sft_sft", "sft_rft"}
+    assert res["warmup_epochs"] == 1 and res["shared_sft"] is False and "(SFT per seed)" in (out / "results.md").read_text()
     # the short-context warm-up ran on the prompts' tails and SFT started from it
     warm = [json.loads(x) for x in (out / "seed0" / "sft_warmup" / "metrics.jsonl").read_text().splitlines()]
     full = [json.loads(x) for x in (out / "seed0" / "sft" / "metrics.jsonl").read_text().splitlines()]
