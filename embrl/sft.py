@@ -74,8 +74,7 @@ def epoch_batches(train_set: List[Any], per_step: int, rng: random.Random, group
     rng.shuffle(order)  # replayed from the seed on resume, so the data order continues where it stopped
     if not group_by_prompt:
         return [order[i: i + per_step] for i in range(0, len(order), per_step)]
-    keys = {i: _prompt_of(train_set[i]) for i in order}
-    order.sort(key=keys.__getitem__)  # stable: equal prompts keep the shuffled order
+    order.sort(key=lambda i: _prompt_of(train_set[i]))  # stable: equal prompts keep the shuffled order
     off = rng.randrange(per_step)
     cuts = [order[:off]] if off else []
     cuts += [order[i: i + per_step] for i in range(off, len(order), per_step)]

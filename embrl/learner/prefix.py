@@ -1,6 +1,6 @@
 """Shared-prefix forward passes. The rows of a micro-batch often open with the same tokens: a GRPO group's samples
-share their whole prompt, and every EB-ALFRED / RFT prompt shares the system text and the action list (about 2,000
-of its ~2,300 tokens). The prefix then runs once, for one row; its keys and values are repeated across the batch
+share their whole prompt, RFT prompts (one fixed action list) share the system text and the action list, and so do
+EB-ALFRED prompts of one scene (about 2,200 of ~2,800 tokens; across scenes they part at the action count, token ~410). The prefix then runs once, for one row; its keys and values are repeated across the batch
 and the rows continue from them. Forward, backward and activation memory for the prefix are paid once, not B times,
 and the result is the plain forward's (tests/unit/test_learner.py checks logits and gradients)."""
 

@@ -124,7 +124,13 @@ def test_shared_prefix_forward_gives_the_plain_logits_and_gradients(text_model):
     grads = []
     for share in (False, True):
         lr.model.zero_grad()
+        rows = []
+        hook = lr.model.register_forward_pre_hook(lambda m, a, kw: rows.append(tuple(kw["input_ids"].shape)), with_kwargs=True)
         logits = forward_logits(lr.model, batch, "cpu", start, share_prefix=share)
+        hook.remove()
+        P = min(shared_prefix_len(batch["input_ids"]), start)
+        T = batch["input_ids"].shape[1]
+        assert rows == ([(1, P), (len(samples), T - P)] if share else [(len(samples), T)])  # the prefix ran once, for one row
         w = torch.randn(logits.shape, generator=torch.Generator().manual_seed(0))
         (logits * w).sum().backward()
         grads.append((logits.detach(), {n: p.grad.clone() for n, p in lr.model.named_parameters() if p.grad is not None}))
