@@ -371,6 +371,11 @@ class RFTDriver:
         }
         m.update({f"buffer/{k}": v for k, v in GroupBuffer.staleness(groups, self.version - 1).items()})
         m.update({f"reasons/{k}": v for k, v in reasons.items()})
+        if not scored:
+            # the step trained on groups left in the buffer and generated nothing: a mean over no samples is not 0
+            for k in ("train/accuracy_rewards_original", "train/reward_original", "train/format_rewards_original", "filter/pass_rate",
+                      "filter/generated_per_trained"):
+                del m[k]
         return m
 
     # ------------------------------------------------------------------ checkpoints
@@ -420,7 +425,8 @@ class RFTDriver:
                 if self.step % cfg.logging.log_every == 0:
                     logger.log(self.step, m)
                 bar.update(1)
-                bar.set_postfix(reward=f"{m['train/reward']:.3f}", acc=f"{m['train/accuracy_rewards_original']:.3f}", pass_rate=f"{m['filter/pass_rate']:.2f}")
+                bar.set_postfix(reward=f"{m['train/reward']:.3f}", acc=f"{m.get('train/accuracy_rewards_original', float('nan')):.3f}",
+                                pass_rate=f"{m.get('filter/pass_rate', float('nan')):.2f}")
                 if self.step % cfg.checkpoint.save_steps == 0:
                     self.save_checkpoint()
                     last_saved = self.step
@@ -463,7 +469,7 @@ def print_summary(summary: Dict[str, Any]) -> None:
             ("lp_s", "time/logprobs", "{:>5.2f}"), ("train_s", "time/train", "{:>7.2f}"), ("sync_s", "time/sync", "{:>6.2f}")]
     print(" ".join(f"{c[0]:>{len(c[2].format(0) if 'd' in c[2] else c[2].format(0.0))}}" for c in cols))
     for h in hist:
-        print(" ".join(c[2].format(h.get(c[1], 0)) for c in cols))
+        print(" ".join(c[2].format(h.get(c[1], float("nan"))) for c in cols))
     totals = {k: sum(h[k] for h in hist) for k in ("time/generate", "time/logprobs", "time/train", "time/sync", "time/step")}
     print("time per phase (s): " + ", ".join(f"{k.split('/')[1]} {v:.2f}" for k, v in totals.items()))
     print(f"checkpoint: {summary.get('checkpoint')}  logs: {summary.get('output_dir')}")

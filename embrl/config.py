@@ -273,6 +273,13 @@ class ReproConfig:
     # one base + SFT model (built with the first seed) for every seed; the seeds then vary SFT->SFT, RFT and the
     # evaluation. The SFT of a from-scratch model is the costly stage on CPU.
     shared_sft: bool = False
+    # start from models trained elsewhere (e.g. a longer SFT than fits one repro run): then no base/SFT is trained
+    # here and every seed shares them
+    base_model: Optional[str] = None
+    sft_model: Optional[str] = None
+    # trajectories for SFT->SFT and SFT->RFT (default: the part of data.src alternated away from SFT); with
+    # sft_model, point this at trajectories that SFT did not train on
+    extra_src: Optional[str] = None
 
 
 @dataclass
@@ -490,6 +497,12 @@ def validate(cfg: EmbrlConfig) -> None:
                           f"(got {r.max_staleness})")
     if r.importance_correction == "tis" and r.tis_cap <= 0:
         raise ConfigError(f"'rft.tis_cap' must be > 0 (got {r.tis_cap})")
+    for key in ("base_model", "sft_model", "extra_src"):
+        path = getattr(cfg.repro, key)
+        if path is not None and not os.path.exists(path):
+            raise ConfigError(f"'repro.{key}' does not exist: {path}")
+    if cfg.repro.base_model is not None and cfg.repro.sft_model is None:
+        raise ConfigError("'repro.base_model' is only used with 'repro.sft_model' (the SFT trained from that base)")
     if cfg.repro.warmup_epochs < 0:
         raise ConfigError(f"'repro.warmup_epochs' must be >= 0 (got {cfg.repro.warmup_epochs}; 0 = no warm-up)")
     if r.init_kl_coef < 0:

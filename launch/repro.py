@@ -38,13 +38,26 @@ def _with(cfg: EmbrlConfig, **kv) -> EmbrlConfig:
     return c
 
 
-def _base_and_sft(cfg: EmbrlConfig, R: Any, data: str, sd: str, seed: int):
+def _take(src: str, dst: str, n: int) -> str:
+    with open(src) as f:
+        rows = [line for line in f if line.strip()][:n]
+    with open(dst, "w") as f:
+        f.writelines(rows)
+    return dst
+
+
+def _build_base(cfg: EmbrlConfig, out: str, seed: int) -> str:
     from embrl.models.tiny import build_tiny_model
-    from embrl.sft import run_sft
 
     size = copy.deepcopy(cfg.model.tiny)
     size.seed = seed
-    base = build_tiny_model(cfg.model.kind, os.path.join(sd, "base"), size, corpus_src=cfg.data.src)
+    return build_tiny_model(cfg.model.kind, out, size, corpus_src=cfg.data.src)
+
+
+def _base_and_sft(cfg: EmbrlConfig, R: Any, data: str, sd: str, seed: int):
+    from embrl.sft import run_sft
+
+    base = _build_base(cfg, os.path.join(sd, "base"), seed)
     start = base
     if R.warmup_epochs > 0:
         start = run_sft(_with(cfg, model__path=base, sft__dataset=os.path.join(data, "sft_rows"), sft__output_dir=os.path.join(sd, "sft_warmup"),
@@ -67,7 +80,10 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
     t0 = time.time()
     data = os.path.join(root, "data")
     srcs = _split_source(cfg.data.src, data, R.sft_trajectories, R.extra_trajectories)
-    build_sft_expert(srcs["sft"], os.path.join(data, "sft_rows"), cfg, progress=False)
+    if R.extra_src:
+        srcs["extra"] = _take(R.extra_src, os.path.join(data, "extra_trajectories.jsonl"), R.extra_trajectories)
+    if R.sft_model is None:
+        build_sft_expert(srcs["sft"], os.path.join(data, "sft_rows"), cfg, progress=False)
     build_sft_expert(srcs["extra"], os.path.join(data, "extra_rows"), cfg, progress=False)
     results: Dict[str, Dict[int, Any]] = {}
     timings: Dict[str, float] = {}
@@ -76,7 +92,10 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
     for seed in R.seeds:
         sd = os.path.join(root, f"seed{seed}")
         t = time.time()
-        if R.shared_sft and shared is not None:
+        if shared is None and R.sft_model is not None:
+            base = R.base_model or _build_base(cfg, os.path.join(sd, "base"), seed)
+            shared = (base, R.sft_model)
+        if (R.shared_sft or R.sft_model is not None) and shared is not None:
             base, sft = shared
         else:
             base, sft = _base_and_sft(cfg, R, data, sd, seed)
@@ -98,6 +117,10 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
         timings["rft"] = timings.get("rft", 0) + time.time() - t
         t = time.time()
         for name, path in (("base", base), ("sft", sft), ("sft_sft", sft_sft), ("sft_rft", rft)):
+            # greedy decoding of one shared model on the same episodes gives the same records for every seed
+            if name in ("base", "sft") and seed != R.seeds[0] and cfg.eval.temperature == 0 and (R.shared_sft or R.sft_model):
+                results[name][seed] = results[name][R.seeds[0]]
+                continue
             ecfg = _with(cfg, model__path=path, eval__policy="model", eval__src=R.eval_src, eval__splits=R.eval_splits,
                          eval__max_episodes=R.eval_episodes_per_subset, eval__out=os.path.join(sd, "eval", name), eval__seed=seed)
             results.setdefault(name, {})[seed] = evaluate(ecfg)["summary"]
@@ -105,7 +128,9 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
     table = aggregate(results)
     out = {"models": table, "seeds": list(R.seeds), "per_seed": results, "timings_s": timings, "wall_s": time.time() - t0,
            "rft_action_space": R.rft_action_space, "eval_src": R.eval_src, "eval_splits": R.eval_splits,
-           "shared_sft": R.shared_sft, "warmup_epochs": R.warmup_epochs}
+           "shared_sft": R.shared_sft or R.sft_model is not None, "warmup_epochs": R.warmup_epochs,
+           "sft_model": R.sft_model, "base_model": R.base_model, "extra_src": R.extra_src,
+           "extra_trajectories": sum(1 for _ in open(srcs["extra"]))}
     with open(os.path.join(root, "results.json"), "w") as f:
         json.dump(out, f, indent=2)
     with open(os.path.join(root, "results.md"), "w") as f:

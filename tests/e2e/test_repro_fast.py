@@ -38,3 +38,34 @@ def test_repro_mini_fast_variant(tmp_path):
     assert (out / "rft_curves.png").stat().st_size > 10_000 and "| sft_rft | base |" in (out / "results.md").read_text()
     rft = [json.loads(x) for x in (out / "seed0" / "rft" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rft] == [1, 2] and all("train/accuracy_rewards_original" in r for r in rft)
+
+
+def test_repro_from_a_pretrained_sft_shares_it_across_seeds(tmp_path):
+    """repro.sft_model: no base/SFT is trained; the shared models are evaluated once (greedy, same episodes), the
+    per-seed stages twice, and SFT->SFT / SFT->RFT use the trajectories in repro.extra_src."""
+    from embrl.config import load_config
+    from embrl.models.tiny import build_tiny_model
+
+    cfg = load_config(os.path.join(ROOT, "configs", "repro_mini.yaml"), ["model.tiny.hidden_size=64", "model.tiny.num_attention_heads=2",
+                                                                         "model.tiny.num_key_value_heads=1", "model.tiny.intermediate_size=128",
+                                                                         "model.tiny.num_hidden_layers=1"])
+    base = build_tiny_model("qwen2", str(tmp_path / "base"), cfg.model.tiny, corpus_src=os.path.join(ROOT, cfg.data.src))
+    out = tmp_path / "repro"
+    env = dict(os.environ, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", DS_ACCELERATOR="cpu")
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "repro", "mini", f"repro.out_dir={out}", "repro.seeds=[0,1]", f"repro.base_model={base}",
+                        f"repro.sft_model={base}", "repro.extra_src=data/alfred/alfred_subset_train.jsonl", "repro.extra_trajectories=3",
+                        "sft.num_train_epochs=1", "sft.per_device_batch_size=2", "rft.max_steps=1", "rft.rollout_batch_size=2",
+                        "rft.train_batch_size=8", "rollout.generate_max_len=16", "repro.eval_episodes_per_subset=1", "eval.max_new_tokens=16",
+                        "filter.enabled=false"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads((out / "results.json").read_text())
+    assert res["shared_sft"] is True and res["sft_model"] == base and res["extra_trajectories"] == 3
+    assert not (out / "seed0" / "sft").exists() and not (out / "seed0" / "base").exists()
+    assert [json.loads(x)["task_id"] for x in (out / "data" / "extra_trajectories.jsonl").read_text().splitlines()] == \
+        [json.loads(x)["task_id"] for x in open(os.path.join(ROOT, "data/alfred/alfred_subset_train.jsonl")).read().splitlines()[:3]]
+    for name in ("base", "sft"):
+        assert res["per_seed"][name]["0"] == res["per_seed"][name]["1"] and not (out / "seed1" / "eval" / name).exists()
+    for name in ("sft_sft", "sft_rft"):
+        assert all((out / f"seed{s}" / "eval" / name / "summary.json").is_file() for s in (0, 1))
+    assert all((out / f"seed{s}" / "rft" / "metrics.jsonl").is_file() for s in (0, 1))

@@ -70,7 +70,7 @@ def test_async_resume_after_a_stop_reproduces_the_uninterrupted_run(ray_cluster,
     assert len(resumed["history"]) == 2 and resumed["history"][0]["buffer/staleness_mean"] > 0  # the saved prefetch was used
     for x, y in zip(full["history"][2:], resumed["history"]):
         for k in keys:
-            assert x[k] == pytest.approx(y[k], rel=1e-6, abs=1e-9), k
+            assert (k in x) == (k in y) and x.get(k, 0.0) == pytest.approx(y.get(k, 0.0), rel=1e-6, abs=1e-9), k
     assert full["after"] == resumed["after"]
 
 

@@ -27,5 +27,5 @@ def test_torch_ddp_and_zero3_match_single_rank(ray_cluster, shared_models, tmp_p
     for other in (ddp, z3):
         for a, b in zip(ref, other):
             for k in ("train/grad_norm", "train/entropy", "train/reward", "train/accuracy_rewards_original"):
-                assert a[k] == pytest.approx(b[k], rel=1e-4, abs=1e-6), k
+                assert (k in a) == (k in b) and a.get(k, 0.0) == pytest.approx(b.get(k, 0.0), rel=1e-4, abs=1e-6), k
     assert len(set(z3_engines)) == 1  # every engine got the same (gathered) weights

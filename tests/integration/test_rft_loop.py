@@ -62,6 +62,11 @@ def test_reference_and_kl_when_beta_positive(ray_cluster, shared_models, tmp_pat
     kl = [h["train/kl"] for h in s["history"]]
     assert kl[0] == pytest.approx(0.0, abs=1e-7)  # step 1: the policy is still the reference
     assert kl[-1] > 1e-6  # later: the reference's log-probs differ from the updated policy's
+    # unfiltered, one round (8 groups) feeds two steps of 4: the second generates nothing and logs no mean over
+    # generated samples instead of a false 0
+    assert [h["filter/groups_scored"] for h in s["history"]] == [8, 0, 8]
+    assert ["train/accuracy_rewards_original" in h for h in s["history"]] == [True, False, True]
+    assert ["filter/pass_rate" in h for h in s["history"]] == [True, False, True]
 
 
 def test_filter_starvation_is_a_clear_error(ray_cluster, shared_models, tmp_path):
@@ -83,12 +88,12 @@ def test_resume_reproduces_the_uninterrupted_run(ray_cluster, shared_models, tmp
     resumed = _run(mock_cfg(tmp_path / "b", shared_models, "rft.max_steps=4", "checkpoint.save_steps=2", "checkpoint.resume=auto"))
     assert resumed["steps"] == 4
     keys = ("train/reward", "train/accuracy_rewards_original", "train/grad_norm", "train/entropy", "train/policy_loss", "filter/pass_rate")
-    a = [{k: h[k] for k in keys} for h in full["history"][2:]]
-    b = [{k: h[k] for k in keys} for h in resumed["history"]]
+    a = [{k: h[k] for k in keys if k in h} for h in full["history"][2:]]
+    b = [{k: h[k] for k in keys if k in h} for h in resumed["history"]]
     assert len(b) == 2
     for x, y in zip(a, b):
         for k in keys:
-            assert x[k] == pytest.approx(y[k], rel=1e-6, abs=1e-9), k
+            assert (k in x) == (k in y) and x.get(k, 0.0) == pytest.approx(y.get(k, 0.0), rel=1e-6, abs=1e-9), k
     assert full["after"] == resumed["after"]  # bit-identical weights at the end
 
 

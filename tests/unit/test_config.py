@@ -52,6 +52,8 @@ def test_batch_divisibility_names_both_keys():
         (["resources.colocate_all=true", "rollout.num_engines=4"], "resources.colocate_all"),
         (["reward.action_map=/no/such/map.json"], "reward.action_map"),
         (["model.nosuch.deep=1"], "model.nosuch"),
+        (["repro.sft_model=/no/such/sft"], "repro.sft_model"),
+        (["repro.base_model=configs"], "repro.base_model"),
     ],
 )
 def test_bad_values_name_their_key(override, key):
