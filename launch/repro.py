@@ -147,8 +147,10 @@ def aggregate(results: Dict[str, Dict[int, Any]]) -> Dict[str, Dict[str, Dict[st
         for sub in subsets:
             vals = [summ[sub] for summ in by_seed.values() if sub in summ]
             row = {}
-            for metric in ("success_rate", "progress_rate", "env_steps", "planner_output_errors"):
-                xs = [v[metric] for v in vals]
+            for metric in ("success_rate", "progress_rate", "env_steps", "planner_output_errors", "invalid_action_ratio", "format_reward_mean"):
+                xs = [v[metric] for v in vals if metric in v]
+                if not xs:
+                    continue
                 row[metric] = statistics.fmean(xs)
                 row[metric + "_std"] = statistics.pstdev(xs) if len(xs) > 1 else 0.0
             row["episodes"] = vals[0]["episodes"]
@@ -156,12 +158,31 @@ def aggregate(results: Dict[str, Dict[int, Any]]) -> Dict[str, Dict[str, Dict[st
     return table
 
 
+def overall_rows(table: Dict[str, Dict[str, Dict[str, float]]]) -> Dict[str, Dict[str, float]]:
+    """Per model over all subsets: rates weighted by episodes, output errors summed (both per seed)."""
+    rows = {}
+    for model, subs in table.items():
+        n = sum(r["episodes"] for r in subs.values())
+        if len(subs) < 2 or not n:
+            continue
+        rows[model] = {"episodes": n, "planner_output_errors": sum(r["planner_output_errors"] for r in subs.values()),
+                       **{k: sum(r[k] * r["episodes"] for r in subs.values()) / n for k in ("success_rate", "progress_rate")}}
+    return rows
+
+
 def markdown(table, out) -> str:
     sft = "one SFT model for all seeds" if out.get("shared_sft") else "SFT per seed"
     lines = [f"seeds: {out['seeds']} ({sft}); RFT action space: {out['rft_action_space']}; eval: {out['eval_splits'] or out['eval_src']}",
-             "", "| model | subset | episodes/seed | success rate | progress rate | env steps | output errors |", "|---|---|---|---|---|---|---|"]
+             "", "| model | subset | episodes/seed | success rate | progress rate | env steps | output errors | invalid-action ratio | format reward |",
+             "|---|---|---|---|---|---|---|---|---|"]
     for model, subs in table.items():
         for sub, r in subs.items():
+            extra = " | ".join(f"{r[k]:.3f}" if k in r else "-" for k in ("invalid_action_ratio", "format_reward_mean"))
             lines.append(f"| {model} | {sub} | {r['episodes']} | {r['success_rate']:.3f} ± {r['success_rate_std']:.3f} | "
-                         f"{r['progress_rate']:.3f} ± {r['progress_rate_std']:.3f} | {r['env_steps']:.1f} | {r['planner_output_errors']:.1f} |")
+                         f"{r['progress_rate']:.3f} ± {r['progress_rate_std']:.3f} | {r['env_steps']:.1f} | {r['planner_output_errors']:.1f} | {extra} |")
+    overall = overall_rows(table)
+    if overall:
+        lines += ["", "All subsets pooled (episode-weighted):", "", "| model | episodes/seed | success rate | progress rate | output errors |", "|---|---|---|---|---|"]
+        for model, r in overall.items():
+            lines.append(f"| {model} | {r['episodes']} | {r['success_rate']:.3f} | {r['progress_rate']:.3f} | {r['planner_output_errors']:.1f} |")
     return "\n".join(lines)

@@ -1,0 +1,34 @@
+"""The miniature reproduction's results table: means and spreads over seeds per subset, and all subsets pooled."""
+
+import pytest
+
+from launch.repro import aggregate, markdown, overall_rows
+
+
+def _summ(success, progress, episodes=4, errors=1, fmt=0.4):
+    return {"episodes": episodes, "success_rate": success, "progress_rate": progress, "env_steps": 5.0, "planner_output_errors": errors,
+            "invalid_action_ratio": 0.5, "format_reward_mean": fmt}
+
+
+def test_seed_means_spreads_and_pooled_rates():
+    results = {"sft": {0: {"base": _summ(0.25, 0.5), "long": _summ(0.0, 0.1, episodes=2, errors=3)},
+                       1: {"base": _summ(0.75, 0.7), "long": _summ(0.5, 0.3, episodes=2, errors=1)}}}
+    table = aggregate(results)
+    base = table["sft"]["base"]
+    assert base["success_rate"] == pytest.approx(0.5) and base["success_rate_std"] == pytest.approx(0.25)
+    assert base["progress_rate"] == pytest.approx(0.6) and base["progress_rate_std"] == pytest.approx(0.1)
+    assert table["sft"]["long"]["planner_output_errors"] == pytest.approx(2.0) and base["episodes"] == 4
+    pooled = overall_rows(table)["sft"]
+    # 4 base episodes at mean success 0.5 and 2 long ones at 0.25, per seed
+    assert pooled["episodes"] == 6 and pooled["success_rate"] == pytest.approx((4 * 0.5 + 2 * 0.25) / 6)
+    assert pooled["planner_output_errors"] == pytest.approx(3.0)
+    md = markdown(table, {"seeds": [0, 1], "shared_sft": True, "rft_action_space": "eb_alfred", "eval_splits": "splits.json"})
+    assert "| sft | base | 4 | 0.500 ± 0.250 | 0.600 ± 0.100 | 5.0 | 1.0 | 0.500 | 0.400 |" in md
+    assert "| sft | 6 | 0.417 | " in md and "one SFT model for all seeds" in md
+
+
+def test_a_summary_without_format_metrics_still_renders():
+    s = _summ(0.0, 0.0)
+    del s["format_reward_mean"], s["invalid_action_ratio"]
+    md = markdown(aggregate({"expert": {0: {"base": s}}}), {"seeds": [0], "rft_action_space": "rft225", "eval_splits": None, "eval_src": "x"})
+    assert "| expert | base | 1 |" not in md and "| expert | base | 4 | 0.000 ± 0.000 | 0.000 ± 0.000 | 5.0 | 1.0 | - | - |" in md
