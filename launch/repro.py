@@ -162,6 +162,7 @@ def overall_rows(table: Dict[str, Dict[str, Dict[str, float]]]) -> Dict[str, Dic
     """Per model over all subsets: rates weighted by episodes, output errors summed (both per seed)."""
     rows = {}
     for model, subs in table.items():
+        subs = {k: v for k, v in subs.items() if k != "all"}  # the evaluation's own pooled row
         n = sum(r["episodes"] for r in subs.values())
         if len(subs) < 2 or not n:
             continue

@@ -11,8 +11,8 @@ def _summ(success, progress, episodes=4, errors=1, fmt=0.4):
 
 
 def test_seed_means_spreads_and_pooled_rates():
-    results = {"sft": {0: {"base": _summ(0.25, 0.5), "long": _summ(0.0, 0.1, episodes=2, errors=3)},
-                       1: {"base": _summ(0.75, 0.7), "long": _summ(0.5, 0.3, episodes=2, errors=1)}}}
+    results = {"sft": {0: {"base": _summ(0.25, 0.5), "long": _summ(0.0, 0.1, episodes=2, errors=3), "all": _summ(1 / 6, 0.37, episodes=6, errors=4)},
+                       1: {"base": _summ(0.75, 0.7), "long": _summ(0.5, 0.3, episodes=2, errors=1), "all": _summ(2 / 3, 0.57, episodes=6, errors=2)}}}
     table = aggregate(results)
     base = table["sft"]["base"]
     assert base["success_rate"] == pytest.approx(0.5) and base["success_rate_std"] == pytest.approx(0.25)
