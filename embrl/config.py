@@ -280,6 +280,9 @@ class ReproConfig:
     # trajectories for SFT->SFT and SFT->RFT (default: the part of data.src alternated away from SFT); with
     # sft_model, point this at trajectories that SFT did not train on
     extra_src: Optional[str] = None
+    # rerun into the same out_dir and keep the stages that finished (SFT->SFT model, final RFT checkpoint at
+    # rft.max_steps, evaluation summaries); delete a stage's directory to redo it
+    reuse: bool = False
 
 
 @dataclass

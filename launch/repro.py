@@ -38,6 +38,13 @@ def _with(cfg: EmbrlConfig, **kv) -> EmbrlConfig:
     return c
 
 
+def _finished_rft(root: str, max_steps: int):
+    from embrl.checkpoint import list_complete
+
+    done = [path for step, path in list_complete(root) if step == max_steps]
+    return done[-1] if done else None
+
+
 def _take(src: str, dst: str, n: int) -> str:
     with open(src) as f:
         rows = [line for line in f if line.strip()][:n]
@@ -102,8 +109,10 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
             shared = (base, sft)
             timings["sft"] = timings.get("sft", 0) + time.time() - t
         t = time.time()
-        sft_sft = run_sft(_with(cfg, model__path=sft, sft__dataset=os.path.join(data, "extra_rows"), sft__output_dir=os.path.join(sd, "sft_sft"),
-                                sft__seed=seed, sft__warmup_ratio=0.0), progress=False)["model"]
+        sft_sft = os.path.join(sd, "sft_sft", "model")
+        if not (R.reuse and os.path.isfile(os.path.join(sft_sft, "config.json"))):
+            sft_sft = run_sft(_with(cfg, model__path=sft, sft__dataset=os.path.join(data, "extra_rows"), sft__output_dir=os.path.join(sd, "sft_sft"),
+                                    sft__seed=seed, sft__warmup_ratio=0.0), progress=False)["model"]
         timings["sft_sft"] = timings.get("sft_sft", 0) + time.time() - t
         t = time.time()
         space = R.rft_action_space
@@ -111,8 +120,8 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
                         data__dataset_dir=os.path.join(data, f"rft_{space}"), data__action_space=space,
                         data__prompt_template="rft" if space == "rft225" else "eb_alfred", logging__output_dir=os.path.join(sd, "rft"),
                         rft__seed=seed, rollout__seed=1234 + seed, learner__seed=seed, checkpoint__save_dir=os.path.join(sd, "rft", "checkpoints"))
-        summary = run_training(rft_cfg)
-        rft = os.path.join(summary["checkpoint"], "model")
+        done = _finished_rft(os.path.join(sd, "rft", "checkpoints"), cfg.rft.max_steps) if R.reuse else None
+        rft = os.path.join(done or run_training(rft_cfg)["checkpoint"], "model")
         rft_logs.append(os.path.join(sd, "rft"))
         timings["rft"] = timings.get("rft", 0) + time.time() - t
         t = time.time()
@@ -123,6 +132,11 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
                 continue
             ecfg = _with(cfg, model__path=path, eval__policy="model", eval__src=R.eval_src, eval__splits=R.eval_splits,
                          eval__max_episodes=R.eval_episodes_per_subset, eval__out=os.path.join(sd, "eval", name), eval__seed=seed)
+            prior = os.path.join(ecfg.eval.out, "summary.json")
+            if R.reuse and os.path.isfile(prior):
+                with open(prior) as f:
+                    results.setdefault(name, {})[seed] = json.load(f)["summary"]
+                continue
             results.setdefault(name, {})[seed] = evaluate(ecfg)["summary"]
         timings["eval"] = timings.get("eval", 0) + time.time() - t
     table = aggregate(results)

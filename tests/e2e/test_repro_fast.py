@@ -69,3 +69,16 @@ def test_repro_from_a_pretrained_sft_shares_it_across_seeds(tmp_path):
     for name in ("sft_sft", "sft_rft"):
         assert all((out / f"seed{s}" / "eval" / name / "summary.json").is_file() for s in (0, 1))
     assert all((out / f"seed{s}" / "rft" / "metrics.jsonl").is_file() for s in (0, 1))
+    # rerun with repro.reuse after seed 1's RFT was lost: only that RFT and its evaluation run again
+    import shutil
+
+    shutil.rmtree(out / "seed1" / "rft")
+    shutil.rmtree(out / "seed1" / "eval" / "sft_rft")
+    kept = {p: p.stat().st_mtime for p in out.glob("seed*/eval/*/summary.json")}
+    p2 = subprocess.run(p.args + ["repro.reuse=true"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert p2.returncode == 0, p2.stderr[-3000:]
+    assert all(path.stat().st_mtime == t for path, t in kept.items())  # those evaluations were read back, not redone
+    assert (out / "seed1" / "eval" / "sft_rft" / "summary.json").is_file() and (out / "seed1" / "rft" / "metrics.jsonl").is_file()
+    again = json.loads((out / "results.json").read_text())
+    assert again["per_seed"]["sft_sft"] == res["per_seed"]["sft_sft"] and again["per_seed"]["base"] == res["per_seed"]["base"]
+    assert len([x for x in (out / "seed0" / "rft" / "metrics.jsonl").read_text().splitlines() if x.strip()]) == 1  # seed 0's RFT ran once
