@@ -10,11 +10,12 @@ from typing import Dict, List, Optional, Tuple
 PANELS = [
     ("total reward", ["train/reward"]),
     ("accuracy reward", ["train/accuracy_rewards", "train/accuracy_rewards_original"]),
-    ("format reward", ["train/format_rewards"]),
+    ("format reward", ["train/format_rewards", "train/format_rewards_original"]),
     ("response length", ["train/response_length"]),
     ("filter pass rate", ["filter/pass_rate"]),
 ]
-LABELS = {"train/accuracy_rewards": "filtered (trained)", "train/accuracy_rewards_original": "original (all generated)"}
+LABELS = {"train/accuracy_rewards": "filtered (trained)", "train/accuracy_rewards_original": "original (all generated)",
+          "train/format_rewards": "filtered (trained)", "train/format_rewards_original": "original (all generated)"}
 
 
 def read_series(logdir: str) -> Dict[str, List[Tuple[int, float]]]:
