@@ -332,12 +332,9 @@ class RFTDriver:
         m = {
             "train/reward": mean([s.reward for s in trained]),
             "train/accuracy_rewards": mean([s.accuracy_reward for s in trained]),
-            "train/accuracy_rewards_original": mean(stats.get("accuracy_original", [])),
             "train/format_rewards": mean([s.format_reward for s in trained]),
             "train/response_length": mean([len(s.response_ids) for s in trained]),
             "train/total_length": mean([len(s.prompt_ids) + len(s.response_ids) for s in trained]),
-            "train/reward_original": mean(stats.get("reward", [])),
-            "train/format_rewards_original": mean(stats.get("format_reward", [])),
             "train/policy_loss": train_stats.get("policy_loss", 0.0),
             "train/kl": train_stats.get("kl", 0.0),
             "train/actor_lr": train_stats.get("actor_lr", 0.0),
@@ -349,10 +346,8 @@ class RFTDriver:
             "train/grad_norm": train_stats.get("grad_norm", 0.0),
             "train/is_weight_mean": train_stats.get("is_weight_mean", 1.0),
             "train/is_capped_fraction": train_stats.get("is_capped_fraction", 0.0),
-            "filter/pass_rate": kept / scored if scored else 0.0,
             "filter/groups_scored": scored,
             "filter/groups_kept": kept,
-            "filter/generated_per_trained": (sum(len(r["stats"]["reward"]) for r in results) / len(trained)) if trained else 0.0,
             "filter/generation_rounds": gen["rounds"],
             "filter/prompts_skipped": gen["prompts_skipped"],
             "rollout/policy_version": self.version,
@@ -371,11 +366,12 @@ class RFTDriver:
         }
         m.update({f"buffer/{k}": v for k, v in GroupBuffer.staleness(groups, self.version - 1).items()})
         m.update({f"reasons/{k}": v for k, v in reasons.items()})
-        if not scored:
-            # the step trained on groups left in the buffer and generated nothing: a mean over no samples is not 0
-            for k in ("train/accuracy_rewards_original", "train/reward_original", "train/format_rewards_original", "filter/pass_rate",
-                      "filter/generated_per_trained"):
-                del m[k]
+        if scored:  # a step served from the buffer alone generated nothing: no mean over generated samples
+            m.update({"train/accuracy_rewards_original": mean(stats.get("accuracy_original", [])),
+                      "train/reward_original": mean(stats.get("reward", [])),
+                      "train/format_rewards_original": mean(stats.get("format_reward", [])),
+                      "filter/pass_rate": kept / scored,
+                      "filter/generated_per_trained": (sum(len(r["stats"]["reward"]) for r in results) / len(trained)) if trained else 0.0})
         return m
 
     # ------------------------------------------------------------------ checkpoints

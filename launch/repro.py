@@ -45,6 +45,11 @@ def _finished_rft(root: str, max_steps: int):
     return done[-1] if done else None
 
 
+def _count_rows(path: str) -> int:
+    with open(path) as f:
+        return sum(1 for line in f if line.strip())
+
+
 def _take(src: str, dst: str, n: int) -> str:
     with open(src) as f:
         rows = [line for line in f if line.strip()][:n]
@@ -96,18 +101,16 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
     timings: Dict[str, float] = {}
     rft_logs = []
     shared = None
+    one_sft = R.shared_sft or R.sft_model is not None  # one base + SFT model for every seed
     for seed in R.seeds:
         sd = os.path.join(root, f"seed{seed}")
         t = time.time()
         if shared is None and R.sft_model is not None:
-            base = R.base_model or _build_base(cfg, os.path.join(sd, "base"), seed)
-            shared = (base, R.sft_model)
-        if (R.shared_sft or R.sft_model is not None) and shared is not None:
-            base, sft = shared
-        else:
-            base, sft = _base_and_sft(cfg, R, data, sd, seed)
-            shared = (base, sft)
+            shared = (R.base_model or _build_base(cfg, os.path.join(sd, "base"), seed), R.sft_model)
+        elif shared is None or not one_sft:
+            shared = _base_and_sft(cfg, R, data, sd, seed)
             timings["sft"] = timings.get("sft", 0) + time.time() - t
+        base, sft = shared
         t = time.time()
         sft_sft = os.path.join(sd, "sft_sft", "model")
         if not (R.reuse and os.path.isfile(os.path.join(sft_sft, "config.json"))):
@@ -127,7 +130,7 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
         t = time.time()
         for name, path in (("base", base), ("sft", sft), ("sft_sft", sft_sft), ("sft_rft", rft)):
             # greedy decoding of one shared model on the same episodes gives the same records for every seed
-            if name in ("base", "sft") and seed != R.seeds[0] and cfg.eval.temperature == 0 and (R.shared_sft or R.sft_model):
+            if name in ("base", "sft") and seed != R.seeds[0] and cfg.eval.temperature == 0 and one_sft:
                 results[name][seed] = results[name][R.seeds[0]]
                 continue
             ecfg = _with(cfg, model__path=path, eval__policy="model", eval__src=R.eval_src, eval__splits=R.eval_splits,
@@ -142,9 +145,9 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
     table = aggregate(results)
     out = {"models": table, "seeds": list(R.seeds), "per_seed": results, "timings_s": timings, "wall_s": time.time() - t0,
            "rft_action_space": R.rft_action_space, "eval_src": R.eval_src, "eval_splits": R.eval_splits,
-           "shared_sft": R.shared_sft or R.sft_model is not None, "warmup_epochs": R.warmup_epochs,
+           "shared_sft": one_sft, "warmup_epochs": R.warmup_epochs,
            "sft_model": R.sft_model, "base_model": R.base_model, "extra_src": R.extra_src,
-           "extra_trajectories": sum(1 for _ in open(srcs["extra"]))}
+           "extra_trajectories": _count_rows(srcs["extra"])}
     with open(os.path.join(root, "results.json"), "w") as f:
         json.dump(out, f, indent=2)
     with open(os.path.join(root, "results.md"), "w") as f:
@@ -172,19 +175,6 @@ def aggregate(results: Dict[str, Dict[int, Any]]) -> Dict[str, Dict[str, Dict[st
     return table
 
 
-def overall_rows(table: Dict[str, Dict[str, Dict[str, float]]]) -> Dict[str, Dict[str, float]]:
-    """Per model over all subsets: rates weighted by episodes, output errors summed (both per seed)."""
-    rows = {}
-    for model, subs in table.items():
-        subs = {k: v for k, v in subs.items() if k != "all"}  # the evaluation's own pooled row
-        n = sum(r["episodes"] for r in subs.values())
-        if len(subs) < 2 or not n:
-            continue
-        rows[model] = {"episodes": n, "planner_output_errors": sum(r["planner_output_errors"] for r in subs.values()),
-                       **{k: sum(r[k] * r["episodes"] for r in subs.values()) / n for k in ("success_rate", "progress_rate")}}
-    return rows
-
-
 def markdown(table, out) -> str:
     sft = "one SFT model for all seeds" if out.get("shared_sft") else "SFT per seed"
     lines = [f"seeds: {out['seeds']} ({sft}); RFT action space: {out['rft_action_space']}; eval: {out['eval_splits'] or out['eval_src']}",
@@ -195,9 +185,4 @@ def markdown(table, out) -> str:
             extra = " | ".join(f"{r[k]:.3f}" if k in r else "-" for k in ("invalid_action_ratio", "format_reward_mean"))
             lines.append(f"| {model} | {sub} | {r['episodes']} | {r['success_rate']:.3f} ± {r['success_rate_std']:.3f} | "
                          f"{r['progress_rate']:.3f} ± {r['progress_rate_std']:.3f} | {r['env_steps']:.1f} | {r['planner_output_errors']:.1f} | {extra} |")
-    overall = overall_rows(table)
-    if overall:
-        lines += ["", "All subsets pooled (episode-weighted):", "", "| model | episodes/seed | success rate | progress rate | output errors |", "|---|---|---|---|---|"]
-        for model, r in overall.items():
-            lines.append(f"| {model} | {r['episodes']} | {r['success_rate']:.3f} | {r['progress_rate']:.3f} | {r['planner_output_errors']:.1f} |")
     return "\n".join(lines)

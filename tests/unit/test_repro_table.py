@@ -1,8 +1,9 @@
-"""The miniature reproduction's results table: means and spreads over seeds per subset, and all subsets pooled."""
+"""The miniature reproduction's results table: means and spreads over seeds per subset (the evaluation's own
+pooled "all" row included)."""
 
 import pytest
 
-from launch.repro import aggregate, markdown, overall_rows
+from launch.repro import aggregate, markdown
 
 
 def _summ(success, progress, episodes=4, errors=1, fmt=0.4):
@@ -18,13 +19,12 @@ def test_seed_means_spreads_and_pooled_rates():
     assert base["success_rate"] == pytest.approx(0.5) and base["success_rate_std"] == pytest.approx(0.25)
     assert base["progress_rate"] == pytest.approx(0.6) and base["progress_rate_std"] == pytest.approx(0.1)
     assert table["sft"]["long"]["planner_output_errors"] == pytest.approx(2.0) and base["episodes"] == 4
-    pooled = overall_rows(table)["sft"]
-    # 4 base episodes at mean success 0.5 and 2 long ones at 0.25, per seed
-    assert pooled["episodes"] == 6 and pooled["success_rate"] == pytest.approx((4 * 0.5 + 2 * 0.25) / 6)
-    assert pooled["planner_output_errors"] == pytest.approx(3.0)
+    pooled = table["sft"]["all"]
+    assert pooled["episodes"] == 6 and pooled["success_rate"] == pytest.approx((1 / 6 + 2 / 3) / 2)
+    assert pooled["success_rate_std"] == pytest.approx(0.25) and pooled["planner_output_errors"] == pytest.approx(3.0)
     md = markdown(table, {"seeds": [0, 1], "shared_sft": True, "rft_action_space": "eb_alfred", "eval_splits": "splits.json"})
     assert "| sft | base | 4 | 0.500 ± 0.250 | 0.600 ± 0.100 | 5.0 | 1.0 | 0.500 | 0.400 |" in md
-    assert "| sft | 6 | 0.417 | " in md and "one SFT model for all seeds" in md
+    assert "| sft | all | 6 | 0.417 ± 0.250 | " in md and "one SFT model for all seeds" in md
 
 
 def test_a_summary_without_format_metrics_still_renders():
