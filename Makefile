@@ -10,7 +10,7 @@ export VLLM_CPU_KVCACHE_SPACE = 1
 export RAY_USAGE_STATS_ENABLED = 0
 export TOKENIZERS_PARALLELISM = false
 
-.PHONY: setup test test-fast dry-run lint bench repro-mini clean
+.PHONY: setup test test-fast dry-run lint bench repro-mini repro-fast clean
 
 setup: $(STAMP)
 
@@ -50,3 +50,7 @@ clean:
 
 repro-mini: setup
 	$(BIN)/embrl repro mini
+
+# the same pipeline in about 3 minutes (configs/repro_fast.yaml; the e2e test runs it)
+repro-fast: setup
+	$(BIN)/embrl repro mini --config configs/repro_fast.yaml

@@ -14,19 +14,15 @@ pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
 
 def test_repro_mini_fast_variant(tmp_path):
+    """configs/repro_fast.yaml end to end; its RFT stage must raise the training reward above where it started."""
     out = tmp_path / "repro"
     env = dict(os.environ, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", DS_ACCELERATOR="cpu")
-    p = subprocess.run([sys.executable, "-m", "launch.cli", "repro", "mini", f"repro.out_dir={out}", "repro.seeds=[0]", "repro.sft_trajectories=6",
-                        "repro.extra_trajectories=6", "repro.rft_action_space=eb_alfred", "sft.num_train_epochs=2", "sft.per_device_batch_size=2",
-                        "rft.max_steps=2", "rft.rollout_batch_size=2", "rft.train_batch_size=8", "rollout.generate_max_len=24",
-                        "repro.eval_episodes_per_subset=2", "eval.max_new_tokens=24", "model.tiny.hidden_size=64", "model.tiny.num_attention_heads=2",
-                        "model.tiny.num_key_value_heads=1", "model.tiny.intermediate_size=128", "model.tiny.num_hidden_layers=1", "filter.enabled=false",
-                        "repro.warmup_epochs=1", "sft.group_by_prompt=true"],
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "repro", "mini", "--config", "configs/repro_fast.yaml", f"repro.out_dir={out}"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert p.returncode == 0, p.stderr[-3000:]
     res = json.loads((out / "results.json").read_text())
     assert set(res["models"]) == {"base", "sft", "sft_sft", "sft_rft"}
-    assert res["warmup_epochs"] == 1 and res["shared_sft"] is False and "(SFT per seed)" in (out / "results.md").read_text()
+    assert res["warmup_epochs"] == 40 and res["shared_sft"] is False and "(SFT per seed)" in (out / "results.md").read_text()
     # the short-context warm-up ran on the prompts' tails and SFT started from it
     warm = [json.loads(x) for x in (out / "seed0" / "sft_warmup" / "metrics.jsonl").read_text().splitlines()]
     full = [json.loads(x) for x in (out / "seed0" / "sft" / "metrics.jsonl").read_text().splitlines()]
@@ -37,7 +33,12 @@ def test_repro_mini_fast_variant(tmp_path):
         assert subsets["base"]["episodes"] == len(recs) == 2
     assert (out / "rft_curves.png").stat().st_size > 10_000 and "| sft_rft | base |" in (out / "results.md").read_text()
     rft = [json.loads(x) for x in (out / "seed0" / "rft" / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in rft] == [1, 2] and all("train/accuracy_rewards_original" in r for r in rft)
+    assert [r["step"] for r in rft] == list(range(1, 21)) and all("train/accuracy_rewards_original" in r for r in rft)
+    # GRPO with the real reward learns: the last 5 steps' mean reward is above the first 5 steps' (measured on 2 cores
+    # for seeds 0, 1, 2: about 0.12 -> 0.24); the 8 prompts recur every 2 steps, so both windows see the same prompts
+    first, last = (sum(r["train/reward"] for r in part) / 5 for part in (rft[:5], rft[-5:]))
+    assert last > first + 0.05, [round(r["train/reward"], 3) for r in rft]
+    assert sum(r["train/format_rewards"] for r in rft[-5:]) > sum(r["train/format_rewards"] for r in rft[:5])
 
 
 def test_repro_from_a_pretrained_sft_shares_it_across_seeds(tmp_path):
