@@ -13,10 +13,13 @@ import json
 import torch
 
 
-def score_policy(model_path: str, rows, action_map, samples: int, max_new_tokens: int, temperature: float, seed: int) -> dict:
+def score_policy(model_path: str, rows, action_map, samples: int, max_new_tokens: int, temperature: float, seed: int,
+                 curve: str = "progressive") -> dict:
     from transformers import AutoModelForCausalLM, AutoTokenizer
 
-    from embrl.reward import score_response
+    from embrl.reward import RewardRules, score_response
+
+    rules = RewardRules(accuracy_curve=curve)
 
     torch.manual_seed(seed)
     tok = AutoTokenizer.from_pretrained(model_path)
@@ -30,7 +33,7 @@ def score_policy(model_path: str, rows, action_map, samples: int, max_new_tokens
             out = model.generate(ids.repeat(samples, 1), max_new_tokens=max_new_tokens, do_sample=True, temperature=temperature,
                                  top_p=1.0, top_k=0, pad_token_id=tok.pad_token_id)
         for o in out:
-            s = score_response(tok.decode(o[ids.shape[1]:], skip_special_tokens=True), row["label"], action_map)
+            s = score_response(tok.decode(o[ids.shape[1]:], skip_special_tokens=True), row["label"], action_map, rules)
             fmt, acc, n = fmt + s.format_reward, acc + s.accuracy_reward, n + 1
             parsed += s.reason != "parse_error"
     return {"model": model_path, "samples": n, "format": fmt / n, "accuracy": acc / n, "reward": (fmt + acc) / n, "parsed": parsed / n}
@@ -49,6 +52,7 @@ def main() -> None:
     ap.add_argument("--temperature", type=float, default=1.0)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--accuracy-curve", default="progressive", choices=("progressive", "linear"))
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
     rows = load_rft_dataset(a.dataset).to_list()[: a.prompts]
