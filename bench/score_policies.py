@@ -17,15 +17,22 @@ import json
 import torch
 
 
+def requests_for(rows, samples: int, seed: int):
+    """One group per prompt, seeded by (seed, prompt) alone: every policy draws with the same seeds."""
+    from embrl.rollout.types import PromptRequest, request_seed
+
+    return [PromptRequest((0, i), row["id"], row["message"], list(row["label"]), samples, request_seed(seed, row["id"], 0, 0))
+            for i, row in enumerate(rows)]
+
+
 def score_policy(model_path: str, rows, cfg, samples: int, seed: int) -> dict:
     from embrl.reward_filter import GroupScorer
     from embrl.rollout.hf import HFBackend
-    from embrl.rollout.types import PromptRequest, SamplingParams, request_seed
+    from embrl.rollout.types import SamplingParams
 
     r = cfg.rollout
-    requests = [PromptRequest((0, i), row["id"], row["message"], list(row["label"]), samples, request_seed(seed, row["id"], 0, 0))
-                for i, row in enumerate(rows)]
-    groups = HFBackend(model_path, cfg.model).generate(requests, SamplingParams(r.temperature, r.top_p, r.top_k, r.generate_max_len), 0)
+    params = SamplingParams(r.temperature, r.top_p, r.top_k, r.generate_max_len)
+    groups = HFBackend(model_path, cfg.model).generate(requests_for(rows, samples, seed), params, 0)
     scored = GroupScorer(cfg).process(groups)
     stats = scored.sample_stats()
     n = len(stats["reward"])
