@@ -48,8 +48,14 @@ bench: setup
 clean:
 	rm -rf runs .pytest_cache
 
+# EB-ALFRED's six subsets (EmbodiedBench's, not shipped: their license is unclear) when ../shared is beside the clone,
+# else the shipped valid_seen subset; ARGS takes more key=value overrides
+EB_SPLITS    ?= ../shared/data/embodiedbench/eb_alfred_splits.json
+ALFRED_VALID ?= ../shared/data/alfred/alfred_valid_seen.jsonl
+REPRO_EVAL   := $(if $(and $(wildcard $(EB_SPLITS)),$(wildcard $(ALFRED_VALID))),repro.eval_splits=$(EB_SPLITS) repro.eval_src=$(ALFRED_VALID))
 repro-mini: setup
-	$(BIN)/embrl repro mini
+	@echo "repro-mini: evaluating on $(if $(REPRO_EVAL),EB-ALFRED's six subsets ($(EB_SPLITS)),the shipped valid_seen subset ($(EB_SPLITS) not found))"
+	$(BIN)/embrl repro mini $(REPRO_EVAL) $(ARGS)
 
 # the same pipeline in about 3 minutes (configs/repro_fast.yaml; the e2e test runs it)
 repro-fast: setup

@@ -5,7 +5,7 @@ this puts every policy on the same prompts.
 
     python bench/score_policies.py --dataset runs/data/rft_waste --prompts 48 MODEL [MODEL ...] [key=value ...]
 
-key=value overrides the config (`--config`, default configs/repro_mini.yaml), e.g. reward.accuracy_curve=linear,
+key=value overrides the config (`--config`, default configs/cpu_planner.yaml), e.g. reward.accuracy_curve=linear,
 rollout.temperature=1.0, rollout.generate_max_len=160.
 """
 
@@ -47,7 +47,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("args", nargs="+", help="model paths, then key=value config overrides")
     ap.add_argument("--dataset", required=True, help="an RFT dataset directory (a run's data.dataset_dir)")
-    ap.add_argument("--config", default="configs/repro_mini.yaml")
+    ap.add_argument("--config", default="configs/cpu_planner.yaml")
     ap.add_argument("--prompts", type=int, default=48, help="the first N prompts (data.max_samples of the run)")
     ap.add_argument("--samples", type=int, default=4)
     ap.add_argument("--seed", type=int, default=0)
