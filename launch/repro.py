@@ -69,7 +69,10 @@ def _build_base(cfg: EmbrlConfig, out: str, seed: int) -> str:
 def _base_and_sft(cfg: EmbrlConfig, R: Any, data: str, sd: str, seed: int):
     from embrl.sft import run_sft
 
-    base = _build_base(cfg, os.path.join(sd, "base"), seed)
+    base, sft = os.path.join(sd, "base"), os.path.join(sd, "sft", "model")
+    if R.reuse and all(os.path.isfile(os.path.join(p, "config.json")) for p in (base, sft)):
+        return base, sft  # the per-seed SFT of an earlier run into the same out_dir
+    base = _build_base(cfg, base, seed)
     start = base
     if R.warmup_epochs > 0:
         start = run_sft(_with(cfg, model__path=base, sft__dataset=os.path.join(data, "sft_rows"), sft__output_dir=os.path.join(sd, "sft_warmup"),
@@ -81,7 +84,7 @@ def _base_and_sft(cfg: EmbrlConfig, R: Any, data: str, sd: str, seed: int):
 
 
 def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
-    from actors.driver import run_training
+    from actors.driver import FilterStarvation, run_training
     from embrl.data.sft_expert import build_sft_expert
     from embrl.evaluation.runner import evaluate
     from embrl.plot import plot
@@ -99,7 +102,7 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
     build_sft_expert(srcs["extra"], os.path.join(data, "extra_rows"), cfg, progress=False)
     results: Dict[str, Dict[int, Any]] = {}
     timings: Dict[str, float] = {}
-    rft_logs = []
+    rft_logs, rft_labels, starved = [], [], {}
     shared = None
     one_sft = R.shared_sft or R.sft_model is not None  # one base + SFT model for every seed
     for seed in R.seeds:
@@ -124,11 +127,23 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
                         data__prompt_template="rft" if space == "rft225" else "eb_alfred", logging__output_dir=os.path.join(sd, "rft"),
                         rft__seed=seed, rollout__seed=1234 + seed, learner__seed=seed, checkpoint__save_dir=os.path.join(sd, "rft", "checkpoints"))
         done = _finished_rft(os.path.join(sd, "rft", "checkpoints"), cfg.rft.max_steps) if R.reuse else None
-        rft = os.path.join(done or run_training(rft_cfg)["checkpoint"], "model")
-        rft_logs.append(os.path.join(sd, "rft"))
+        rft = None
+        try:
+            rft = os.path.join(done or run_training(rft_cfg)["checkpoint"], "model")
+        except FilterStarvation as e:
+            # one seed's policy giving the filter nothing is a result of the comparison, not a reason to lose the others
+            logged = os.path.join(sd, "rft", "metrics.jsonl")
+            step = (_count_rows(logged) if os.path.isfile(logged) else 0) + 1
+            starved[seed] = {"step": step, "error": str(e)}
+            print(f"repro: seed {seed}: SFT->RFT starved at step {step}, so this seed has no SFT->RFT model: {e}", flush=True)
+        if rft is not None or starved[seed]["step"] > 1:
+            rft_logs.append(os.path.join(sd, "rft"))
+            rft_labels.append(f"seed {seed}" + (" (starved)" if rft is None else ""))
         timings["rft"] = timings.get("rft", 0) + time.time() - t
         t = time.time()
         for name, path in (("base", base), ("sft", sft), ("sft_sft", sft_sft), ("sft_rft", rft)):
+            if path is None:
+                continue
             # greedy decoding of one shared model on the same episodes gives the same records for every seed
             if name in ("base", "sft") and seed != R.seeds[0] and cfg.eval.temperature == 0 and one_sft:
                 results[name][seed] = results[name][R.seeds[0]]
@@ -147,12 +162,13 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
            "rft_action_space": R.rft_action_space, "eval_src": R.eval_src, "eval_splits": R.eval_splits,
            "shared_sft": one_sft, "warmup_epochs": R.warmup_epochs,
            "sft_model": R.sft_model, "base_model": R.base_model, "extra_src": R.extra_src,
-           "extra_trajectories": _count_rows(srcs["extra"])}
+           "extra_trajectories": _count_rows(srcs["extra"]), "starved": starved}
     with open(os.path.join(root, "results.json"), "w") as f:
         json.dump(out, f, indent=2)
     with open(os.path.join(root, "results.md"), "w") as f:
         f.write(markdown(table, out) + "\n")
-    plot(rft_logs, os.path.join(root, "rft_curves.png"), labels=[f"seed {s}" for s in R.seeds])
+    if rft_logs:
+        plot(rft_logs, os.path.join(root, "rft_curves.png"), labels=rft_labels)
     print(markdown(table, out))
     return out
 
@@ -178,6 +194,8 @@ def aggregate(results: Dict[str, Dict[int, Any]]) -> Dict[str, Dict[str, Dict[st
 def markdown(table, out) -> str:
     sft = "one SFT model for all seeds" if out.get("shared_sft") else "SFT per seed"
     lines = [f"seeds: {out['seeds']} ({sft}); RFT action space: {out['rft_action_space']}; eval: {out['eval_splits'] or out['eval_src']}",
+             *(["SFT->RFT starved (FilterStarvation, no model; its row averages the other seeds) in "
+                + ", ".join(f"seed {s} at step {v['step']}" for s, v in out["starved"].items())] if out.get("starved") else []),
              "", "| model | subset | episodes/seed | success rate | progress rate | env steps | output errors | invalid-action ratio | format reward |",
              "|---|---|---|---|---|---|---|---|---|"]
     for model, subs in table.items():

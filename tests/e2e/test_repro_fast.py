@@ -83,3 +83,26 @@ def test_repro_from_a_pretrained_sft_shares_it_across_seeds(tmp_path):
     again = json.loads((out / "results.json").read_text())
     assert again["per_seed"]["sft_sft"] == res["per_seed"]["sft_sft"] and again["per_seed"]["base"] == res["per_seed"]["base"]
     assert len([x for x in (out / "seed0" / "rft" / "metrics.jsonl").read_text().splitlines() if x.strip()]) == 1  # seed 0's RFT ran once
+
+
+def test_a_seed_whose_filter_starves_is_reported_and_the_others_go_on(tmp_path):
+    """A random-weight "SFT" model earns no accuracy, so the accuracy filter keeps no group and RFT raises
+    FilterStarvation: the repro records it for that seed, still evaluates base, SFT and SFT->SFT, writes the table
+    and exits 0."""
+    from embrl.config import load_config
+    from embrl.models.tiny import build_tiny_model
+
+    cfg = load_config(os.path.join(ROOT, "configs", "repro_mini.yaml"), ["model.tiny.hidden_size=64", "model.tiny.num_hidden_layers=1"])
+    base = build_tiny_model("qwen2", str(tmp_path / "base"), cfg.model.tiny, corpus_src=os.path.join(ROOT, cfg.data.src))
+    out = tmp_path / "repro"
+    env = dict(os.environ, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", DS_ACCELERATOR="cpu")
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "repro", "mini", f"repro.out_dir={out}", "repro.seeds=[0]", f"repro.base_model={base}",
+                        f"repro.sft_model={base}", "repro.extra_trajectories=2", "sft.num_train_epochs=1", "rft.max_steps=2",
+                        "rft.max_generation_rounds=2", "rollout.generate_max_len=16", "repro.eval_episodes_per_subset=1", "eval.max_new_tokens=16"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads((out / "results.json").read_text())
+    assert res["starved"]["0"]["step"] == 1 and "kept 0 of 8 prompt groups in 2 generation rounds" in res["starved"]["0"]["error"]
+    assert set(res["models"]) == {"base", "sft", "sft_sft"} and not (out / "seed0" / "eval" / "sft_rft").exists()
+    assert "SFT->RFT starved (FilterStarvation, no model; its row averages the other seeds) in seed 0 at step 1" in (out / "results.md").read_text()
+    assert "seed 0: SFT->RFT starved at step 1" in p.stdout

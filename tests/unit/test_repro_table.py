@@ -1,6 +1,8 @@
 """The miniature reproduction's results table: means and spreads over seeds per subset (the evaluation's own
 pooled "all" row included)."""
 
+import os
+
 import pytest
 
 from launch.repro import aggregate, markdown
@@ -32,3 +34,38 @@ def test_a_summary_without_format_metrics_still_renders():
     del s["format_reward_mean"], s["invalid_action_ratio"]
     md = markdown(aggregate({"expert": {0: {"base": s}}}), {"seeds": [0], "rft_action_space": "rft225", "eval_splits": None, "eval_src": "x"})
     assert "| expert | base | 1 |" not in md and "| expert | base | 4 | 0.000 ± 0.000 | 0.000 ± 0.000 | 5.0 | 1.0 | - | - |" in md
+
+
+def test_reuse_keeps_a_seeds_finished_base_and_sft(tmp_path, monkeypatch):
+    """repro.reuse: a per-seed base and SFT model already in the out_dir are not trained again; without reuse, or
+    with the SFT model missing, they are."""
+    import embrl.sft
+    import launch.repro as repro
+    from embrl.config import load_config
+
+    cfg = load_config(None, [])
+    calls = []
+
+    def fake_build(cfg, out, seed):
+        calls.append(("base", out))
+        os.makedirs(out, exist_ok=True)
+        open(os.path.join(out, "config.json"), "w").close()
+        return out
+
+    def fake_sft(cfg, progress=False):
+        out = os.path.join(cfg.sft.output_dir, "model")
+        calls.append(("sft", out))
+        os.makedirs(out, exist_ok=True)
+        open(os.path.join(out, "config.json"), "w").close()
+        return {"model": out}
+
+    monkeypatch.setattr(repro, "_build_base", fake_build)
+    monkeypatch.setattr(embrl.sft, "run_sft", fake_sft)
+    sd = str(tmp_path / "seed0")
+    first = repro._base_and_sft(cfg, cfg.repro, str(tmp_path / "data"), sd, 0)
+    assert [c[0] for c in calls] == ["base", "sft"]
+    cfg.repro.reuse = True
+    assert repro._base_and_sft(cfg, cfg.repro, str(tmp_path / "data"), sd, 0) == first and len(calls) == 2
+    os.remove(os.path.join(sd, "sft", "model", "config.json"))
+    repro._base_and_sft(cfg, cfg.repro, str(tmp_path / "data"), sd, 0)
+    assert [c[0] for c in calls] == ["base", "sft", "base", "sft"]
