@@ -31,7 +31,9 @@ from embrl.rollout.types import Group, PromptRequest
 
 
 class FilterStarvation(RuntimeError):
-    pass
+    def __init__(self, message: str, step: Optional[int] = None):
+        super().__init__(message)
+        self.step = step  # the step that found nothing to train on
 
 
 def prepare_inputs(cfg: EmbrlConfig) -> str:
@@ -240,7 +242,7 @@ class RFTDriver:
                 f"the accuracy filter kept 0 of {scored} prompt groups in {gen['rounds']} generation rounds "
                 f"('rft.max_generation_rounds'={cfg.rft.max_generation_rounds}); training is starved. Widen "
                 f"'filter.lower'/'filter.upper' (now {cfg.filter.lower}/{cfg.filter.upper}), change 'filter.metric', "
-                f"start from a better policy (SFT), or set filter.enabled=false")
+                f"start from a better policy (SFT), or set filter.enabled=false", step=self.step + 1)
         if cfg.rft.async_rollout and self.step + 1 < self.total_steps:  # also when stopping: the checkpoint keeps it
             self._start_prefetch()
         samples = [s for g in groups for s in g.samples]

@@ -45,6 +45,10 @@ def _finished_rft(root: str, max_steps: int):
     return done[-1] if done else None
 
 
+def _saved_model(path: str) -> bool:
+    return os.path.isfile(os.path.join(path, "config.json"))
+
+
 def _count_rows(path: str) -> int:
     with open(path) as f:
         return sum(1 for line in f if line.strip())
@@ -70,7 +74,7 @@ def _base_and_sft(cfg: EmbrlConfig, R: Any, data: str, sd: str, seed: int):
     from embrl.sft import run_sft
 
     base, sft = os.path.join(sd, "base"), os.path.join(sd, "sft", "model")
-    if R.reuse and all(os.path.isfile(os.path.join(p, "config.json")) for p in (base, sft)):
+    if R.reuse and _saved_model(base) and _saved_model(sft):
         return base, sft  # the per-seed SFT of an earlier run into the same out_dir
     base = _build_base(cfg, base, seed)
     start = base
@@ -116,7 +120,7 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
         base, sft = shared
         t = time.time()
         sft_sft = os.path.join(sd, "sft_sft", "model")
-        if not (R.reuse and os.path.isfile(os.path.join(sft_sft, "config.json"))):
+        if not (R.reuse and _saved_model(sft_sft)):
             sft_sft = run_sft(_with(cfg, model__path=sft, sft__dataset=os.path.join(data, "extra_rows"), sft__output_dir=os.path.join(sd, "sft_sft"),
                                     sft__seed=seed, sft__warmup_ratio=0.0), progress=False)["model"]
         timings["sft_sft"] = timings.get("sft_sft", 0) + time.time() - t
@@ -132,10 +136,8 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
             rft = os.path.join(done or run_training(rft_cfg)["checkpoint"], "model")
         except FilterStarvation as e:
             # one seed's policy giving the filter nothing is a result of the comparison, not a reason to lose the others
-            logged = os.path.join(sd, "rft", "metrics.jsonl")
-            step = (_count_rows(logged) if os.path.isfile(logged) else 0) + 1
-            starved[seed] = {"step": step, "error": str(e)}
-            print(f"repro: seed {seed}: SFT->RFT starved at step {step}, so this seed has no SFT->RFT model: {e}", flush=True)
+            starved[seed] = {"step": e.step, "error": str(e)}
+            print(f"repro: seed {seed}: SFT->RFT starved at step {e.step}, so this seed has no SFT->RFT model: {e}", flush=True)
         if rft is not None or starved[seed]["step"] > 1:
             rft_logs.append(os.path.join(sd, "rft"))
             rft_labels.append(f"seed {seed}" + (" (starved)" if rft is None else ""))

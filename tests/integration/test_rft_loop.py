@@ -75,8 +75,9 @@ def test_filter_starvation_is_a_clear_error(ray_cluster, shared_models, tmp_path
     d = RFTDriver(cfg)
     d.start()
     try:
-        with pytest.raises(FilterStarvation, match="kept 0 of 16 prompt groups in 2 generation rounds"):
+        with pytest.raises(FilterStarvation, match="kept 0 of 16 prompt groups in 2 generation rounds") as err:
             d.run()
+        assert err.value.step == 1  # the step that found nothing to train on
     finally:
         d.shutdown()
 
