@@ -13,7 +13,7 @@ import random
 import signal
 import time
 from collections import Counter
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 import ray
 
@@ -26,6 +26,7 @@ from embrl import checkpoint as ckpt
 from embrl.buffer import GroupBuffer
 from embrl.config import EmbrlConfig, to_dict
 from embrl.data.feeder import PromptFeeder
+from embrl.learner.weight_sync import fingerprint, ipc_owner
 from embrl.metrics import MetricsLogger, mean
 from embrl.rollout.types import Group, PromptRequest
 
@@ -77,6 +78,9 @@ class RFTDriver:
         self._pool = None  # async mode: one thread that fills the next round while this one trains
         self._pending = None
         self._prefetched: Optional[Dict[str, Any]] = None
+        self._synced_state = None  # object-store path: the weights of `version` (a replacement engine gets exactly these)
+        self._unsynced: set = set()  # replaced engines that wait for the next sync
+        self._group_ready = False
 
     # ------------------------------------------------------------------ actors
     def start(self) -> None:
@@ -122,15 +126,23 @@ class RFTDriver:
             ray.shutdown()
 
     # ------------------------------------------------------------------ generation
-    def _replace_engine(self, i: int) -> None:
-        """An engine died: start a new one in its slot and give it the current weights."""
+    def _replace_engine(self, i: int) -> Optional[Tuple[int, str]]:
+        """An engine died: start a new one in its slot with the weights of the version the others hold. Returns what
+        it then holds, or None when it sits out until the next sync (async mode on a broadcast/IPC path, where the
+        learner may already be past that version)."""
         self.counters["engines_replaced"] += 1
         e = RolloutEngine.options(**self.engine_opts[i]).remote(self.cfg, self.model_path, i)
         wait_ready({f"replacement rollout engine {i}": e.ready.remote()}, self.cfg.rollout.start_timeout_s)
-        if self.version > 0:
-            state = ray.put(self.learner.collective("trainable_state"))
-            ray.get(e.update_weights.remote(state, self.version))
         self.engines[i] = e
+        self._group_ready = False  # the dead engine's workers are in the broadcast group: every member joins a new one
+        if self.version == 0:
+            return (0, "")  # it loaded the initial weights itself
+        if self._synced_state is None:
+            if self.cfg.rft.async_rollout:
+                self._unsynced.add(i)
+                return None
+            self._synced_state = ray.put(self.learner.collective("trainable_state"))  # sync mode: the learner is at self.version
+        return ray.get(e.update_weights.remote(self._synced_state, self.version))
 
     def generate_round(self, prompts: List[PromptRequest]) -> List[Dict[str, Any]]:
         """Micro-batches of prompts go to whichever engine is free; finished groups go to the reward worker."""
@@ -139,7 +151,7 @@ class RFTDriver:
         n = len(self.engines)
         # static: chunk j belongs to engine j % n (the baseline); balanced: the next chunk goes to the first free engine
         own = {i: [c for j, c in enumerate(queue) if j % n == i] for i in range(n)} if self.cfg.rollout.dispatch == "static" else None
-        free = list(range(n))
+        free = [i for i in range(n) if i not in self._unsynced]
         inflight: Dict[Any, tuple] = {}
         reward_refs = []
         while queue or inflight:
@@ -153,6 +165,9 @@ class RFTDriver:
                 else:
                     chunk = queue.pop(0)
                 inflight[self.engines[i].generate.remote(chunk)] = (i, chunk)
+            if not inflight:
+                raise RuntimeError(f"no rollout engine can take the remaining {len(queue)} micro-batches: engines "
+                                   f"{sorted(self._unsynced)} were replaced and wait for the next weight sync")
             done, _ = ray.wait(list(inflight), num_returns=1)
             i, chunk = inflight.pop(done[0])
             try:
@@ -162,7 +177,8 @@ class RFTDriver:
                 queue.insert(0, chunk)  # re-sent once, so no group is lost or counted twice
                 if own is not None:
                     own[i].insert(0, chunk)
-                free.append(i)
+                if i not in self._unsynced:
+                    free.append(i)
                 continue
             free.append(i)
             self.counters["groups_generated"] += len(groups)
@@ -246,6 +262,8 @@ class RFTDriver:
         if cfg.rft.async_rollout and self.step + 1 < self.total_steps:  # also when stopping: the checkpoint keeps it
             self._start_prefetch()
         samples = [s for g in groups for s in g.samples]
+        if self._sleep_engines():  # generation is over until the update: the colocated learner takes the memory
+            ray.get([e.sleep.remote() for e in self.engines])
         t = time.time()
         mb = cfg.rollout.micro_rollout_batch_size
         ref_ref = self.reference.logprobs.remote(samples, mb) if self.reference is not None else None
@@ -253,7 +271,7 @@ class RFTDriver:
         ref = ray.get(ref_ref) if ref_ref is not None else None
         logprob_s = time.time() - t
         t = time.time()
-        train_stats = self.learner.train_round(samples, old, ref)
+        train_stats = self.learner.train_round(samples, old, ref, cfg.rft.micro_train_batch_size)
         train_s = time.time() - t
         self.timeline.append({"phase": "train", "version": self.version, "start": t, "end": t + train_s})
         wait_s = self._finish_prefetch()
@@ -272,50 +290,71 @@ class RFTDriver:
         m["buffer/stale_dropped"] = stale["groups"]
         return m
 
-    def _gpu_sync_path(self) -> str:
-        r = self.cfg.rollout
-        return r.sync_backend if (r.backend == "vllm" and self.cfg.resources.use_gpu) else "object_store"
+    def _sync_path(self) -> str:
+        """`rollout.sync_backend` for every engine: broadcast ("nccl": NCCL on GPUs, gloo on CPU), "ipc" (CUDA IPC
+        or shared memory) or "object_store"; one code path whatever the device."""
+        return self.cfg.rollout.sync_backend
 
-    def _init_nccl_group(self) -> None:
-        """Learner rank 0 + every engine worker (TP ranks included) in one group, rank 0 the learner."""
-        from actors.learner_group import _free_port
-
+    def _init_broadcast_group(self) -> None:
+        """Learner rank 0 + every engine worker (TP ranks included) in one group, rank 0 the learner, which binds the
+        rendezvous on its own node (the address and port come from there, not from the driver's host)."""
         tp = self.cfg.rollout.tensor_parallel_size
         world = 1 + len(self.engines) * tp
-        addr, port = ray.util.get_node_ip_address(), _free_port()
+        addr, port = ray.get(self.learner.ranks[0].endpoint.remote())
         refs = [e.init_weight_group.remote(addr, port, 1 + i * tp, world) for i, e in enumerate(self.engines)]
         refs.append(self.learner.ranks[0].init_weight_group.remote(addr, port, world))
         ray.get(refs)
-        self._nccl_ready = True
+        self._group_ready = True
 
-    def sync_weights(self) -> List[int]:
-        """Learner rank 0 (ZeRO-3 shards gathered) -> every engine, by the configured path; engines report the
-        version they hold, and a mismatch stops the run instead of training on a silent non-update."""
-        path = self._gpu_sync_path()
-        rank0 = self.learner.ranks[0]
+    def _sleep_engines(self) -> bool:
+        """Colocated engines with sleep mode give their memory to the learner between generation and the update (not
+        in async mode, where they generate while the learner trains)."""
+        cfg = self.cfg
+        return cfg.rollout.enable_sleep and cfg.resources.colocate_all and not cfg.rft.async_rollout
+
+    def sync_weights(self) -> List[Tuple[int, str]]:
+        """Learner (ZeRO-3 shards gathered) -> every engine, by the configured path. Each engine answers with the
+        version it holds and the fingerprint of the tensors that reached it; anything but the learner's stops the
+        run instead of training on a silent non-update."""
+        path = self._sync_path()
+        if self._sleep_engines():
+            ray.get([e.wake_up.remote(["weights"]) for e in self.engines])  # weights back first: the update lands there
+        release = []
+        if path != "object_store":
+            self._synced_state = None  # it was a replacement's copy of the previous version
         if path == "nccl":
-            if not getattr(self, "_nccl_ready", False):
-                self._init_nccl_group()
-            meta = ray.get(rank0.weight_meta.remote())
+            if not getattr(self, "_group_ready", False):
+                self._init_broadcast_group()
+            meta = ray.get(self.learner.ranks[0].weight_meta.remote())
             recv = [e.receive_broadcast.remote(meta, self.version) for e in self.engines]
-            self.learner.collective("broadcast_weights")
-            versions = ray.get(recv)
+            want = self.learner.collective("broadcast_weights")
+            held = ray.get(recv)
         elif path == "ipc":
-            handles = ray.get(rank0.ipc_handles.remote())
-            versions = ray.get([e.receive_ipc.remote(handles, self.version) for e in self.engines])
+            exports = ray.get([r.export_ipc.remote() for r in self.learner.ranks])  # collective: every rank gathers
+            want = exports[0]["fingerprint"]
+            held = ray.get([e.receive_ipc.remote(exports[ipc_owner(i, len(exports))]["handles"], self.version)
+                            for i, e in enumerate(self.engines)])
+            release = [r.release_ipc.remote() for r in self.learner.ranks]
         else:
-            state = ray.put(self.learner.collective("trainable_state"))
-            refs = [e.update_weights.remote(state, self.version) for e in self.engines]
-            versions = []
+            state = self.learner.collective("trainable_state")
+            want = fingerprint(state.items())
+            self._synced_state = ray.put(state)
+            refs = [e.update_weights.remote(self._synced_state, self.version) for e in self.engines]
+            held = []
             for i, ref in enumerate(refs):
                 try:
-                    versions.append(ray.get(ref))
+                    held.append(ray.get(ref))
                 except ray.exceptions.RayActorError:  # died since the last round: its replacement gets the new weights
-                    self._replace_engine(i)
-                    versions.append(ray.get(self.engines[i].version.remote()))
-        if any(v != self.version for v in versions):
-            raise RuntimeError(f"weight sync: engines report versions {versions}, expected {self.version}")
-        return versions
+                    held.append(self._replace_engine(i))
+        ray.get(release)
+        if self._sleep_engines():
+            ray.get([e.wake_up.remote(["kv_cache"]) for e in self.engines])
+        bad = [(i, v, fp) for i, (v, fp) in enumerate(held) if v != self.version or fp != want]
+        if bad:
+            raise RuntimeError(f"weight sync ({path}): engines {[b[0] for b in bad]} hold (version, fingerprint) "
+                               f"{[(b[1], b[2]) for b in bad]}, the learner sent ({self.version}, {want})")
+        self._unsynced.clear()
+        return held
 
     def _metrics(self, gen, results, groups, samples, old, train_stats, timing) -> Dict[str, Any]:
         stats: Dict[str, List[float]] = {}

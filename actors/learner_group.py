@@ -38,11 +38,12 @@ class LearnerRank:
     def ready(self) -> bool:
         return True
 
-    def logprobs(self, samples: Sequence[Sample], micro_batch_size: int) -> List[List[float]]:
-        return self.learner.logprobs(samples, micro_batch_size)
+    def logprobs(self, samples: Sequence[Sample], micro_batch_size: int, num_micro: Optional[int] = None) -> List[List[float]]:
+        return self.learner.logprobs(samples, micro_batch_size, num_micro)
 
-    def train_round(self, samples, old_logps, ref_logps, num_seqs: int, num_tokens: int) -> Dict[str, float]:
-        return self.learner.train_round(samples, old_logps, ref_logps, num_seqs, num_tokens)
+    def train_round(self, samples, old_logps, ref_logps, num_seqs: int, num_tokens: int, num_micro: Optional[int] = None,
+                    weightless: bool = False) -> Dict[str, float]:
+        return self.learner.train_round(samples, old_logps, ref_logps, num_seqs, num_tokens, num_micro, weightless)
 
     def trainable_state(self) -> Dict[str, Any]:
         return self.learner.trainable_state()
@@ -50,32 +51,59 @@ class LearnerRank:
     def checksum(self, trainable_only: bool = False) -> str:
         return self.learner.checksum(trainable_only)
 
-    # GPU weight-sync paths (rank 0 only); see embrl/learner/weight_sync.py
-    def init_weight_group(self, master_address: str, master_port: int, world_size: int) -> None:
-        from embrl.learner.weight_sync import NcclBroadcaster
+    def endpoint(self) -> tuple:
+        """An address and a free port on this rank's node, for a group whose rendezvous this rank binds."""
+        import ray as _ray
 
-        self.broadcaster = NcclBroadcaster(master_address, master_port, world_size)
+        host = _ray.util.get_node_ip_address()
+        with socket.socket() as sock:
+            sock.bind((host, 0))
+            return host, sock.getsockname()[1]
+
+    # weight-sync paths (embrl/learner/weight_sync.py): the same code on GPUs and on CPU, the transport swapped
+    def init_weight_group(self, master_address: str, master_port: int, world_size: int) -> None:
+        from embrl.learner.weight_sync import BroadcastGroup
+
+        if self.learner.rank == 0:
+            self.broadcaster = BroadcastGroup(master_address, master_port, 0, world_size, self.learner.device)
 
     def weight_meta(self) -> List[tuple]:
+        """Names, dtypes and full shapes (ZeRO-3 partitions report their real shape as `ds_shape`)."""
         from embrl.learner.weight_sync import param_meta
 
         return param_meta([(n, p) for n, p in self.learner.model.named_parameters() if p.requires_grad])
 
-    def broadcast_weights(self) -> None:
-        """Every rank walks the parameters (gathering ZeRO-3 shards is collective); rank 0 broadcasts."""
-        from embrl.learner.weight_sync import gathered_params
+    def broadcast_weights(self) -> str:
+        """Every rank walks the parameters (gathering ZeRO-3 shards is collective); rank 0 broadcasts and returns the
+        fingerprint of what it sent."""
+        from embrl.learner.weight_sync import gathered_params, send_params
 
         params = gathered_params(self.learner.model, self.learner.cfg.learner.zero_stage if self.learner.engine else 0)
         if self.learner.rank == 0:
-            self.broadcaster.broadcast(params)
-        else:
-            for _ in params:
-                pass
+            return send_params(self.broadcaster, params)
+        for _ in params:
+            pass
+        return ""
 
-    def ipc_handles(self) -> Dict[str, Any]:
-        from embrl.learner.weight_sync import ipc_handles
+    def export_ipc(self) -> Dict[str, Any]:
+        """This rank's full parameters (gathered: collective under ZeRO-3) behind handles its colocated engine opens;
+        kept alive until `release_ipc`."""
+        from embrl.learner.weight_sync import IpcExport, gathered_params
 
-        return ipc_handles(self.learner.model)
+        self.release_ipc()
+        params = gathered_params(self.learner.model, self.learner.cfg.learner.zero_stage if self.learner.engine else 0)
+        self._ipc = IpcExport(params, self.learner.device)
+        return {"handles": self._ipc.handles, "fingerprint": self._ipc.fingerprint.hexdigest()}
+
+    def release_ipc(self) -> None:
+        if getattr(self, "_ipc", None) is not None:
+            self._ipc.release()
+            self._ipc = None
+
+    def trainable_fingerprint(self) -> str:
+        from embrl.learner.weight_sync import fingerprint, gathered_params
+
+        return fingerprint(gathered_params(self.learner.model, self.learner.cfg.learner.zero_stage if self.learner.engine else 0))
 
     def frozen_checksum(self) -> str:
         return self.learner.frozen_checksum()
@@ -107,26 +135,34 @@ class LearnerGroup:
         return ray.get([getattr(r, method).remote(*args) for r in self.ranks])[0]
 
     def shard(self, items: List[Any]) -> List[List[int]]:
-        """Round-robin indices per rank (every rank gets a share, possibly empty)."""
-        return [list(range(r, len(items), self.world_size)) for r in range(self.world_size)]
+        """Round-robin indices per rank; a rank left without any (fewer items than ranks) is lent item 0 and trains it
+        with weight 0, since ZeRO-3's forwards are collective."""
+        return [list(range(r, len(items), self.world_size)) or [0] for r in range(self.world_size)]
+
+    def _num_micro(self, shards: List[List[int]], micro_batch_size: int) -> int:
+        return max(-(-len(idx) // micro_batch_size) for idx in shards)
 
     def logprobs(self, samples: List[Sample], micro_batch_size: int) -> List[List[float]]:
         shards = self.shard(samples)
-        refs = [rank.logprobs.remote([samples[i] for i in idx], micro_batch_size) for rank, idx in zip(self.ranks, shards)]
+        n_mb = self._num_micro(shards, micro_batch_size)
+        refs = [rank.logprobs.remote([samples[i] for i in idx], micro_batch_size, n_mb) for rank, idx in zip(self.ranks, shards)]
         out: List[Optional[List[float]]] = [None] * len(samples)
         for idx, res in zip(shards, ray.get(refs)):
             for i, lp in zip(idx, res):
                 out[i] = lp
         return out  # type: ignore[return-value]
 
-    def train_round(self, samples: List[Sample], old: List[List[float]], ref: Optional[List[List[float]]]) -> Dict[str, float]:
+    def train_round(self, samples: List[Sample], old: List[List[float]], ref: Optional[List[List[float]]],
+                    micro_batch_size: int) -> Dict[str, float]:
+        from embrl.learner.stats import combine_ranks
+
         shards = self.shard(samples)
+        lent = [r >= len(samples) for r in range(self.world_size)]
+        n_mb = self._num_micro(shards, micro_batch_size)
         num_tokens = sum(len(s.response_ids) for s in samples)
         refs = [rank.train_round.remote([samples[i] for i in idx], [old[i] for i in idx], [ref[i] for i in idx] if ref is not None else None,
-                                        len(samples), num_tokens) for rank, idx in zip(self.ranks, shards)]
-        results = ray.get(refs)
-        keys = set().union(*results)
-        return {k: sum(r.get(k, 0.0) for r in results) / len(results) for k in keys}
+                                        len(samples), num_tokens, n_mb, lent[r]) for r, (rank, idx) in enumerate(zip(self.ranks, shards))]
+        return combine_ranks(ray.get(refs))
 
 
 @ray.remote

@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import os
-from typing import Any, Dict, List
+from collections import deque
+from typing import Any, Deque, Dict, List, Tuple
 
 import ray
 
@@ -37,6 +38,7 @@ class RolloutEngine:
 
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
         self.engine_id = engine_id
+        self.events: Deque[str] = deque(maxlen=4096)
         self.backend = make_backend(cfg, model_path, engine_id)
         r = cfg.rollout
         self.params = SamplingParams(r.temperature, r.top_p, r.top_k, r.generate_max_len)
@@ -44,23 +46,31 @@ class RolloutEngine:
     def ready(self) -> int:
         return self.engine_id
 
+    def _log(self, event: str) -> None:
+        self.events.append(event)  # the call order (sleep/wake/update/generate), which tests read back
+
     def generate(self, requests: List[PromptRequest]) -> List[Group]:
+        self._log("generate")
         return self.backend.generate(requests, self.params, self.engine_id)
 
-    def update_weights(self, state: Dict[str, Any], version: int) -> int:
-        self.backend.load_weights(state, version)
-        return self.backend.version
+    # each weight path returns what the engine now holds: (version, fingerprint of the tensors that arrived)
+    def update_weights(self, state: Dict[str, Any], version: int) -> Tuple[int, str]:
+        self._log("update")
+        fp = self.backend.load_weights(state, version)
+        return self.backend.version, fp
 
     def init_weight_group(self, master_address: str, master_port: int, rank_offset: int, world_size: int) -> None:
         self.backend.init_weight_group(master_address, master_port, rank_offset, world_size)
 
-    def receive_broadcast(self, meta: List[tuple], version: int) -> int:
-        self.backend.receive_broadcast(meta, version)
-        return self.backend.version
+    def receive_broadcast(self, meta: List[tuple], version: int) -> Tuple[int, str]:
+        self._log("update")
+        fp = self.backend.receive_broadcast(meta, version)
+        return self.backend.version, fp
 
-    def receive_ipc(self, handles: Dict[str, Any], version: int) -> int:
-        self.backend.receive_ipc(handles, version)
-        return self.backend.version
+    def receive_ipc(self, handles: Dict[str, Any], version: int) -> Tuple[int, str]:
+        self._log("update")
+        fp = self.backend.receive_ipc(handles, version)
+        return self.backend.version, fp
 
     def version(self) -> int:
         return self.backend.version
@@ -69,9 +79,12 @@ class RolloutEngine:
         return self.backend.weights_checksum()
 
     def sleep(self) -> None:
-        if hasattr(self.backend, "sleep"):
-            self.backend.sleep()
+        self._log("sleep")
+        self.backend.sleep()
 
-    def wake_up(self) -> None:
-        if hasattr(self.backend, "wake_up"):
-            self.backend.wake_up()
+    def wake_up(self, tags: List[str]) -> None:
+        self._log("wake:" + "+".join(tags))
+        self.backend.wake_up(tags)
+
+    def call_log(self) -> List[str]:
+        return list(self.events)

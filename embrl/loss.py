@@ -74,16 +74,17 @@ def policy_loss(
     loss = aggregate(per_token, mask, agg, denominator)
 
     with torch.no_grad():
+        # sums over this micro-batch's response tokens (embrl/learner/stats.py turns them into round means)
         m = mask.bool()
-        n = m.sum().clamp(min=1)
         clip_active = ((ratio * advantages) > (clipped * advantages)) & m
         stats = {
-            "policy_loss": float(aggregate(-surrogate, mask, agg, denominator)),
-            "clip_fraction": float(clip_active.sum() / n),
-            "approx_kl": float(((ratio - 1) - log_ratio)[m].sum() / n),  # k3 of pi_theta vs pi_old
-            "ratio_mean": float(ratio[m].sum() / n),
+            "policy_loss": float(aggregate(-surrogate, mask, agg, denominator)),  # this micro-batch's share of the loss
+            "tokens": float(m.sum()),
+            "clip_fraction": float(clip_active.sum()),
+            "approx_kl": float(((ratio - 1) - log_ratio)[m].sum()),  # k3 of pi_theta vs pi_old
+            "ratio_mean": float(ratio[m].sum()),
             "ratio_max": float(ratio[m].max()) if m.any() else 1.0,
-            "kl": float(kl[m].sum() / n) if kl is not None else 0.0,
+            "kl": float(kl[m].sum()) if kl is not None else 0.0,
         }
     return loss, stats
 
@@ -102,9 +103,12 @@ def token_logprobs(logits: torch.Tensor, tokens: torch.Tensor, temperature: floa
     return logp.gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
 
 
-def entropy_from_logits(logits: torch.Tensor, mask: torch.Tensor) -> float:
+def entropy_from_logits(logits: torch.Tensor, mask: torch.Tensor, reduce: str = "mean") -> float:
+    """Entropy of the (untempered) policy over response tokens: their mean, or their sum (`reduce="sum"`)."""
     with torch.no_grad():
         logp = torch.log_softmax(logits.float(), dim=-1)
         ent = -(logp.exp() * logp).sum(-1)
         m = mask.bool()
+        if reduce == "sum":
+            return float(ent[m].sum())
         return float(ent[m].mean()) if m.any() else 0.0

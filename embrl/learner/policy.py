@@ -20,6 +20,7 @@ from embrl.learner.batching import (
 )
 from embrl.learner.freeze import apply_freezing
 from embrl.learner.prefix import forward_logits
+from embrl.learner.stats import add as add_stats
 from embrl.loss import entropy_from_logits, policy_loss, tis_weights, token_logprobs
 from embrl.models.processor import load_processor, tokenizer_of
 from embrl.models.tiny import load_model
@@ -77,8 +78,9 @@ class PolicyLearner(LogProbModel):
         ln = cfg.learner
         params = [p for p in self.model.parameters() if p.requires_grad]
         self.optimizer = torch.optim.AdamW(params, lr=ln.learning_rate, betas=tuple(ln.adam_betas), weight_decay=ln.weight_decay)
-        warmup = int(ln.lr_warmup_ratio * total_steps) if ln.lr_scheduler != "constant" else 0
-        self.scheduler = get_scheduler(ln.lr_scheduler, self.optimizer, num_warmup_steps=warmup, num_training_steps=total_steps)
+        self._warmup = int(ln.lr_warmup_ratio * total_steps) if ln.lr_scheduler != "constant" else 0
+        self._total_steps = total_steps
+        self.scheduler = get_scheduler(ln.lr_scheduler, self.optimizer, num_warmup_steps=self._warmup, num_training_steps=total_steps)
         self.engine = None
         if ln.backend == "deepspeed":
             self._init_deepspeed()
@@ -91,6 +93,7 @@ class PolicyLearner(LogProbModel):
         ln, r = self.cfg.learner, self.cfg.rft
         ds_config = {
             "train_micro_batch_size_per_gpu": r.micro_train_batch_size,
+            # nominal only: the round's last micro-batch is marked as the boundary (see _backward)
             "gradient_accumulation_steps": max(1, r.train_batch_size // (r.micro_train_batch_size * self.world_size)),
             "gradient_clipping": ln.max_norm,
             "zero_optimization": {"stage": ln.zero_stage, "offload_optimizer": {"device": "cpu"} if ln.adam_offload else {"device": "none"}},
@@ -98,6 +101,16 @@ class PolicyLearner(LogProbModel):
             "steps_per_print": 10**9,
             "wall_clock_breakdown": False,
         }
+        if ln.adam_offload:
+            # ZeRO-Offload steps the optimizer on the host: DeepSpeed's CPU Adam (a client torch AdamW is refused)
+            from deepspeed.ops.adam import DeepSpeedCPUAdam
+            from transformers import get_scheduler
+
+            params = [p for p in self.model.parameters() if p.requires_grad]
+            self.optimizer = DeepSpeedCPUAdam(params, lr=ln.learning_rate, betas=tuple(ln.adam_betas), weight_decay=ln.weight_decay,
+                                              adamw_mode=True)
+            self.scheduler = get_scheduler(ln.lr_scheduler, self.optimizer, num_warmup_steps=self._warmup,
+                                           num_training_steps=self._total_steps)
         self.engine, self.optimizer, _, self.scheduler = deepspeed.initialize(
             model=self.model, optimizer=self.optimizer, lr_scheduler=self.scheduler, config=ds_config, dist_init_required=_dist() is None
         )
@@ -118,27 +131,37 @@ class PolicyLearner(LogProbModel):
         return self.engine if self.engine is not None else self.model
 
     @torch.no_grad()
-    def logprobs(self, samples: Sequence[Sample], micro_batch_size: int) -> List[List[float]]:
+    def logprobs(self, samples: Sequence[Sample], micro_batch_size: int, num_micro_global: Optional[int] = None) -> List[List[float]]:
+        """Old log-probs of this rank's shard; under ZeRO-3 a rank with fewer micro-batches repeats its last one
+        (result discarded) until every rank ran `num_micro_global` forwards, since each forward gathers collectively."""
         was = self.model.training
         self.model.eval()
         try:
             out: List[List[float]] = []
-            for mb in micro_batches(list(samples), micro_batch_size):
+            mbs = micro_batches(list(samples), micro_batch_size)
+            for j in range(max(len(mbs), num_micro_global or 0)):
+                mb = mbs[min(j, len(mbs) - 1)]
                 batch, start = collate(mb, self.proc, self.pad_id), response_start(mb)
                 logits = forward_logits(self._module(), batch, self.device, start, self.share_prefix)
-                lp = token_logprobs(logits, batch["input_ids"][:, start + 1:].to(self.device), self.temperature)
-                out += response_logps(lp.cpu(), batch, mb, start)
+                if j < len(mbs):
+                    lp = token_logprobs(logits, batch["input_ids"][:, start + 1:].to(self.device), self.temperature)
+                    out += response_logps(lp.cpu(), batch, mb, start)
             return out
         finally:
             self.model.train(was)
 
     def train_round(self, samples: Sequence[Sample], old_logps: Sequence[Sequence[float]], ref_logps: Optional[Sequence[Sequence[float]]],
-                    num_seqs_global: int, num_tokens_global: int) -> Dict[str, float]:
-        """One optimizer step per epoch over this rank's shard of the round (GRPO, eq. 11 with eq. 6's reward)."""
+                    num_seqs_global: int, num_tokens_global: int, num_micro_global: Optional[int] = None,
+                    weightless: bool = False) -> Dict[str, float]:
+        """One optimizer step per epoch over this rank's shard of the round (GRPO, eq. 11 with eq. 6's reward).
+
+        Returns additive sums (embrl/learner/stats.py) so the group can combine ranks exactly. `num_micro_global`
+        is the most micro-batches any rank has: under ZeRO-3 every forward gathers parameters collectively, so a
+        rank with fewer runs weightless repeats of its own micro-batches until all ranks ran the same number, and a
+        `weightless` rank (fewer samples than ranks: it was lent one) only joins the collectives."""
         r = self.cfg.rft
         denom = (num_seqs_global if r.loss_agg == "seq-mean-token-mean" else num_tokens_global) / self.world_size
-        stats_acc: Dict[str, float] = {}
-        n_mb = 0
+        acc: Dict[str, float] = {}
         t0 = time.time()
         idx = list(range(len(samples)))
         if r.length_grouping:  # similar lengths share a micro-batch: less padding, the same loss (global denominators)
@@ -146,8 +169,13 @@ class PolicyLearner(LogProbModel):
                 idx.sort(key=lambda i: (len(samples[i].prompt_ids), samples[i].uid, len(samples[i].response_ids)))
             else:
                 idx.sort(key=lambda i: len(samples[i].prompt_ids) + len(samples[i].response_ids))
+        grad_norm = 0.0
         for _ in range(r.max_epochs):
-            for mb_idx in micro_batches(idx, r.micro_train_batch_size):
+            mbs = list(micro_batches(idx, r.micro_train_batch_size))
+            total = max(len(mbs), num_micro_global or 0)
+            for j in range(total):
+                pad = weightless or j >= len(mbs)  # a repeat that only joins the collectives: its loss is multiplied by 0
+                mb_idx = mbs[j % len(mbs)]
                 mb = [samples[i] for i in mb_idx]
                 batch, start = collate(mb, self.proc, self.pad_id), response_start(mb)
                 T = batch["input_ids"].shape[1]
@@ -161,26 +189,32 @@ class PolicyLearner(LogProbModel):
                 loss, stats = policy_loss(logp, old, adv, mask, r.eps_clip_low, r.eps_clip_high, ref, r.init_kl_coef, r.kl_estimator, r.loss_agg, denom, w)
                 if w is not None:
                     m = mask.bool()
-                    stats["is_weight_mean"] = float(w[m].mean()) if m.any() else 1.0
-                    stats["is_capped_fraction"] = float((w[m] >= r.tis_cap).float().mean()) if m.any() else 0.0
-                stats["entropy"] = entropy_from_logits(logits.detach(), mask)
-                if self.engine is not None:
-                    # DeepSpeed divides by its accumulation steps; our denominators already make the global mean
-                    self.engine.backward(loss * self.engine.gradient_accumulation_steps())
-                else:
-                    loss.backward()
-                for k, v in stats.items():
-                    stats_acc[k] = stats_acc.get(k, 0.0) + v
-                n_mb += 1
-            if n_mb == 0:  # an empty shard still joins the collective ops
-                stats_acc = {}
+                    stats["is_weight_mean"] = float(w[m].sum())
+                    stats["is_capped_fraction"] = float((w[m] >= r.tis_cap).float().sum())
+                stats["entropy"] = entropy_from_logits(logits.detach(), mask, reduce="sum")
+                self._backward(loss * 0.0 if pad else loss, last=j == total - 1)
+                if not pad:
+                    add_stats(acc, stats)
             grad_norm = self._optimizer_step()
-        out = {k: v / max(n_mb, 1) for k, v in stats_acc.items()}
-        out["grad_norm"] = grad_norm
-        out["actor_lr"] = self.scheduler.get_last_lr()[0] if hasattr(self.scheduler, "get_last_lr") else self.cfg.learner.learning_rate
-        out["train_seconds"] = time.time() - t0
+        acc["grad_norm"] = grad_norm
+        acc["actor_lr"] = self.scheduler.get_last_lr()[0] if hasattr(self.scheduler, "get_last_lr") else self.cfg.learner.learning_rate
+        acc["train_seconds"] = time.time() - t0
         self.step += 1
-        return out
+        return acc
+
+    def num_micro_batches(self, n_samples: int) -> int:
+        return -(-n_samples // self.cfg.rft.micro_train_batch_size)
+
+    def _backward(self, loss: torch.Tensor, last: bool) -> None:
+        """One micro-batch's gradient. DeepSpeed counts accumulation itself and would step the optimizer only every
+        `gradient_accumulation_steps` calls of step(); the round's last micro-batch is marked as the boundary
+        instead, so exactly one optimizer step follows each round whatever its size."""
+        if self.engine is not None:
+            self.engine.set_gradient_accumulation_boundary(last)
+            # DeepSpeed divides by its accumulation steps; our denominators already make the global mean
+            self.engine.backward(loss * self.engine.gradient_accumulation_steps())
+        else:
+            loss.backward()
 
     def _is_weights(self, mb: Sequence[Sample], old: torch.Tensor, T: int, start: int) -> torch.Tensor:
         for s in mb:
@@ -197,16 +231,13 @@ class PolicyLearner(LogProbModel):
 
         total = sum(sum(1 for x in ex.labels[1:] if x != IGNORE) for mb in micro for ex in mb)
         loss_sum, t0 = 0.0, time.time()
-        for mb in micro:
+        micro = list(micro)
+        for j, mb in enumerate(micro):
             batch, labels, start = self._sft_batch(mb)
             logits = forward_logits(self._module(), batch, self.device, start, self.share_prefix)
             ce = torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]).float(), labels.reshape(-1).to(self.device),
                                                    ignore_index=IGNORE, reduction="sum")
-            loss = ce / max(total, 1)
-            if self.engine is not None:
-                self.engine.backward(loss * self.engine.gradient_accumulation_steps())
-            else:
-                loss.backward()
+            self._backward(ce / max(total, 1), last=j == len(micro) - 1)
             loss_sum += float(ce.detach())
         grad_norm = self._optimizer_step()
         self.step += 1
@@ -254,6 +285,8 @@ class PolicyLearner(LogProbModel):
 
     def _optimizer_step(self) -> float:
         if self.engine is not None:
+            if not self.engine.is_gradient_accumulation_boundary():
+                raise RuntimeError("DeepSpeed would skip this optimizer step: the last micro-batch was not marked as the boundary")
             self.engine.step()
             norm = self.engine.get_global_grad_norm()
             return float(norm) if norm is not None else 0.0

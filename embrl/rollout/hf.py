@@ -9,6 +9,7 @@ import torch
 
 from embrl.models.processor import VLProcessor, load_processor, tokenizer_of
 from embrl.models.tiny import load_model
+from embrl.rollout.receiver import SleepState, WeightReceiver
 from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams, tensor_checksum
 
 
@@ -26,7 +27,7 @@ def prompt_inputs(proc, message: str) -> Dict[str, Any]:
     return {"input_ids": ids["input_ids"], "attention_mask": ids["attention_mask"]}
 
 
-class HFBackend:
+class HFBackend(WeightReceiver, SleepState):
     def __init__(self, model_path: str, model_cfg: Any, device: str = "cpu", share_prompt: bool = True):
         self.model = load_model(model_path, model_cfg.dtype, model_cfg.attn_implementation).to(device).eval()
         self.share_prompt = share_prompt
@@ -38,6 +39,7 @@ class HFBackend:
 
     @torch.no_grad()
     def generate(self, requests: List[PromptRequest], params: SamplingParams, engine_id: int) -> List[Group]:
+        self._check_awake()
         if params.temperature == 0 and not isinstance(self.proc, VLProcessor) and len(requests) > 1:
             return self._generate_greedy_batch(requests, params, engine_id)
         groups = []
@@ -99,15 +101,19 @@ class HFBackend:
             groups.append(Group(r.key, r.uid, [s]))
         return groups
 
-    def load_weights(self, state: Dict[str, Any], version: int) -> None:
+    def _load_named(self, named: List[tuple]) -> None:
         own = dict(self.model.named_parameters())
-        unknown = [k for k in state if k not in own]
+        unknown = [k for k, _ in named if k not in own]
         if unknown:
             raise KeyError(f"weight update names parameters the engine does not have: {unknown[:5]}")
         with torch.no_grad():
-            for name, value in state.items():
-                own[name].copy_(value.to(own[name].dtype))
-        self.version = version
+            for name, value in named:
+                own[name].copy_(value.to(device=own[name].device, dtype=own[name].dtype))
+
+    def _offload(self, tags, to_host: bool) -> None:
+        if "weights" in tags and self.device.startswith("cuda"):
+            self.model.to("cpu" if to_host else self.device)
+            torch.cuda.empty_cache()
 
     def weights_checksum(self) -> str:
         return tensor_checksum({n: p for n, p in self.model.named_parameters()})

@@ -10,6 +10,7 @@ import time
 from typing import Any, Dict, List
 
 from embrl.actions import rft225
+from embrl.rollout.receiver import SleepState, WeightReceiver
 from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams, tensor_checksum
 
 
@@ -30,7 +31,7 @@ def prompt_accuracy(uid: str, base: float, spread: float, learn_rate: float, ver
     return min(1.0, max(0.0, base + spread * (2 * u - 1) + learn_rate * version))
 
 
-class MockBackend:
+class MockBackend(WeightReceiver, SleepState):
     prompt_tokens = 96  # the prompt's tail (instruction and history); the learner trains on these ids
 
     def __init__(self, mock_cfg: Any, tokenizer=None, action_space=None):
@@ -38,7 +39,7 @@ class MockBackend:
         self.tokenizer = tokenizer
         self.space = action_space or rft225()
         self.version = 0
-        self._checksum = "initial"
+        self._weights: Dict[str, Any] = {}
         self.calls = 0
 
     def _plan(self, label: List[str], acc: float, rng: random.Random) -> List[dict]:
@@ -69,6 +70,7 @@ class MockBackend:
         return self.tokenizer(text, add_special_tokens=False)["input_ids"]
 
     def generate(self, requests: List[PromptRequest], params: SamplingParams, engine_id: int) -> List[Group]:
+        self._check_awake()
         self.calls += 1
         groups, tokens = [], 0
         for req in requests:
@@ -89,9 +91,9 @@ class MockBackend:
             time.sleep(delay)
         return groups
 
-    def load_weights(self, state: Dict[str, Any], version: int) -> None:
-        self._checksum = tensor_checksum(state)
-        self.version = version
+    def _load_named(self, named: List[tuple]) -> None:
+        # a test double of the model: it keeps what it received, so the checksum proves which weights arrived
+        self._weights.update((n, t.detach().cpu().clone()) for n, t in named)
 
     def weights_checksum(self) -> str:
-        return self._checksum
+        return tensor_checksum(self._weights) if self._weights else "initial"

@@ -1,5 +1,6 @@
 """Methods added to every vLLM worker (`worker_extension_cls`): joining the learner's weight-update group,
-receiving NCCL broadcasts or CUDA IPC handles, and a digest of the loaded weights for tests."""
+receiving broadcasts or IPC handles with the same functions the hf engine uses (embrl/learner/weight_sync.py; NCCL
+and CUDA IPC on GPUs, gloo and shared memory on CPU), and a digest of the loaded weights for tests."""
 
 from __future__ import annotations
 
@@ -11,43 +12,39 @@ def _model(worker):
     return runner.get_model() if hasattr(runner, "get_model") else runner.model
 
 
+def _device() -> str:
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
 class WeightSyncExtension:
     def init_weight_update_group(self, master_address: str, master_port: int, rank_offset: int, world_size: int) -> None:
-        import torch
-        from vllm.distributed.device_communicators.pynccl import PyNcclCommunicator
         from vllm.distributed.parallel_state import get_world_group
-        from vllm.distributed.utils import StatelessProcessGroup
+
+        from embrl.learner.weight_sync import BroadcastGroup
 
         rank = get_world_group().rank + rank_offset
-        pg = StatelessProcessGroup.create(host=master_address, port=master_port, rank=rank, world_size=world_size)
-        self._weight_comm = PyNcclCommunicator(pg, device=torch.cuda.current_device())
+        self._weight_group = BroadcastGroup(master_address, master_port, rank, world_size, _device())
 
-    def receive_weights(self, names_dtypes_shapes: List[tuple]) -> None:
-        import torch
+    def _load(self, named: List[tuple]) -> None:
+        model = _model(self)
+        weights = list(named)
+        if getattr(model.config, "tie_word_embeddings", False):
+            weights += [("lm_head.weight", t) for n, t in named if n.endswith("embed_tokens.weight")]  # see vllm_backend.with_tied_head
+        loaded = model.load_weights(weights=weights)
+        if loaded is not None and weights and not loaded:
+            raise KeyError(f"vLLM loaded none of the weights it was sent (names such as {weights[0][0]} unknown to it)")
 
-        for name, dtype, shape in names_dtypes_shapes:
-            buf = torch.empty(shape, dtype=getattr(torch, dtype) if isinstance(dtype, str) else dtype, device="cuda")
-            self._weight_comm.broadcast(buf, src=0, stream=torch.cuda.current_stream())
-            weights = [(name, buf)]
-            if name.endswith("embed_tokens.weight") and getattr(_model(self).config, "tie_word_embeddings", False):
-                weights.append(("lm_head.weight", buf))  # see vllm_backend.with_tied_head
-            _model(self).load_weights(weights=weights)
-            del buf
-        torch.cuda.synchronize()
+    def receive_weights(self, names_dtypes_shapes: List[tuple]) -> str:
+        from embrl.learner.weight_sync import receive_params
 
-    def receive_ipc_handles(self, handles: Dict[str, Any]) -> None:
-        import torch
+        return receive_params(self._weight_group, names_dtypes_shapes, _device(), lambda n, t: self._load([(n, t)]))
 
-        device = torch.cuda.current_device()
-        weights = []
-        for name, (rebuild, args) in handles.items():
-            args = list(args)
-            args[6] = device  # the receiving device index
-            weights.append((name, rebuild(*args)))
-            if name.endswith("embed_tokens.weight") and getattr(_model(self).config, "tie_word_embeddings", False):
-                weights.append(("lm_head.weight", weights[-1][1]))
-        _model(self).load_weights(weights=weights)
-        torch.cuda.synchronize()
+    def receive_ipc_handles(self, handles: Dict[str, Any]) -> str:
+        from embrl.learner.weight_sync import open_ipc
+
+        return open_ipc(handles, self._load)
 
     def weights_checksum(self) -> str:
         from embrl.rollout.types import tensor_checksum
