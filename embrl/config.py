@@ -534,11 +534,6 @@ def validate(cfg: EmbrlConfig) -> None:
         raise ConfigError(f"'learner.zero_stage' must be 0..3 (got {cfg.learner.zero_stage})")
     if cfg.sft.zero_stage not in (0, 1, 2, 3):
         raise ConfigError(f"'sft.zero_stage' must be 0..3 (got {cfg.sft.zero_stage})")
-    if ro.backend == "vllm" and ro.sync_backend in ("nccl", "ipc") and not cfg.resources.use_gpu:
-        raise ConfigError(
-            f"'rollout.sync_backend={ro.sync_backend}' needs GPUs; set 'resources.use_gpu=true' or "
-            "'rollout.sync_backend=object_store'"
-        )
     if ro.sync_backend == "ipc" and not cfg.resources.colocate_all:
         raise ConfigError("'rollout.sync_backend=ipc' needs the engines colocated: set 'resources.colocate_all=true'")
     if cfg.resources.colocate_all:
