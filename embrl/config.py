@@ -251,6 +251,9 @@ class EvalConfig:
     max_new_tokens: int = 512
     temperature: float = 0.0
     seed: int = 0
+    domain: str = "eb_alfred"  # eb_alfred | eb_habitat (episodes generated from the families under habitat_src)
+    habitat_src: Optional[str] = None  # EmbodiedBench's habitat configs: instructions.yaml, dataset.yaml, examples
+    habitat_seed: int = 0  # the EB-Habitat episode generator's seed (same seed -> same episodes)
 
 
 @dataclass
@@ -329,6 +332,7 @@ _CHOICES = {
     "sft.overlong": ("truncate", "drop"),
     "sft.lr_scheduler": ("constant", "cosine"),
     "eval.policy": ("model", "expert", "random"),
+    "eval.domain": ("eb_alfred", "eb_habitat"),
     "repro.rft_action_space": ("rft225", "eb_alfred"),
 }
 
@@ -438,6 +442,17 @@ def _get(cfg: EmbrlConfig, key: str) -> Any:
     return obj
 
 
+def _check_habitat(e: EvalConfig) -> None:
+    from embrl.envs.habitat_tasks import EVAL_SUBSETS, TRAIN
+
+    if not e.habitat_src or not os.path.isdir(e.habitat_src):
+        raise ConfigError("'eval.domain'=eb_habitat needs 'eval.habitat_src': the directory of EmbodiedBench's habitat "
+                          f"configs (instructions.yaml, dataset.yaml, habitat_examples.json); got {e.habitat_src}")
+    for name in e.subsets:
+        if name not in EVAL_SUBSETS + (TRAIN,):
+            raise ConfigError(f"'eval.subsets' names '{name}', not an EB-Habitat set ({', '.join(EVAL_SUBSETS + (TRAIN,))})")
+
+
 def validate(cfg: EmbrlConfig) -> None:
     """Cross-field rules; each error names the keys involved."""
     for key, choices in _CHOICES.items():
@@ -472,6 +487,8 @@ def validate(cfg: EmbrlConfig) -> None:
     for key, value in positive.items():
         if value is None or value <= 0:
             raise ConfigError(f"config key '{key}' must be > 0 (got {value})")
+    if cfg.eval.domain == "eb_habitat":
+        _check_habitat(cfg.eval)
     if r.max_steps is not None and r.max_steps <= 0:
         raise ConfigError(f"config key 'rft.max_steps' must be > 0 or null (got {r.max_steps})")
 

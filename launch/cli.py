@@ -206,7 +206,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     p.set_defaults(func=cmd_sft)
 
-    p = sub.add_parser("eval", help="interactive EB-ALFRED-style evaluation in the symbolic environment")
+    p = sub.add_parser("eval", help="interactive EmbodiedBench-style evaluation in the symbolic EB-ALFRED or EB-Habitat (eval.domain) environment")
     _add_config_args(p)
     p.set_defaults(func=cmd_eval)
     return parser

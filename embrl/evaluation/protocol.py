@@ -36,9 +36,10 @@ class EpisodeState:
     outputs: List[str] = field(default_factory=list)
     format_rewards: List[float] = field(default_factory=list)  # of each planner output, under the scene's action space
     started: float = field(default_factory=time.time)
+    template: str = "eb_alfred"  # the prompt template of the episode's domain (eb_alfred | eb_habitat)
 
     def message(self) -> str:
-        text = eval_prompt("eb_alfred", self.episode.instruction, self.env.action_space,
+        text = eval_prompt(self.template, self.episode.instruction, self.env.action_space,
                            [{"action_id": h["action_id"], "action_name": h["action_name"], "env_feedback": h["env_feedback"]} for h in self.history],
                            self.examples)
         image = None

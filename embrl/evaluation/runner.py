@@ -11,7 +11,7 @@ from typing import Any, Dict, List
 from embrl.envs.episode import ExpertError, build_episode
 from embrl.evaluation.policies import ExpertPolicy, ModelPolicy, RandomPolicy
 from embrl.evaluation.protocol import EpisodeState, episode_record, run_protocol, summarize
-from embrl.evaluation.tasks import load_tasks
+from embrl.evaluation.tasks import load_habitat_tasks, load_tasks
 from embrl.rollout.types import SamplingParams
 
 
@@ -47,7 +47,10 @@ def failure_cause(rec: Dict[str, Any], policy: str = "model") -> str:
 
 def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: int = 16) -> Dict[str, Any]:
     e = cfg.eval
-    tasks = load_tasks(e.src, e.splits, list(e.subsets), e.max_episodes)
+    habitat = e.domain == "eb_habitat"
+    tasks = [] if habitat else load_tasks(e.src, e.splits, list(e.subsets), e.max_episodes)
+    if habitat:
+        habitat_eps, habitat_examples = load_habitat_tasks(e.habitat_src, list(e.subsets), e.max_episodes, e.habitat_seed)
     if policy is None:
         policy, with_image = make_policy(cfg)
     os.makedirs(e.out, exist_ok=True)
@@ -67,6 +70,11 @@ def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: int = 
             continue
         env = ep.make_env(e.max_env_steps, e.max_invalid_actions, render=with_image)
         states.append(EpisodeState(f"{t.subset}/{t.index}", t.subset, ep, env, image_dir, examples, with_image))
+    if habitat:
+        examples[:] = habitat_examples
+        for name, i, ep in habitat_eps:
+            env = ep.make_env(e.max_env_steps, e.max_invalid_actions, render=with_image)
+            states.append(EpisodeState(f"{name}/{i}", name, ep, env, image_dir, examples, with_image, template="eb_habitat"))
     for i in range(0, len(states), batch_size):
         run_protocol(states[i: i + batch_size], policy)
     records += [episode_record(s) for s in states]
@@ -79,7 +87,7 @@ def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: int = 
             json.dump(r, f, indent=1)
     summary = summarize(records)
     failures = Counter(failure_cause(r, e.policy) for r in records if not r["task_success"])
-    result = {"policy": e.policy, "summary": summary, "failures": dict(failures.most_common()), "episodes": len(records)}
+    result = {"policy": e.policy, "domain": e.domain, "summary": summary, "failures": dict(failures.most_common()), "episodes": len(records)}
     with open(os.path.join(e.out, "summary.json"), "w") as f:
         json.dump(result, f, indent=2)
     with open(os.path.join(e.out, "summary.md"), "w") as f:

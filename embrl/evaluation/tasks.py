@@ -54,3 +54,21 @@ def load_tasks(src: Optional[str], splits: Optional[str], subsets: List[str], ma
         anns = rec.get("anns") or [{"task_desc": ""}]
         tasks.append(EvalTask("base", i, uid, anns[0].get("task_desc", ""), rec))
     return tasks
+
+
+def load_habitat_tasks(src: Optional[str], subsets: List[str], max_episodes: Optional[int], seed: int = 0):
+    """EB-Habitat's sets generated from the user's habitat configs: [(subset, index, episode)], and the in-context
+    examples of the EB-Habitat prompt. No subsets named = the six evaluation sets (`train` only when named)."""
+    from embrl.config import ConfigError
+    from embrl.envs.habitat_tasks import EVAL_SUBSETS, TRAIN, generate, load_habitat
+
+    if not src:
+        raise ConfigError("'eval.habitat_src' must name EmbodiedBench's habitat config directory")
+    data = load_habitat(src)
+    out = []
+    for name in subsets or list(EVAL_SUBSETS):
+        if name not in EVAL_SUBSETS + (TRAIN,):
+            raise ConfigError(f"'eval.subsets' names '{name}', not an EB-Habitat set ({', '.join(EVAL_SUBSETS + (TRAIN,))})")
+        eps = generate(data, name, seed=seed)
+        out += [(name, i, ep) for i, ep in enumerate(eps[: max_episodes or None])]
+    return out, data.examples
