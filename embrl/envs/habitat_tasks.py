@@ -20,6 +20,7 @@ from embrl.envs.habitat_world import ARTICULATED, BY_HANDLE, BY_MARKER, RECEPTAC
 EVAL_SUBSETS = ("base", "common_sense", "complex_instruction", "spatial_relationship", "visual_appearance", "long_horizon")
 TRAIN = "train"
 EPISODES_PER_SUBSET = 50
+TRAIN_EPISODES = 400
 # Each evaluation set's families, by tag; `base` is the v2_train families in their eval-language phrasing, and
 # complex_instruction adds the families' `distraction` phrasings to the conditional ones.
 SUBSET_TAGS = {
@@ -395,12 +396,13 @@ def make_episode(data: HabitatData, fid: str, lang_key: str, subset: str, index:
 
 
 def generate(data: HabitatData, subset: str, n: Optional[int] = None, seed: int = 0) -> List[HabitatEpisode]:
-    """One set: n episodes (50 for an evaluation set) shared among its sources (equally for an evaluation set;
+    """One set: n episodes (50 for an evaluation set, 400 for train) shared among its sources (equally for an evaluation set;
     by overweight_freq for the train set, as LLaRP samples training families), in a seeded order."""
     sources = subset_sources(data, subset)
     if not sources:
         raise HabitatDataError(f"{data.src}: no task family with a solution_template feeds '{subset}'")
-    n = EPISODES_PER_SUBSET if n is None else n
+    if n is None:
+        n = TRAIN_EPISODES if subset == TRAIN else EPISODES_PER_SUBSET
     weights = [data.families[fid].weight if subset == TRAIN else 1 for fid, _ in sources]
     episodes = []
     for (fid, lang_key), count in zip(sources, allocate(weights, n)):

@@ -243,7 +243,7 @@ def test_habitat_eval_fixture_expert_and_random(tmp_path):
 @needs_real
 def test_habitat_eval_real_expert_all_sets_and_random(tmp_path):
     res = evaluate(_cfg(tmp_path, "expert", REAL, list(EVAL_SUBSETS) + [TRAIN]))
-    assert res["episodes"] == 350
+    assert res["episodes"] == 700  # 6 x 50 + 400 train
     assert {s: v["success_rate"] for s, v in res["summary"].items()} == {s: 1.0 for s in list(EVAL_SUBSETS) + [TRAIN, "all"]}
     assert res["summary"]["long_horizon"]["env_steps"] == 12.0
     rnd = evaluate(_cfg(tmp_path, "random", REAL, name="rnd"))
