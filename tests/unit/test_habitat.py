@@ -4,6 +4,8 @@ EmbodiedBench families run when ../shared holds them."""
 
 import json
 import os
+import subprocess
+import sys
 
 import pytest
 
@@ -21,6 +23,7 @@ from embrl.envs.habitat_tasks import (
     subset_sources,
 )
 from embrl.envs.habitat_world import Condition, HabitatEnv, HabitatScene
+from embrl.evaluation.policies import ExpertPolicy
 from embrl.evaluation.runner import evaluate
 from tests.conftest import ROOT, shared_path
 
@@ -171,7 +174,7 @@ def test_habitat_fixture_sets_and_determinism():
     assert count_table(sets)["complex_instruction"] == {"chill": 5, "pair (distraction)": 5}
     assert count_table(sets)[TRAIN] == {"find_one": 2, "move_one": 6, "shut_fridge": 2}  # by overweight_freq 1:3:1
     for eps in sets.values():
-        assert len(eps) == 10
+        assert len(eps) == 10 and all("`" not in e.instruction for e in eps)  # every slot filled
     eval_cats, train_cats = set(data.category_groups["all_eval_cats"]), set(data.category_groups["all_train_cats"])
     for ep in sets["base"]:
         assert ep.scene.scene_id in ("v3_sc3_staging", "v3_sc4_staging")
@@ -207,6 +210,12 @@ def test_habitat_real_counts_and_determinism():
     assert table["base"] == {"42f1b012": 9, "68216d8c": 8, "6e3da8a1": 8, "6e7f4383": 8, "f0917e29": 9, "fd8dd56c": 8}
     assert table["complex_instruction"] == {"5d5460d6": 17, "e75d9d69": 17, "f0917e29 (distraction)": 16}
     assert {s: sum(r.values()) for s, r in table.items()} == {s: 50 for s in EVAL_SUBSETS}
+    assert all("`" not in e.instruction for eps in sets.values() for e in eps)  # every slot filled
+    # the eval sets' objects are the eval categories, except where a semantic variant names the object
+    eval_cats = set(data.category_groups["all_eval_cats"])
+    for e in sets["base"] + sets["long_horizon"]:
+        assert {e.bindings[slot] for slot in data.families[e.task_type].objects} <= eval_cats
+    assert {e.bindings["target_object_name"] for e in sets["visual_appearance"]} == {"plum", "lemon", "banana", "apple"}
     for s in ("base", "visual_appearance"):
         again = generate(data, s)
         assert [(e.instruction, e.scene.objects, e.expert_actions) for e in again] == \
@@ -264,3 +273,45 @@ def test_habitat_prompt_has_examples_and_habitat_actions(tmp_path):
     assert "action id 69: close the cabinet 4" in text and examples[0][:40] in text
     assert text.count("Human instruction:") == 10 and f"the human instruction is: {ep.instruction}" in text
     assert os.path.isfile(msg[0]["image"])
+
+
+class _WrongThenExpert:
+    """First plan: the expert's first action, an invalid place (nothing held), then an action that must not run;
+    then the expert's rest."""
+
+    name = "scripted"
+
+    def plan(self, states):
+        out = []
+        for st in states:
+            if st.planner_steps == 0:
+                names = [st.episode.expert_actions[0], "place at the sofa", "close the cabinet 4"]
+                plan = [{"action_id": st.env.action_space.id_of(a), "action_name": a} for a in names]
+                out.append(json.dumps({"executable_plan": plan}))
+            else:
+                out += ExpertPolicy().plan([st])
+        return out
+
+
+def test_habitat_replans_after_an_invalid_action(tmp_path):
+    res = evaluate(load_config(None, ["eval.domain=eb_habitat", f"eval.habitat_src={FIXTURE}", f"eval.out={tmp_path / 'o'}",
+                                      "eval.subsets=[base,visual_appearance]", "eval.max_episodes=4"]), policy=_WrongThenExpert())
+    recs = [json.load(open(p)) for d in ("base", "visual_appearance") for p in sorted((tmp_path / "o" / "episodes" / d).iterdir())]
+    assert len(recs) == 8 and all(r["task_success"] == 1.0 and r["planner_steps"] == 2 for r in recs)
+    for r in recs:
+        assert r["num_invalid_actions"] == 1 and r["trajectory"][1]["env_feedback"].endswith(hw.CANNOT_PLACE_EMPTY)
+        assert all(h["action_name"] != "close the cabinet 4" for h in r["trajectory"])  # the failed plan's rest is dropped
+    assert res["summary"]["all"]["invalid_action_ratio"] == pytest.approx(8 / sum(r["num_steps"] for r in recs))
+
+
+def test_habitat_model_policy_asks_with_the_habitat_prompt(tmp_path):
+    model = tmp_path / "m"
+    subprocess.run([sys.executable, "-m", "launch.cli", "model", "tiny", "--kind", "qwen2", "--out", str(model)], cwd=ROOT,
+                   check=True, capture_output=True)
+    res = evaluate(load_config(None, ["eval.domain=eb_habitat", f"eval.habitat_src={FIXTURE}", f"eval.out={tmp_path / 'o'}",
+                                      f"model.path={model}", "eval.subsets=[long_horizon]", "eval.max_episodes=3",
+                                      "eval.max_new_tokens=12", "resources.use_gpu=false"]))
+    recs = [json.load(open(p)) for p in (tmp_path / "o" / "episodes" / "long_horizon").iterdir()]
+    assert res["summary"]["long_horizon"]["episodes"] == len(recs) == 3
+    assert all(r["planner_steps"] >= 1 and r["last_output"] for r in recs)
+    assert res["summary"]["long_horizon"]["success_rate"] == pytest.approx(sum(r["task_success"] for r in recs) / 3)
