@@ -315,3 +315,14 @@ def test_habitat_model_policy_asks_with_the_habitat_prompt(tmp_path):
     assert res["summary"]["long_horizon"]["episodes"] == len(recs) == 3
     assert all(r["planner_steps"] >= 1 and r["last_output"] for r in recs)
     assert res["summary"]["long_horizon"]["success_rate"] == pytest.approx(sum(r["task_success"] for r in recs) / 3)
+
+
+def test_habitat_generator_same_across_processes():
+    code = ("import hashlib, json; from embrl.envs.habitat_tasks import generate, load_habitat; "
+            f"d = load_habitat({FIXTURE!r}); "
+            "eps = [e for s in ('base', 'train', 'complex_instruction') for e in generate(d, s, 12)]; "
+            "print(hashlib.sha256(json.dumps([(e.uid, e.instruction, e.scene.scene_id, sorted(e.scene.objects.items()), "
+            "e.expert_actions) for e in eps]).encode()).hexdigest())")
+    digests = {subprocess.run([sys.executable, "-c", code], cwd=ROOT, capture_output=True, text=True, check=True,
+                              env={**os.environ, "PYTHONHASHSEED": seed}).stdout for seed in ("1", "2")}
+    assert len(digests) == 1 and len(digests.pop().strip()) == 64
