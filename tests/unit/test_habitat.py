@@ -116,9 +116,9 @@ def test_habitat_progress_counts_conditions():
 def test_habitat_view_hides_closed_contents():
     env = HabitatEnv(HabitatScene("v", {"apple": "fridge", "mug": "sofa"}), [Condition("holding", ("apple",))], "x")
     env.step("navigate to the refrigerator")
-    assert visible(env.world) == ["refrigerator closed"]
+    assert visible(env.world) == ["refrigerator (closed)"]
     env.step("open the refrigerator")
-    assert visible(env.world) == ["refrigerator open", "apple (refrigerator)"]
+    assert visible(env.world) == ["refrigerator (open)", "apple (in refrigerator)"]
     img = env.observation()["image"]
     assert img.size == (224, 224)
     env.step("navigate to the sofa")
