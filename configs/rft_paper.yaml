@@ -5,7 +5,8 @@ model:
   kind: qwen2_5_vl
   build_tiny_if_missing: false
   dtype: bfloat16
-  freeze_visual_encoder: true          # freeze_prefix: visual
+  freeze_visual_encoder: true          # freeze_prefix: visual (Table 4) ...
+  freeze_projector: true               # ... which also matches visual.merger.* in the fork's Qwen2.5-VL naming
   attn_implementation: flash_attention_2
   image_max_pixels: 262144
 data:
@@ -43,8 +44,8 @@ rft:
   num_episodes: 10
   max_steps: 1000
   advantage_estimator: group_norm
+  # Table 4 also lists max_samples_len 10000: embrl has no such knob (the key was read by nothing and is gone)
   init_kl_coef: 0.0
-  max_samples_len: 10000
 reward:
   format_weights: [0.25, 0.125, 0.125]
   strip_code_fence: true

@@ -46,7 +46,9 @@ class ModelConfig:
     build_tiny_if_missing: bool = True
     dtype: str = "float32"  # float32 | bfloat16
     freeze_visual_encoder: bool = True  # Table 4 freeze_prefix=visual
-    freeze_projector: bool = False
+    # the paper's fork freezes parameters by the prefix "visual", which in Qwen2.5-VL's naming of its time
+    # (visual.blocks.*, visual.merger.*) covers the merger too: RFT trains the language model only
+    freeze_projector: bool = True
     gradient_checkpointing: bool = False
     attn_implementation: str = "sdpa"  # eager | sdpa | flash_attention_2
     image_min_pixels: int = 3136  # 56*56
@@ -161,7 +163,6 @@ class RFTConfig:
     kl_estimator: str = "k3"  # k1 | k2 | k3
     loss_agg: str = "seq-mean-token-mean"  # seq-mean-token-mean | token-mean
     max_generation_rounds: int = 8  # per step: generation rounds before the filter is declared starving
-    max_samples_len: int = 10000
     length_grouping: bool = True  # micro-batches of similar length (less padding; the loss is the same)
     # one-step off-policy overlap: round k+1 is generated (by policy k) while round k trains
     async_rollout: bool = False
@@ -551,6 +552,9 @@ def validate(cfg: EmbrlConfig) -> None:
         raise ConfigError(f"'learner.zero_stage' must be 0..3 (got {cfg.learner.zero_stage})")
     if cfg.sft.zero_stage not in (0, 1, 2, 3):
         raise ConfigError(f"'sft.zero_stage' must be 0..3 (got {cfg.sft.zero_stage})")
+    if ro.sync_backend == "nccl" and cfg.resources.colocate_all and cfg.resources.use_gpu:
+        raise ConfigError("'rollout.sync_backend=nccl' with 'resources.colocate_all=true' puts an engine and the learner on one "
+                          "GPU, which NCCL refuses; use 'rollout.sync_backend=ipc' (CUDA IPC) for colocated engines")
     if ro.sync_backend == "ipc" and not cfg.resources.colocate_all:
         raise ConfigError("'rollout.sync_backend=ipc' needs the engines colocated: set 'resources.colocate_all=true'")
     if cfg.resources.colocate_all:

@@ -111,6 +111,14 @@ class PolicyLearner(LogProbModel):
                                               adamw_mode=True)
             self.scheduler = get_scheduler(ln.lr_scheduler, self.optimizer, num_warmup_steps=self._warmup,
                                            num_training_steps=self._total_steps)
+        if _dist() is None and "RANK" not in os.environ:
+            # one process outside torchrun/Ray (`embrl sft`): a group of one on loopback instead of DeepSpeed's MPI discovery
+            import socket
+
+            with socket.socket() as sock:
+                sock.bind(("127.0.0.1", 0))
+                port = sock.getsockname()[1]
+            os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port), RANK="0", WORLD_SIZE="1", LOCAL_RANK="0")
         self.engine, self.optimizer, _, self.scheduler = deepspeed.initialize(
             model=self.model, optimizer=self.optimizer, lr_scheduler=self.scheduler, config=ds_config, dist_init_required=_dist() is None
         )

@@ -35,6 +35,13 @@ class HFBackend(WeightReceiver, SleepState):
         self.tok = tokenizer_of(self.proc)
         self.device = device
         self.version = 0
+        # sampling uses exactly the configured parameters: a checkpoint's generation_config (Qwen instruct ones carry a
+        # repetition_penalty, top_k, ...) would otherwise shape a distribution the learner never models
+        from transformers import GenerationConfig
+
+        gc = self.model.generation_config
+        self.model.generation_config = GenerationConfig(bos_token_id=gc.bos_token_id, eos_token_id=gc.eos_token_id,
+                                                        pad_token_id=gc.pad_token_id if gc.pad_token_id is not None else self.tok.pad_token_id)
         self.eos = [self.model.generation_config.eos_token_id] if isinstance(self.model.generation_config.eos_token_id, int) else list(self.model.generation_config.eos_token_id or [])
 
     @torch.no_grad()
@@ -47,7 +54,7 @@ class HFBackend(WeightReceiver, SleepState):
             inputs = {k: v.to(self.device) for k, v in prompt_inputs(self.proc, req.message).items()}
             torch.manual_seed(req.seed)  # the request's seed alone decides its samples
             sample = params.temperature > 0
-            n = req.n
+            n = req.n if sample else 1  # greedy: one decode, copied to the group's n samples below
             if self.share_prompt and n > 1 and "pixel_values" not in inputs and inputs["input_ids"].shape[1] > 1:
                 # the group's samples share the prompt: prefill it once and start every sample from its KV cache
                 # (generate would otherwise expand the prompt n times before the prefill)
@@ -58,7 +65,7 @@ class HFBackend(WeightReceiver, SleepState):
                 n = 1
             out = self.model.generate(
                 **inputs, do_sample=sample, temperature=params.temperature if sample else None, top_p=params.top_p if sample else None,
-                top_k=params.top_k if (sample and params.top_k > 0) else None, max_new_tokens=params.max_new_tokens,
+                top_k=(params.top_k if params.top_k > 0 else 0) if sample else None, max_new_tokens=params.max_new_tokens,
                 num_return_sequences=n, return_dict_in_generate=True, output_scores=True,
                 pad_token_id=self.tok.pad_token_id, eos_token_id=self.eos,
             )
@@ -67,7 +74,8 @@ class HFBackend(WeightReceiver, SleepState):
             # out.scores are the processed (temperature-scaled) logits the tokens were drawn from
             logps = torch.stack([torch.log_softmax(s.float(), -1) for s in out.scores], 1) if out.scores else None
             prompt_ids = inputs["input_ids"][0].tolist()
-            samples = [self._decode(req, prompt_ids, seqs[i], logps[i] if logps is not None else None, engine_id, i) for i in range(req.n)]
+            samples = [self._decode(req, prompt_ids, seqs[i if sample else 0], (logps[i if sample else 0]) if logps is not None else None,
+                                    engine_id, i) for i in range(req.n)]
             groups.append(Group(req.key, req.uid, samples))
         return groups
 
@@ -97,8 +105,7 @@ class HFBackend(WeightReceiver, SleepState):
                                   max_new_tokens=params.max_new_tokens, pad_token_id=pad, eos_token_id=self.eos)
         groups = []
         for i, r in enumerate(requests):
-            s = self._decode(r, enc[i].tolist(), out[i, L:], None, engine_id, 0)
-            groups.append(Group(r.key, r.uid, [s]))
+            groups.append(Group(r.key, r.uid, [self._decode(r, enc[i].tolist(), out[i, L:], None, engine_id, j) for j in range(r.n)]))
         return groups
 
     def _load_named(self, named: List[tuple]) -> None:

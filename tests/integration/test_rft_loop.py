@@ -133,7 +133,7 @@ def test_hf_engine_on_the_tiny_vl_model_with_images(ray_cluster, shared_models, 
         d.run()
         assert ray.get(d.learner.ranks[0].frozen_checksum.remote()) == frozen_before  # no frozen parameter changed
         assert ray.get(d.learner.ranks[0].checksum.remote()) != before
-        assert names and all("visual" in n and "merger" not in n for n in names)
+        assert names and all("visual" in n for n in names) and any("merger" in n for n in names)  # tower and merger (freeze_prefix=visual)
         assert all(h["rollout/images_per_sample"] == 1.0 for h in d.history)
         learner_ck = ray.get(d.learner.ranks[0].checksum.remote())
         assert set(ray.get([e.weights_checksum.remote() for e in d.engines])) == {learner_ck}

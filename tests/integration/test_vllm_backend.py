@@ -90,3 +90,21 @@ def test_short_rft_loop_with_vllm_engines(ray_cluster, tmp_path):
         assert all(abs(h["rollout/logprob_mismatch"]) < 0.05 for h in d.history)  # engine vs learner log-probs agree (fp32)
     finally:
         d.shutdown()
+
+
+def test_vllm_logprobs_are_the_sampling_distributions_like_the_hf_engines(setup):
+    """T = 0.7, top-p = 0.9: vLLM reports processed log-probs (logprobs_mode), equal to the reference the hf engine
+    is held to (tests/unit/test_engine_logprobs.py)."""
+    from transformers import AutoModelForCausalLM
+
+    from tests.unit.test_engine_logprobs import processed_logprobs
+
+    path, _, b = setup
+    (g,) = b.generate([_req("Put a clean mug in the coffee machine.", 4, seed=5)], SamplingParams(0.7, 0.9, -1, 16), 0)
+    m = AutoModelForCausalLM.from_pretrained(path, dtype=torch.float32)
+    for s in g.samples:
+        ids = torch.tensor([s.prompt_ids + s.response_ids])
+        with torch.no_grad():
+            logits = m(input_ids=ids).logits[0, len(s.prompt_ids) - 1: ids.shape[1] - 1]
+        want = processed_logprobs(logits, torch.tensor(s.response_ids), 0.7, 0.9, -1)
+        assert torch.tensor(s.engine_logprobs, dtype=torch.float64) == pytest.approx(want, abs=1e-3)

@@ -168,3 +168,33 @@ def test_filter_disabled_keeps_everything_and_unknown_metric_fails():
     assert filter_group([1.0] * 4, enabled=False).kept
     with pytest.raises(ValueError):
         group_metric([1.0], "median")
+
+
+def test_filter_keeps_a_mean_exactly_on_the_bound():
+    # eight 0.1 accuracies sum to 0.7999... in floats: a plain mean is 0.09999999999999999 < 0.1 and was dropped
+    d = filter_group([0.1] * 8, "mean_accuracy", 0.1, 0.9)
+    assert d.kept and d.metric == 0.1
+    assert filter_group([0.9] * 8, "mean_accuracy", 0.1, 0.9).kept
+    assert not filter_group([0.0999] * 8, "mean_accuracy", 0.1, 0.9).kept  # the tolerance is float noise, not a margin
+
+
+def test_stats_weigh_micro_batches_by_tokens_and_the_loss_is_not_divided_twice():
+    from embrl.learner.stats import add, combine_ranks, finalize
+
+    torch.manual_seed(0)
+    logp, old = -torch.rand(4, 6), -torch.rand(4, 6)
+    adv = torch.tensor([1.0, -1.0, 0.5, -0.5])
+    mask = torch.zeros(4, 6, dtype=torch.bool)
+    mask[0, :1] = True  # a 1-token response beside 6-token ones
+    mask[1:] = True
+    full, st_full = policy_loss(logp, old, adv, mask, denominator=4.0)
+    acc = {}
+    for sl in (slice(0, 1), slice(1, 4)):
+        add(acc, policy_loss(logp[sl], old[sl], adv[sl], mask[sl], denominator=4.0)[1])
+    one_rank = finalize(acc)
+    assert one_rank["policy_loss"] == pytest.approx(float(full), rel=1e-6)  # the shares add up to the round's loss
+    assert one_rank["ratio_mean"] == pytest.approx(float(torch.exp(logp - old)[mask].mean()), rel=1e-6)  # per token
+    # two ranks each holding half the round (denominator = global / 2): their shares average to the global loss
+    halves = [policy_loss(logp[sl], old[sl], adv[sl], mask[sl], denominator=2.0)[1] for sl in (slice(0, 2), slice(2, 4))]
+    assert combine_ranks(halves)["policy_loss"] == pytest.approx(float(full), rel=1e-6)
+    assert combine_ranks(halves)["clip_fraction"] == pytest.approx(st_full["clip_fraction"] / st_full["tokens"])

@@ -1,0 +1,83 @@
+"""The engines' log-prob convention: the log-probability of each token under the distribution it was drawn from
+(temperature, then top-k, then top-p, renormalised), the same on the hf engine and on vLLM (`logprobs_mode=
+processed_logprobs`). The learner's policy log-probs are temperature-scaled only, so TIS weights pi_old / mu compare
+the policy with the real behaviour distribution. And the hf engine samples with the configured parameters only."""
+
+import json
+
+import pytest
+import torch
+
+from embrl.config import load_config
+from embrl.loss import token_logprobs
+from embrl.models.tiny import build_tiny_model
+from embrl.rollout.types import PromptRequest, SamplingParams
+from tests.conftest import SUBSET_TRAIN
+
+
+def processed_logprobs(logits: torch.Tensor, tokens: torch.Tensor, temperature: float, top_p: float, top_k: int) -> torch.Tensor:
+    """The reference: [T, V] logits -> log-prob of `tokens` [T] under the truncated, renormalised distribution."""
+    z = logits.double() / temperature
+    if top_k > 0:
+        kth = torch.topk(z, top_k, dim=-1).values[..., -1:]
+        z = z.masked_fill(z < kth, float("-inf"))
+    if top_p < 1.0:
+        p = torch.softmax(z, -1)
+        sp, order = torch.sort(p, -1, descending=True)
+        before = sp.cumsum(-1) - sp  # the mass ranked above each token
+        drop = torch.zeros_like(p, dtype=torch.bool).scatter(-1, order, before >= top_p)
+        z = z.masked_fill(drop, float("-inf"))
+    return torch.log_softmax(z, -1).gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
+
+
+@pytest.fixture(scope="module")
+def penalised_model(tmp_path_factory):
+    """A tiny model whose checkpoint carries a repetition penalty and a top_k, as Qwen instruct checkpoints do."""
+    from transformers import GenerationConfig
+
+    d = str(tmp_path_factory.mktemp("m"))
+    build_tiny_model("qwen2", d, load_config(None).model.tiny, SUBSET_TRAIN)
+    gc = GenerationConfig.from_pretrained(d)
+    gc.repetition_penalty, gc.top_k, gc.do_sample = 3.0, 5, True
+    gc.save_pretrained(d)
+    return d
+
+
+def _req(n=4, seed=3):
+    msg = json.dumps([{"role": "user", "content": [{"type": "text", "text": "Put a clean mug in the coffee machine."}]}])
+    return PromptRequest((0, 0), "u", msg, ["find a Mug"], n, seed)
+
+
+def _logits(model, s):
+    ids = torch.tensor([s.prompt_ids + s.response_ids])
+    with torch.no_grad():
+        out = model(input_ids=ids).logits[0]
+    return out[len(s.prompt_ids) - 1: len(ids[0]) - 1], torch.tensor(s.response_ids)
+
+
+@pytest.mark.parametrize("temperature,top_p", [(0.7, 0.9), (0.7, 1.0), (1.0, 1.0)])
+def test_hf_engine_logprobs_are_the_sampling_distributions(penalised_model, temperature, top_p):
+    from embrl.rollout.hf import HFBackend
+
+    eng = HFBackend(penalised_model, load_config(None, ["model.kind=qwen2"]).model)
+    (g,) = eng.generate([_req()], SamplingParams(temperature, top_p, -1, 24), 0)
+    for s in g.samples:
+        logits, toks = _logits(eng.model, s)
+        want = processed_logprobs(logits, toks, temperature, top_p, -1)
+        assert torch.isfinite(want).all()  # every sampled token lies inside the nucleus it was drawn from
+        assert torch.tensor(s.engine_logprobs, dtype=torch.float64) == pytest.approx(want, abs=2e-4)
+        policy = token_logprobs(logits.unsqueeze(0), toks.unsqueeze(0), temperature)[0].double()
+        if top_p == 1.0:
+            assert torch.tensor(s.engine_logprobs, dtype=torch.float64) == pytest.approx(policy, abs=2e-4)  # TIS weight 1
+        else:
+            assert (torch.tensor(s.engine_logprobs, dtype=torch.float64) >= policy - 1e-5).all()  # renormalised over the nucleus
+
+
+def test_hf_greedy_fills_every_sample_of_the_group(penalised_model):
+    from embrl.rollout.hf import HFBackend
+
+    eng = HFBackend(penalised_model, load_config(None, ["model.kind=qwen2"]).model)
+    (g,) = eng.generate([_req(n=3)], SamplingParams(0.0, 1.0, -1, 8), 0)
+    assert [s.index for s in g.samples] == [0, 1, 2] and len({tuple(s.response_ids) for s in g.samples}) == 1
+    groups = eng.generate([_req(n=2), _req(n=2, seed=4)], SamplingParams(0.0, 1.0, -1, 8), 0)  # the batched greedy path
+    assert [len(g.samples) for g in groups] == [2, 2]
