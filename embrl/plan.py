@@ -7,14 +7,13 @@ from __future__ import annotations
 
 import ast
 import json
-import re
 from dataclasses import dataclass
 from typing import Any, List, Optional
 
 ASSISTANT_HEADER = "<|im_start|>assistant\n"
 END_MARKERS = ("<|im_end|>", "<|endoftext|>")
 REQUIRED_KEYS = ("reasoning_and_reflection", "visual_state_description", "language_plan", "executable_plan")
-_FENCE = re.compile(r"```[ \t]*(?:json)?[ \t]*\n?(.*?)```", re.DOTALL | re.IGNORECASE)
+FENCE = "```"
 
 
 @dataclass
@@ -32,10 +31,33 @@ def extract_text(response: str, strip_code_fence: bool = True) -> str:
         text = text.replace(marker, "")
     text = text.strip()
     if strip_code_fence:
-        m = _FENCE.search(text)
-        if m:
-            text = m.group(1).strip()
+        text = unwrap_fence(text)
     return text
+
+
+def unwrap_fence(text: str) -> str:
+    """The body of the outermost fenced block: from the first fence (when it opens before any JSON object does) to
+    the last one. A fence inside a JSON object (a string that mentions one) is part of the answer, not a wrapper.
+    Plain string scans: a regex with lazy groups was cubic on an unclosed fence followed by white space."""
+    start = text.find(FENCE)
+    if start < 0:
+        return text
+    brace = text.find("{")
+    if 0 <= brace < start:
+        return text
+    end = text.rfind(FENCE)
+    if end <= start:
+        return text  # no closing fence
+    i = start + len(FENCE)
+    while i < end and text[i] in " \t":
+        i += 1
+    if text[i:i + 4].lower() == "json":
+        i += 4
+    while i < end and text[i] in " \t":
+        i += 1
+    if i < end and text[i] == "\n":
+        i += 1
+    return text[i:end].strip()
 
 
 def parse_response(response: str, strip_code_fence: bool = True) -> ParsedResponse:
