@@ -20,6 +20,7 @@ from embrl.data.alfred import (
     rft_actions,
     step_image,
 )
+from embrl.filenames import safe_filename
 from embrl.prompts import check_length, eval_prompt, rft_prompt, user_message
 
 
@@ -119,7 +120,7 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
                 if image is not None:
                     image_source["frames"] += 1
                 elif n < len(views):
-                    image = os.path.join(image_dir, f"{traj.trial}_{n}.png")
+                    image = os.path.join(image_dir, f"{safe_filename(traj.trial)}_{n}.png")
                     if not os.path.exists(image):
                         views[n].save(image)
                     image_source["rendered"] += 1

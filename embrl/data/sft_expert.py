@@ -17,6 +17,7 @@ from embrl.actions import ActionSpace
 from embrl.data.alfred import read_trajectories
 from embrl.envs.episode import Episode, ExpertError, build_episode
 from embrl.envs.render import render_world
+from embrl.filenames import safe_filename
 from embrl.prompts import eval_prompt
 
 
@@ -110,7 +111,7 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
             space = env.action_space
             images = []
             if cfg.data.render_observations:  # text-only models take the rows without the image
-                image = os.path.join("images", f"{traj.trial}_start.png")  # relative to the dataset, as LLaMA-Factory reads it
+                image = os.path.join("images", f"{safe_filename(traj.trial)}_start.png")  # relative to the dataset, as LLaMA-Factory reads it
                 if not os.path.exists(os.path.join(out_dir, image)):
                     render_world(env.world).save(os.path.join(out_dir, image))
                 images = [image]
@@ -130,7 +131,7 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
                 descs = descs[k:] if len(descs) == n_steps else descs  # aligned with the plan only when one per action
                 r_images = []
                 if images:  # the observation where the replanning happens
-                    r_images = [os.path.join("images", f"{traj.trial}_{ann_idx}_replan{k}.png")]
+                    r_images = [os.path.join("images", f"{safe_filename(traj.trial)}_{ann_idx}_replan{k}.png")]
                     render_world(renv.world).save(os.path.join(out_dir, r_images[0]))
                 prompt = eval_prompt("eb_alfred", ep.instruction, space, history, examples=examples or ())
                 rows.append({

@@ -12,6 +12,7 @@ from embrl.envs.episode import ExpertError, build_episode
 from embrl.evaluation.policies import ExpertPolicy, ModelPolicy, RandomPolicy
 from embrl.evaluation.protocol import EpisodeState, episode_record, run_protocol, summarize
 from embrl.evaluation.tasks import load_tasks
+from embrl.filenames import safe_filename
 from embrl.rollout.types import SamplingParams
 
 
@@ -72,10 +73,10 @@ def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: int = 
     records += [episode_record(s) for s in states]
     records.sort(key=lambda r: (r["subset"], r["index"]))
     for r in records:
-        d = os.path.join(e.out, "episodes", r["subset"])
+        d = os.path.join(e.out, "episodes", safe_filename(r["subset"]))
         os.makedirs(d, exist_ok=True)
         # a subset may hold one trajectory twice (two instructions): the position in the subset keeps both records
-        with open(os.path.join(d, f"{r['index']:03d}__{r['task'].replace('/', '__')}.json"), "w") as f:
+        with open(os.path.join(d, f"{r['index']:03d}__{safe_filename(r['task'].replace('/', '__'))}.json"), "w") as f:
             json.dump(r, f, indent=1)
     summary = summarize(records)
     failures = Counter(failure_cause(r, e.policy) for r in records if not r["task_success"])
