@@ -95,7 +95,9 @@ def _describe(e: Exception) -> str:
     if isinstance(e, KeyError):
         return f"missing field '{e.args[0]}'"
     if isinstance(e, json.JSONDecodeError):
-        return f"broken JSON ({e.msg} at column {e.colno})"
+        # some messages end in "starting at" already ("Unterminated string starting at")
+        where = "column" if e.msg.endswith(" at") else "at column"
+        return f"broken JSON ({e.msg} {where} {e.colno})"
     return str(e)
 
 

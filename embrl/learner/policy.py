@@ -314,7 +314,7 @@ class PolicyLearner(LogProbModel):
         path = os.path.join(ckpt_dir, f"learner_rank{self.rank}.pt")
         if not os.path.isfile(path):
             path = os.path.join(ckpt_dir, "learner_rank0.pt")  # resuming on another world size: rank 0's state
-        st = torch.load(path, weights_only=False)
+        st = torch.load(path, weights_only=True)  # tensors and plain containers only: a checkpoint runs no code
         own = dict(self.model.named_parameters())
         with torch.no_grad():
             for n, v in st["model"].items():
