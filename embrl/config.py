@@ -43,7 +43,9 @@ class TinyModelConfig:
 class ModelConfig:
     path: str = "runs/models/tiny-vl"  # HF directory (a real checkpoint or a built tiny one)
     kind: str = "qwen2_5_vl"  # qwen2 | qwen2_5_vl
-    build_tiny_if_missing: bool = True
+    # a random-weight model is built into model.path only where a preset says so (dry run, tests): a typo in the
+    # path of a real model must fail, not train noise
+    build_tiny_if_missing: bool = False
     dtype: str = "float32"  # float32 | bfloat16
     freeze_visual_encoder: bool = True  # Table 4 freeze_prefix=visual
     freeze_projector: bool = False

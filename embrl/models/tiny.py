@@ -133,7 +133,11 @@ def ensure_model(cfg: Any) -> str:
     if os.path.isfile(os.path.join(path, "config.json")):
         return path
     if not cfg.model.build_tiny_if_missing:
-        raise FileNotFoundError(f"'model.path' {path} holds no HF model (config.json); set model.build_tiny_if_missing=true to build a tiny one")
+        raise FileNotFoundError(f"'model.path' {path} holds no HF model (config.json); build one with `embrl model tiny` "
+                                "or set model.build_tiny_if_missing=true to build a random-weight tiny one there")
+    if os.path.isdir(path) and os.listdir(path):
+        raise FileNotFoundError(f"'model.path' {path} holds files but no HF model (config.json); "
+                                "model.build_tiny_if_missing only builds into a missing or empty directory")
     return build_tiny_model(cfg.model.kind, path, cfg.model.tiny, corpus_src=cfg.data.src)
 
 
