@@ -7,10 +7,13 @@ Configs are OmegaConf structured configs built from these dataclasses; YAML pres
 
 from __future__ import annotations
 
+import dataclasses
 import difflib
+import math
 import os
+import typing
 from dataclasses import dataclass, field
-from typing import Any, List, Optional
+from typing import Any, Dict, List, Optional, Tuple
 
 from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
@@ -305,6 +308,117 @@ class EmbrlConfig:
     repro: ReproConfig = field(default_factory=ReproConfig)
 
 
+
+# ---------------------------------------------------------------------------------------------- ranges
+
+
+@dataclass(frozen=True)
+class Range:
+    """Where a numeric key (or each item of a numeric list) may lie; NaN and infinities never do."""
+
+    lo: Optional[float] = None
+    hi: Optional[float] = None
+    lo_open: bool = False
+    hi_open: bool = False
+
+    def violates(self, x: Any) -> bool:
+        if isinstance(x, bool) or not isinstance(x, (int, float)) or not math.isfinite(x):
+            return True
+        if self.lo is not None and (x <= self.lo if self.lo_open else x < self.lo):
+            return True
+        return self.hi is not None and (x >= self.hi if self.hi_open else x > self.hi)
+
+    def text(self) -> str:
+        lo = "-inf" if self.lo is None else f"{self.lo:g}"
+        hi = "inf" if self.hi is None else f"{self.hi:g}"
+        return f"{'(' if self.lo_open or self.lo is None else '['}{lo}, {hi}{')' if self.hi_open or self.hi is None else ']'}"
+
+
+POS = Range(1)  # counts and sizes
+NONNEG = Range(0)
+FRACTION = Range(0, 1)
+RATIO = Range(0, 1, hi_open=True)  # warm-up and held-out fractions: 1 would leave nothing to train on
+SEED = Range(0, 2**32 - 1)  # numpy and torch seeds
+LR = Range(0, 1)
+SECONDS = Range(0, lo_open=True)
+PROB = Range(0, 1)
+
+# every numeric key of the schema; tests/unit/test_config.py checks that none is missing. A key typed Optional may
+# also be null.
+RANGES: Dict[str, Range] = {
+    "model.image_min_pixels": POS, "model.image_max_pixels": POS,
+    **{f"model.tiny.{k}": POS for k in ("vocab_size", "hidden_size", "num_hidden_layers", "num_attention_heads",
+                                        "num_key_value_heads", "intermediate_size", "max_position_embeddings", "vision_depth",
+                                        "vision_hidden_size", "vision_num_heads", "vision_intermediate_size",
+                                        "tokenizer_corpus_trajectories")},
+    "model.tiny.seed": SEED,
+    "data.prompt_max_len": POS, "data.max_samples": POS, "data.seed": SEED, "data.sft_replan_rows": NONNEG,
+    "rollout.num_engines": POS, "rollout.tensor_parallel_size": POS, "rollout.gpu_memory_utilization": Range(0, 1, lo_open=True),
+    "rollout.n_samples_per_prompt": POS, "rollout.micro_rollout_batch_size": POS,
+    "rollout.temperature": NONNEG, "rollout.top_p": Range(0, 1, lo_open=True), "rollout.top_k": Range(-1),
+    "rollout.generate_max_len": POS, "rollout.max_model_len": POS, "rollout.seed": SEED, "rollout.start_timeout_s": SECONDS,
+    "rollout.mock.accuracy": PROB, "rollout.mock.per_prompt_spread": PROB, "rollout.mock.format_error_rate": PROB,
+    "rollout.mock.learn_rate": NONNEG, "rollout.mock.latency_base_s": NONNEG, "rollout.mock.latency_per_token_s": NONNEG,
+    "rollout.mock.straggler_prob": PROB, "rollout.mock.straggler_factor": Range(1),
+    "learner.zero_stage": Range(0, 3), "learner.num_nodes": POS, "learner.num_gpus_per_node": POS,
+    "learner.learning_rate": LR, "learner.lr_warmup_ratio": RATIO, "learner.adam_betas": RATIO,
+    "learner.weight_decay": NONNEG, "learner.max_norm": Range(0, lo_open=True), "learner.seed": SEED,
+    "reference.num_nodes": POS, "reference.num_gpus_per_node": POS,
+    "resources.num_cpus": POS, "resources.actor_num_cpus": Range(0, lo_open=True), "resources.placement_timeout_s": SECONDS,
+    "rft.rollout_batch_size": POS, "rft.train_batch_size": POS, "rft.micro_train_batch_size": POS, "rft.max_epochs": POS,
+    "rft.num_episodes": POS, "rft.max_steps": POS, "rft.eps_clip_low": RATIO, "rft.eps_clip_high": NONNEG,
+    "rft.init_kl_coef": NONNEG, "rft.max_generation_rounds": POS, "rft.max_samples_len": POS, "rft.max_staleness": NONNEG,
+    "rft.tis_cap": Range(0, lo_open=True), "rft.seed": SEED,
+    "reward.format_weights": Range(0, 0.5), "reward.single_step_penalty": Range(0, 1),
+    "filter.lower": FRACTION, "filter.upper": FRACTION, "filter.skip_rounds": NONNEG,
+    "logging.log_every": POS,
+    "checkpoint.save_steps": POS, "checkpoint.max_keep": NONNEG,
+    "sft.cutoff_len": POS, "sft.max_samples": POS, "sft.num_train_epochs": NONNEG, "sft.learning_rate": LR,
+    "sft.warmup_ratio": RATIO, "sft.per_device_batch_size": POS, "sft.grad_accum_steps": POS, "sft.zero_stage": Range(0, 3),
+    "sft.image_max_pixels": POS, "sft.eval_fraction": RATIO, "sft.seed": SEED, "sft.save_steps": POS, "sft.max_keep": NONNEG,
+    "eval.max_episodes": POS, "eval.max_env_steps": POS, "eval.max_invalid_actions": NONNEG, "eval.max_new_tokens": POS,
+    "eval.temperature": NONNEG, "eval.seed": SEED,
+    "repro.seeds": SEED, "repro.sft_trajectories": POS, "repro.extra_trajectories": POS,
+    "repro.eval_episodes_per_subset": POS, "repro.warmup_epochs": NONNEG, "repro.warmup_learning_rate": LR,
+}
+
+
+def numeric_keys(cls: type = None, prefix: str = "") -> Dict[str, Tuple[bool, bool]]:
+    """Dotted key -> (may be null, is a list) for every int/float field of the schema."""
+    cls = cls or EmbrlConfig
+    out: Dict[str, Tuple[bool, bool]] = {}
+    hints = typing.get_type_hints(cls)
+    for f in dataclasses.fields(cls):
+        t = hints[f.name]
+        if dataclasses.is_dataclass(t):
+            out.update(numeric_keys(t, f"{prefix}{f.name}."))
+            continue
+        args = typing.get_args(t)
+        nullable = type(None) in args
+        inner = [a for a in args if a is not type(None)]
+        base = inner[0] if nullable and len(inner) == 1 else t
+        is_list = typing.get_origin(base) in (list, List)
+        item = typing.get_args(base)[0] if is_list else base
+        if item in (int, float):
+            out[f"{prefix}{f.name}"] = (nullable, is_list)
+    return out
+
+
+def check_ranges(cfg: "EmbrlConfig") -> None:
+    for key, (nullable, is_list) in numeric_keys().items():
+        rng = RANGES.get(key)
+        if rng is None:  # a new numeric key without a range: tests/unit/test_config.py fails on it
+            continue
+        value = _get(cfg, key)
+        if value is None and nullable:
+            continue
+        items = list(value) if is_list else [value]
+        bad = [x for x in items if rng.violates(x)]
+        if bad:
+            what = "every item of " if is_list else ""
+            extra = " or null" if nullable else ""
+            raise ConfigError(f"config key '{key}' is {value!r}; {what}it must be a finite number in {rng.text()}{extra}")
+
 # ---------------------------------------------------------------------------------------------- loading
 
 _BASE_KEY = "base"  # a preset may name another preset (relative path) that it extends
@@ -357,14 +471,16 @@ def _unknown_key_error(key: str, known: List[str], where: str) -> ConfigError:
 
 def _check_keys(data: Any, schema: DictConfig, where: str, prefix: str = "") -> None:
     """Unknown keys are named with the closest valid one, before OmegaConf's less helpful error."""
-    if not isinstance(data, (dict, DictConfig)):
+    if isinstance(data, DictConfig):
+        data = OmegaConf.to_container(data, resolve=False)  # interpolations are resolved (and checked) at the end
+    if not isinstance(data, dict):
         return
     known = _leaf_keys(schema)
     for k, v in data.items():
         full = f"{prefix}.{k}" if prefix else str(k)
         if full not in known:
             raise _unknown_key_error(full, known, where)
-        if isinstance(v, (dict, DictConfig)) and isinstance(OmegaConf.select(schema, full), DictConfig):
+        if isinstance(v, dict) and isinstance(OmegaConf.select(schema, full), DictConfig):
             _check_keys(v, schema, where, full)
 
 
@@ -417,7 +533,11 @@ def load_config(path: Optional[str] = None, overrides: Optional[List[str]] = Non
         layer = _parse_overrides(overrides)
         _check_keys(layer, schema, "command line")
         cfg = _merge_one(cfg, layer, "command line")
-    obj = OmegaConf.to_object(cfg)
+    try:
+        obj = OmegaConf.to_object(cfg)
+    except OmegaConfBaseException as e:  # e.g. an interpolation ${...} that names no key
+        key = getattr(e, "full_key", None) or "?"
+        raise ConfigError(f"bad value for config key '{key}': {str(e).splitlines()[0]}") from e
     validate(obj)
     return obj
 
@@ -441,7 +561,8 @@ def _get(cfg: EmbrlConfig, key: str) -> Any:
 
 
 def validate(cfg: EmbrlConfig) -> None:
-    """Cross-field rules; each error names the keys involved."""
+    """Ranges, then cross-field rules; each error names the keys involved."""
+    check_ranges(cfg)
     for key, choices in _CHOICES.items():
         value = _get(cfg, key)
         if value not in choices:
@@ -527,6 +648,13 @@ def validate(cfg: EmbrlConfig) -> None:
     w = cfg.reward.format_weights
     if len(w) != 3 or any(x < 0 for x in w):
         raise ConfigError(f"'reward.format_weights' must be three non-negative numbers (got {list(w)})")
+    if math.fsum(w) > 0.5 + 1e-12:
+        raise ConfigError(f"'reward.format_weights' must sum to at most 0.5, the format reward's maximum (got {list(w)}, sum {math.fsum(w):g})")
+    if len(ln.adam_betas) != 2:
+        raise ConfigError(f"'learner.adam_betas' must be two numbers (beta1, beta2) (got {list(ln.adam_betas)})")
+    if cfg.model.image_min_pixels > cfg.model.image_max_pixels:
+        raise ConfigError(f"'model.image_min_pixels' ({cfg.model.image_min_pixels}) must be <= 'model.image_max_pixels' "
+                          f"({cfg.model.image_max_pixels})")
     if cfg.reward.action_map and not os.path.isfile(cfg.reward.action_map):
         raise ConfigError(f"'reward.action_map' file not found: {cfg.reward.action_map}")
     if cfg.reward.reward_file and not os.path.isfile(cfg.reward.reward_file):

@@ -217,7 +217,7 @@ def main(argv: Optional[List[str]] = None) -> int:
     try:
         return args.func(args)
     except ConfigError as e:
-        print(f"config error: {e}", file=sys.stderr)
+        print(f"error: config: {e}", file=sys.stderr)
         return EXIT_CONFIG
     except Exception as e:  # run-time failures that have a message for the user
         name = type(e).__name__
