@@ -25,12 +25,12 @@ class LearnerRank:
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
         torch.manual_seed(cfg.learner.seed + rank)
         if world_size > 1 or cfg.learner.backend == "deepspeed":
-            import torch.distributed as dist
+            from embrl.learner.process_group import init_process_group
 
             os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(master_port), RANK=str(rank), WORLD_SIZE=str(world_size),
                               LOCAL_RANK="0" if not cfg.resources.use_gpu else os.environ.get("LOCAL_RANK", "0"))
             backend = "nccl" if cfg.resources.use_gpu else "gloo"
-            dist.init_process_group(backend, init_method=f"tcp://127.0.0.1:{master_port}", rank=rank, world_size=world_size)
+            init_process_group(backend, os.environ["MASTER_ADDR"], master_port, rank, world_size)
         from embrl.learner.policy import PolicyLearner
 
         self.learner = PolicyLearner(model_path, cfg, rank, world_size, total_steps, "cuda" if cfg.resources.use_gpu else "cpu")

@@ -67,10 +67,17 @@ def cmd_data_sft_expert(args) -> int:
     return 0
 
 
+def _before_ray(cfg) -> None:
+    from actors.cluster import bind_local_to_loopback
+
+    bind_local_to_loopback(cfg)  # before actors.driver imports ray
+
+
 def cmd_train(args) -> int:
+    cfg = _cfg(args)
+    _before_ray(cfg)
     from actors.driver import print_summary, run_training
 
-    cfg = _cfg(args)
     summary = run_training(cfg)
     print_summary(summary)
     print(json.dumps({k: v for k, v in summary.items() if k != "history"}, indent=2, default=str))
@@ -78,9 +85,10 @@ def cmd_train(args) -> int:
 
 
 def cmd_dry_run(args) -> int:
+    cfg = load_config(args.config or _default_preset("dry_run.yaml"), args.overrides)
+    _before_ray(cfg)
     from actors.driver import run_dry_run
 
-    cfg = load_config(args.config or _default_preset("dry_run.yaml"), args.overrides)
     run_dry_run(cfg)
     return 0
 
@@ -111,9 +119,10 @@ def cmd_submit(args) -> int:
 
 
 def cmd_repro(args) -> int:
+    cfg = load_config(args.config or _default_preset("repro_mini.yaml"), args.overrides)
+    _before_ray(cfg)
     from launch.repro import run_repro
 
-    cfg = load_config(args.config or _default_preset("repro_mini.yaml"), args.overrides)
     run_repro(cfg)
     return 0
 
