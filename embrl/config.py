@@ -508,7 +508,7 @@ def _parse_overrides(overrides: List[str]) -> DictConfig:
             raise ConfigError(f"override '{item}' is not of the form key=value")
     try:
         return OmegaConf.from_dotlist(list(overrides))
-    except OmegaConfBaseException as e:
+    except Exception as e:  # OmegaConf's own errors and YAML parser errors of a value such as "[1,2"
         raise ConfigError(f"cannot parse overrides {overrides}: {e}") from e
 
 
@@ -657,6 +657,14 @@ def validate(cfg: EmbrlConfig) -> None:
                           f"({cfg.model.image_max_pixels})")
     if cfg.reward.action_map and not os.path.isfile(cfg.reward.action_map):
         raise ConfigError(f"'reward.action_map' file not found: {cfg.reward.action_map}")
+    if cfg.reward.action_map:
+        from embrl.reward import load_action_map
+
+        try:
+            load_action_map(cfg.reward.action_map)
+        except (ValueError, TypeError, AttributeError, RecursionError) as e:
+            raise ConfigError(f"'reward.action_map' {cfg.reward.action_map} must be a JSON object of id -> action name "
+                              f"(e.g. {{\"0\": \"goto alarmclock\"}}): {type(e).__name__}: {e}") from e
     if cfg.reward.reward_file and not os.path.isfile(cfg.reward.reward_file):
         raise ConfigError(f"'reward.reward_file' file not found: {cfg.reward.reward_file}")
 

@@ -103,6 +103,8 @@ def parse_label(label: Any) -> List[str]:
             return []
         try:
             items = json.loads(text)
+        except RecursionError as e:
+            raise ValueError("label is nested too deeply") from e
         except ValueError:
             try:
                 items = ast.literal_eval(text)

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
+import tempfile
 from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, Dict, Iterable, List, Tuple
 
 from embrl.advantage import group_advantages
+from embrl.errors import InputError
 from embrl.filter import filter_group
 from embrl.reward import RewardRules, call_reward_func, load_action_map, load_reward_file, score_response
 
@@ -39,15 +42,25 @@ class ScoreReport:
 
 
 def read_rows(path: str) -> Tuple[List[Tuple[int, dict]], List[str]]:
+    if os.path.isdir(path):
+        raise InputError(f"--input {path} is a directory; give a JSON-lines file")
     rows, errors = [], []
-    with open(path, encoding="utf-8", errors="replace") as f:
-        for lineno, line in enumerate(f, 1):
-            if not line.strip():
+    with open(path, "rb") as f:  # bytes: a line that is not UTF-8 is reported and skipped, not silently replaced
+        for lineno, raw in enumerate(f, 1):
+            if not raw.strip():
+                continue
+            try:
+                line = raw.decode("utf-8")
+            except UnicodeDecodeError as e:
+                errors.append(f"{path}:{lineno}: not UTF-8 (byte 0x{raw[e.start]:02x} at offset {e.start})")
                 continue
             try:
                 row = json.loads(line)
             except ValueError as e:
-                errors.append(f"{path}:{lineno}: not JSON ({e.msg})")
+                errors.append(f"{path}:{lineno}: not JSON ({getattr(e, 'msg', e)})")
+                continue
+            except RecursionError:
+                errors.append(f"{path}:{lineno}: not JSON (nested too deeply)")
                 continue
             if not isinstance(row, dict):
                 errors.append(f"{path}:{lineno}: a row must be a JSON object")
@@ -67,7 +80,7 @@ def score_rows(numbered: Iterable[Tuple[int, dict]], cfg: Any, source: str = "<i
     """Scores rows (with the config's reward.* and filter.* keys), then groups, filters, advantages."""
     rules = RewardRules.from_config(cfg.reward)
     amap = load_action_map(cfg.reward.action_map)
-    user_fn = load_reward_file(cfg.reward.reward_file) if cfg.reward.reward_file else None
+    user_fn = _user_reward(cfg.reward.reward_file) if cfg.reward.reward_file else None
     report = ScoreReport(rows=[], errors=[])
     numbered = list(numbered)
     for lineno, row in numbered:
@@ -81,7 +94,11 @@ def score_rows(numbered: Iterable[Tuple[int, dict]], cfg: Any, source: str = "<i
         report.reasons[s.reason] += 1
         report.rows.append(out)
     if user_fn is not None and report.rows:
-        res = call_reward_func(user_fn, [r["response"] for r in report.rows], [r.get("prompt", "") for r in report.rows], [r["label"] for r in report.rows])
+        try:
+            res = call_reward_func(user_fn, [r["response"] for r in report.rows], [r.get("prompt", "") for r in report.rows],
+                                   [r["label"] for r in report.rows])
+        except Exception as e:  # the user's code: whatever it raises is reported with the file it came from
+            raise InputError(f"'reward.reward_file' {cfg.reward.reward_file}: {type(e).__name__}: {e}") from e
         for i, r in enumerate(report.rows):
             r["reward"] = res["rewards"][i]
     groups: "OrderedDict[Any, List[dict]]" = OrderedDict()
@@ -98,11 +115,36 @@ def score_rows(numbered: Iterable[Tuple[int, dict]], cfg: Any, source: str = "<i
     return report
 
 
+def _user_reward(path: str):
+    try:
+        return load_reward_file(path)
+    except Exception as e:  # a syntax error or an import failure in the user's file
+        raise InputError(f"'reward.reward_file' {path} cannot be loaded: {type(e).__name__}: {e}") from e
+
+
+def _json_line(row: dict) -> str:
+    text = json.dumps(row, ensure_ascii=False)
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:  # a lone surrogate (e.g. "\ud800") is not UTF-8 text: keep it as a JSON escape
+        text = json.dumps(row, ensure_ascii=True)
+    return text + "\n"
+
+
 def score_file(path: str, out_path: str, cfg: Any) -> ScoreReport:
+    if os.path.isdir(out_path):
+        raise InputError(f"--out {out_path} is a directory; give a file name")
     numbered, errors = read_rows(path)
     report = score_rows(numbered, cfg, source=path)
     report.errors = errors + report.errors
-    with open(out_path, "w", encoding="utf-8") as f:
-        for r in report.rows:
-            f.write(json.dumps(r, ensure_ascii=False) + "\n")
+    # written beside the target and renamed in: a failure never leaves a truncated output
+    fd, tmp = tempfile.mkstemp(prefix=".score-", dir=os.path.dirname(os.path.abspath(out_path)))
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8") as f:
+            for r in report.rows:
+                f.write(_json_line(r))
+        os.replace(tmp, out_path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
     return report

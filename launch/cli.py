@@ -1,5 +1,8 @@
-"""The `embrl` command line. Every command takes `--config FILE` and dotted `key=value` overrides;
-config errors exit with code 2 before anything starts."""
+"""The `embrl` command line. Every command takes `--config FILE` and dotted `key=value` overrides.
+
+Exit codes: 0 done; 2 bad config or input (a file, row, field or key named on one `error: ...` line, before
+anything starts where it can be known then); 3 a run that could not finish (missing files, placement, a starving
+filter). Anything else is a bug and keeps its traceback."""
 
 from __future__ import annotations
 
@@ -10,6 +13,7 @@ import sys
 from typing import List, Optional
 
 from embrl.config import ConfigError, load_config, to_yaml
+from embrl.errors import InputError
 
 EXIT_CONFIG = 2
 EXIT_RUN = 3
@@ -37,6 +41,9 @@ def cmd_score(args) -> int:
     for err in report.errors:
         print(f"warning: {err}", file=sys.stderr)
     print(json.dumps(report.summary(), indent=2))
+    if not report.rows:
+        print(f"error: no row of {args.input} could be scored ({len(report.errors)} bad rows)", file=sys.stderr)
+        return EXIT_CONFIG
     return 0
 
 
@@ -67,9 +74,23 @@ def cmd_data_sft_expert(args) -> int:
     return 0
 
 
-def _before_ray(cfg) -> None:
-    from actors.cluster import bind_local_to_loopback
+def _check_cuda(cfg, what: str) -> None:
+    """`resources.use_gpu` defaults to true (the paper's setup): on a machine without CUDA say which key to set
+    instead of failing deep inside torch."""
+    if not cfg.resources.use_gpu:
+        return
+    import torch
 
+    if not torch.cuda.is_available():
+        raise ConfigError(f"'resources.use_gpu' is true but torch sees no CUDA device for {what}; set "
+                          "resources.use_gpu=false (or use a CPU preset such as configs/cpu_planner.yaml)")
+
+
+def _before_ray(cfg) -> None:
+    from actors.cluster import bind_local_to_loopback, starts_local_cluster
+
+    if starts_local_cluster(cfg):
+        _check_cuda(cfg, "a local cluster")
     bind_local_to_loopback(cfg)  # before actors.driver imports ray
 
 
@@ -97,6 +118,7 @@ def cmd_sft(args) -> int:
     from embrl.sft import run_sft
 
     cfg = _cfg(args)
+    _check_cuda(cfg, "SFT")
     print(json.dumps(run_sft(cfg), indent=2, default=str))
     return 0
 
@@ -105,6 +127,8 @@ def cmd_eval(args) -> int:
     from embrl.evaluation.runner import run_eval
 
     cfg = _cfg(args)
+    if cfg.eval.policy == "model":
+        _check_cuda(cfg, "eval.policy=model")
     run_eval(cfg)
     return 0
 
@@ -221,19 +245,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+RUN_ERRORS = ("FilterStarvation", "PlacementError")  # raised by actors/, named here so the CLI need not import ray
+
+
 def main(argv: Optional[List[str]] = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
     except ConfigError as e:
-        print(f"error: config: {e}", file=sys.stderr)
-        return EXIT_CONFIG
-    except Exception as e:  # run-time failures that have a message for the user
+        return _error(f"config: {e}", EXIT_CONFIG)
+    except InputError as e:
+        return _error(str(e), EXIT_CONFIG)
+    except FileNotFoundError as e:
+        return _error(str(e), EXIT_RUN)
+    except (IsADirectoryError, NotADirectoryError, FileExistsError, PermissionError) as e:  # a path given on the command line
+        return _error(f"{e.filename}: {e.strerror}", EXIT_CONFIG)
+    except Exception as e:
         name = type(e).__name__
-        if name in ("FilterStarvation", "PlacementError", "FileNotFoundError"):
-            print(f"{name}: {e}", file=sys.stderr)
-            return EXIT_RUN
+        if name in RUN_ERRORS:
+            return _error(f"{name}: {e}", EXIT_RUN)
         raise
+
+
+def _error(message: str, code: int) -> int:
+    # one line (parser messages span several), and printable whatever the input held (e.g. a lone surrogate)
+    line = " ".join(message.split()).encode("utf-8", "backslashreplace").decode("utf-8")
+    print(f"error: {line}", file=sys.stderr)
+    return code
 
 
 if __name__ == "__main__":

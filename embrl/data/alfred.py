@@ -42,10 +42,33 @@ class ConversionReport:
     unmapped: Counter = field(default_factory=Counter)  # action names outside the action space
 
 
+_TYPES = {"task_type": str, "task_dir": str, "trial": str, "task_id": str, "split": str, "high_pddl": list, "anns": list,
+          "scene": dict, "pddl_params": dict, "plan": dict, "turk_annotations": dict, "images": list}
+
+
+def _check_types(rec: dict, where: str = "") -> None:
+    for key, typ in _TYPES.items():
+        if key in rec and not isinstance(rec[key], typ):
+            raise TypeError(f"field '{where}{key}' must be a {_TYPE_NAMES[typ]}, got {_json_type(rec[key])}")
+
+
+_TYPE_NAMES = {str: "string", list: "list", dict: "JSON object"}
+
+
+def _json_type(value) -> str:
+    return {str: "a string", list: "a list", dict: "a JSON object", bool: "a boolean", int: "a number", float: "a number",
+            type(None): "null"}.get(type(value), type(value).__name__)
+
+
 def _from_record(rec: dict, source: str) -> Trajectory:
     """Either the compact extract's row or an original traj_data.json."""
+    _check_types(rec)
     if "plan" in rec:  # original ALFRED layout
+        _check_types(rec["plan"], "plan.")
+        _check_types(rec.get("turk_annotations", {}), "turk_annotations.")
         high = rec["plan"]["high_pddl"]
+        if not all(isinstance(a, dict) for a in rec.get("turk_annotations", {}).get("anns", [])):
+            raise TypeError("field 'turk_annotations.anns' must be a list of JSON objects")
         anns = [{"task_desc": a.get("task_desc", ""), "high_descs": a.get("high_descs", [])} for a in rec.get("turk_annotations", {}).get("anns", [])]
         scene = rec.get("scene", {})
         parts = os.path.normpath(source).split(os.sep)
@@ -70,30 +93,46 @@ def read_trajectories(src: str, report: Optional[ConversionReport] = None) -> It
             raise FileNotFoundError(f"no traj_data.json under {src}")
         for p in paths:
             try:
-                with open(p) as f:
-                    yield _from_record(json.load(f), p)
-            except (ValueError, KeyError, TypeError) as e:
+                with open(p, "rb") as f:
+                    traj = _from_record(_parse_object(f.read().decode("utf-8")), p)
+            except (ValueError, KeyError, TypeError, RecursionError) as e:
                 report.errors.append(f"{p}: {_describe(e)}")
+                continue
+            yield traj
         return
     if not os.path.isfile(src):
         raise FileNotFoundError(f"ALFRED source not found: {src}")
-    with open(src, encoding="utf-8") as f:
-        for lineno, line in enumerate(f, 1):
-            if not line.strip():
+    with open(src, "rb") as f:  # bytes: one line that is not UTF-8 is reported, not fatal
+        for lineno, raw in enumerate(f, 1):
+            if not raw.strip():
                 continue
             where = f"{src}:{lineno}"
             try:
-                rec = json.loads(line)
-                if not isinstance(rec, dict):
-                    raise TypeError("row is not a JSON object")
-                yield _from_record(rec, where)
-            except (ValueError, KeyError, TypeError) as e:
+                traj = _from_record(_parse_object(raw.decode("utf-8")), where)
+            except (ValueError, KeyError, TypeError, RecursionError) as e:
                 report.errors.append(f"{where}: {_describe(e)}")
+                continue
+            yield traj
+
+
+def _parse_object(text: str) -> dict:
+    rec = json.loads(text)
+    if not isinstance(rec, dict):
+        raise TypeError(f"row is not a JSON object (it is {_json_type(rec)})")
+    try:
+        json.dumps(rec, ensure_ascii=False).encode("utf-8")
+    except UnicodeEncodeError as e:
+        raise ValueError("a string holds a lone surrogate escape (e.g. \\ud800), which is not text") from e
+    return rec
 
 
 def _describe(e: Exception) -> str:
     if isinstance(e, KeyError):
         return f"missing field '{e.args[0]}'"
+    if isinstance(e, RecursionError):
+        return "JSON nested too deeply"
+    if isinstance(e, UnicodeDecodeError):
+        return f"not UTF-8 (byte 0x{e.object[e.start]:02x} at offset {e.start})"
     if isinstance(e, json.JSONDecodeError):
         # some messages end in "starting at" already ("Unterminated string starting at")
         where = "column" if e.msg.endswith(" at") else "at column"
@@ -116,9 +155,12 @@ def rft_actions(traj: Trajectory, report: Optional[ConversionReport] = None) -> 
     for i, step in enumerate(traj.high_pddl):
         try:
             verb = step["discrete_action"]["action"]
-            args = list(step["discrete_action"].get("args", []))
-        except (KeyError, TypeError) as e:
+            args = step["discrete_action"].get("args", [])
+        except (KeyError, TypeError, AttributeError) as e:
             raise TrajectoryError("malformed_step", f"{traj.source}: high_pddl[{i}] has no discrete_action.action") from e
+        if not isinstance(verb, str) or not isinstance(args, list) or not all(isinstance(a, str) for a in args):
+            raise TrajectoryError("malformed_step", f"{traj.source}: high_pddl[{i}].discrete_action needs a string 'action' "
+                                                    "and a list of strings 'args'")
         if verb == "NoOp":
             break
         if verb not in ALFRED_VERBS:

@@ -20,6 +20,7 @@ from embrl.data.alfred import (
     rft_actions,
     step_image,
 )
+from embrl.errors import InputError
 from embrl.filenames import safe_filename
 from embrl.prompts import check_length, eval_prompt, rft_prompt, user_message
 
@@ -188,7 +189,8 @@ def build_rft_dataset(src: str, out: str, cfg: Any, images_root: Optional[str] =
     os.makedirs(out, exist_ok=True)
     rows, stats = build_rft_samples(src, cfg, images_root or cfg.data.images_root, tokenizer_path, image_dir=os.path.join(out, "images"), progress=progress)
     if not rows:
-        raise ValueError(f"{src}: no sample could be built; first errors: {stats['errors'][:5]}")
+        first = "; ".join(stats["errors"][:3]) or "the file holds no trajectory"
+        raise InputError(f"{src}: no sample could be built from {stats['trajectories_read']} trajectories ({first})")
     ds = Dataset.from_list(rows)
     ds.save_to_disk(os.path.join(out, "hf"))
     ds.to_parquet(os.path.join(out, "train.parquet"))
