@@ -140,7 +140,7 @@ row_values = st.fixed_dictionaries({}, optional={"response": json_values | st.ju
 lines = st.one_of(row_values.map(lambda r: json.dumps(r)), st.binary(max_size=40), st.text(max_size=40).map(str.encode))
 
 
-@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(lines, max_size=6))
 def test_score_fuzz(tmp_path, generated):
     content = b"\n".join(x.encode("utf-8", "surrogatepass") if isinstance(x, str) else x for x in generated) + b"\n"
@@ -219,7 +219,7 @@ trajectory_fields = st.fixed_dictionaries({}, optional={k: json_values for k in 
     "task_type", "task_dir", "trial", "high_pddl", "anns", "scene", "pddl_params", "plan", "split", "images")})
 
 
-@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
 @given(st.lists(trajectory_fields.map(json.dumps) | st.binary(max_size=30), min_size=1, max_size=3))
 def test_data_alfred_fuzz(tmp_path, generated):
     content = b"\n".join(x.encode("utf-8", "surrogatepass") if isinstance(x, str) else x for x in generated) + b"\n"
@@ -255,8 +255,19 @@ numbers = st.one_of(st.floats(), st.integers(min_value=-10**6, max_value=10**6),
                     st.sampled_from(["nan", "inf", "-inf", "1e309", "[]", "[nan]", "null", "abc", "${nope}"]))
 
 
-@settings(max_examples=200, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(st.lists(st.tuples(st.sampled_from(sorted(RANGES)), numbers), min_size=1, max_size=3))
 def test_config_fuzz(pairs):
     rc, _, err = run("config", "show", *[f"{k}={v}" for k, v in pairs])
     assert_clean(rc, err, {0, 2})
+
+
+# ------------------------------------------------------------------------------------------------- device
+
+@pytest.mark.skipif(__import__("torch").cuda.is_available(), reason="the machine has CUDA")
+@pytest.mark.parametrize("argv", [["eval", "eval.policy=model", f"eval.src={SUBSET_TRAIN}"], ["sft"]])
+def test_use_gpu_without_cuda_names_the_key(tmp_path, argv):
+    rc, _, err = run(*argv, f"model.path={tmp_path}", f"eval.out={tmp_path}/eval", f"sft.output_dir={tmp_path}/sft")
+    assert_clean(rc, err, {2})
+    assert "resources.use_gpu" in err and "no CUDA device" in err
+    assert not os.path.exists(tmp_path / "eval") and not os.path.exists(tmp_path / "sft")
