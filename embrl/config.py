@@ -1,5 +1,5 @@
 """The one config schema: every knob of SFT (paper Table 3), RFT (Table 4 and the release), placement,
-backends, reward/filter (REWARD_SPEC.md), data, logging, checkpoints and evaluation.
+backends, reward/filter (docs/REWARD_SPEC.md), data, logging, checkpoints and evaluation.
 
 Configs are OmegaConf structured configs built from these dataclasses; YAML presets and dotted
 `key=value` overrides merge on top, and `validate` checks cross-field rules before anything starts.

@@ -1,4 +1,4 @@
-"""Turning a model's completion into a plan (REWARD_SPEC.md "Extraction and parsing").
+"""Turning a model's completion into a plan (docs/REWARD_SPEC.md, "Reading the completion").
 
 Never raises: every failure becomes a reason code that the run's metrics count.
 """
