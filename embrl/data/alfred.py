@@ -60,13 +60,35 @@ def _json_type(value) -> str:
             type(None): "null"}.get(type(value), type(value).__name__)
 
 
+def _check_items(rec: dict) -> None:
+    """The nested shapes the environment builder reads, so a wrong type is named here rather than failing there."""
+    for key in ("high_pddl", "anns"):
+        if not all(isinstance(x, dict) for x in rec.get(key, [])):
+            raise TypeError(f"field '{key}' must be a list of JSON objects")
+    scene = rec.get("scene", {})
+    objects = scene.get("objects", {}) if isinstance(scene, dict) else {}
+    if objects is not None and (not isinstance(objects, dict) or not all(
+            isinstance(v, int) and not isinstance(v, bool) for v in objects.values())):
+        raise TypeError("field 'scene.objects' must map object types to counts")
+    if not isinstance(scene.get("object_toggles", []) or [], list):
+        raise TypeError("field 'scene.object_toggles' must be a list")
+    num = scene.get("scene_num")
+    if num is not None and (not isinstance(num, int) or isinstance(num, bool)):
+        raise TypeError("field 'scene.scene_num' must be an integer")
+    if not all(isinstance(v, (str, bool, int)) for v in rec.get("pddl_params", {}).values()):
+        raise TypeError("field 'pddl_params' must map names to strings, numbers or booleans")
+
+
 def _from_record(rec: dict, source: str) -> Trajectory:
     """Either the compact extract's row or an original traj_data.json."""
     _check_types(rec)
+    _check_items(rec)
     if "plan" in rec:  # original ALFRED layout
         _check_types(rec["plan"], "plan.")
         _check_types(rec.get("turk_annotations", {}), "turk_annotations.")
         high = rec["plan"]["high_pddl"]
+        if not all(isinstance(a, dict) for a in high):
+            raise TypeError("field 'plan.high_pddl' must be a list of JSON objects")
         if not all(isinstance(a, dict) for a in rec.get("turk_annotations", {}).get("anns", [])):
             raise TypeError("field 'turk_annotations.anns' must be a list of JSON objects")
         anns = [{"task_desc": a.get("task_desc", ""), "high_descs": a.get("high_descs", [])} for a in rec.get("turk_annotations", {}).get("anns", [])]

@@ -34,7 +34,7 @@ def _eb_alfred_steps(traj):
            "scene": traj.scene, "anns": traj.anns, "high_pddl": traj.high_pddl}
     try:
         ep = build_episode(rec)
-    except (ExpertError, KeyError, ValueError):
+    except (ExpertError, KeyError, ValueError, TypeError, AttributeError):  # the row's fields, not our code
         return None
     env = ep.make_env(max_steps=10_000, render=False)
     for a in ep.expert_actions:
@@ -102,7 +102,12 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
             report.skipped["no_annotation"] += 1
             report.errors.append(f"{traj.source}: no annotation with a task description")
             continue
-        views = renderer(traj) if renderer is not None else []
+        try:
+            views = renderer(traj) if renderer is not None else []
+        except (KeyError, ValueError, TypeError, AttributeError) as e:  # a scene the renderer cannot draw
+            report.skipped["bad_scene"] += 1
+            report.errors.append(f"{traj.source}: cannot render its scene: {type(e).__name__}: {e}")
+            continue
         steps_per_traj.append(len(actions))
         task_types[traj.task_type] += 1
         for ann_idx, ann in anns:

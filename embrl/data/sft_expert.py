@@ -8,15 +8,17 @@ import copy
 import json
 import os
 import random
+import sys
 from collections import Counter
 from typing import Any, Dict, List, Optional
 
 from tqdm import tqdm
 
 from embrl.actions import ActionSpace
-from embrl.data.alfred import read_trajectories
+from embrl.data.alfred import ConversionReport, read_trajectories
 from embrl.envs.episode import Episode, ExpertError, build_episode
 from embrl.envs.render import render_world
+from embrl.errors import InputError
 from embrl.filenames import safe_filename
 from embrl.prompts import eval_prompt
 
@@ -91,15 +93,16 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
     """One row per trajectory (its first planning step) or, with data.annotation=all, one per annotation."""
     os.makedirs(os.path.join(out_dir, "images"), exist_ok=True)
     rows, errors, counts = [], [], Counter()
-    for traj in tqdm(read_trajectories(src), desc="trajectories", disable=not progress, unit="traj"):
+    report = ConversionReport()  # unreadable rows, named by file and line
+    for traj in tqdm(read_trajectories(src, report), desc="trajectories", disable=not progress, unit="traj"):
         rec = {"task_dir": traj.task_dir, "trial": traj.trial, "task_type": traj.task_type, "pddl_params": traj.pddl_params,
                "scene": traj.scene, "anns": traj.anns, "high_pddl": traj.high_pddl}
         anns = list(enumerate(traj.anns)) if cfg.data.annotation == "all" else list(enumerate(traj.anns))[:1]
         for ann_idx, ann in anns:
             try:
                 ep = build_episode(rec, annotation=ann_idx)
-            except (ExpertError, KeyError, ValueError) as e:
-                errors.append(f"{traj.source}: {e}")
+            except (ExpertError, KeyError, ValueError, TypeError, AttributeError) as e:  # the row's fields, not our code
+                errors.append(f"{traj.source}: cannot build its episode: {type(e).__name__}: {e}")
                 counts["skipped"] += 1
                 break
             solve_len = _solve_length(ep)
@@ -141,7 +144,8 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
                 })
                 counts["replan_rows"] += 1
     return rows, {"rows": len(rows), "task_types": {k: v for k, v in counts.items() if k not in ("skipped", "replan_rows")},
-                  "replan_rows": counts["replan_rows"], "skipped": counts["skipped"], "errors": errors[:100]}
+                  "replan_rows": counts["replan_rows"], "skipped": counts["skipped"], "bad_rows": len(report.errors),
+                  "errors": (report.errors + errors)[:100]}
 
 
 def build_sft_expert(src: str, out: str, cfg: Any, examples_path: Optional[str] = None, progress: bool = True) -> Dict[str, Any]:
@@ -150,9 +154,14 @@ def build_sft_expert(src: str, out: str, cfg: Any, examples_path: Optional[str] 
         with open(examples_path) as f:
             examples = json.load(f)[:1]  # one in-context example keeps the prompt within cutoff_len
     rows, stats = build_sft_rows(src, out, cfg, examples, progress)
+    if not rows:
+        first = "; ".join(stats["errors"][:3]) or "the file holds no trajectory"
+        raise InputError(f"{src}: no SFT row could be built ({first})")
     with open(os.path.join(out, "sft.jsonl"), "w") as f:
         for r in rows:
             f.write(json.dumps(r) + "\n")
     with open(os.path.join(out, "stats.json"), "w") as f:
         json.dump(stats, f, indent=2)
+    for err in stats["errors"][:20]:
+        print(f"warning: {err}", file=sys.stderr)
     return {k: v for k, v in stats.items() if k != "errors"}

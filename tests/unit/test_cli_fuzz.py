@@ -153,14 +153,14 @@ def test_score_fuzz(tmp_path, generated):
 
 # ------------------------------------------------------------------------------------------- data alfred
 
-def _alfred(tmp_path, content, *extra):
+def _alfred(tmp_path, content, *extra, render=False):
     src = tmp_path / "src.jsonl"
     if isinstance(content, bytes):
         src.write_bytes(content)
     else:
         src.write_text(content, encoding="utf-8")
     out = tmp_path / "ds"
-    rc, stdout, err = run("data", "alfred", "--src", str(src), "--out", str(out), "data.render_observations=false", *extra)
+    rc, stdout, err = run("data", "alfred", "--src", str(src), "--out", str(out), f"data.render_observations={render}", *extra)
     return rc, stdout, err
 
 
@@ -184,7 +184,9 @@ def _with(**fields):
     (_with(high_pddl=[{"discrete_action": []}]), "high_pddl[0] has no discrete_action.action"),
     (_with(high_pddl=[{"discrete_action": {"action": ["GotoLocation"], "args": []}}]), "high_pddl[0].discrete_action needs"),
     (_with(high_pddl=[{"discrete_action": {"action": "GotoLocation", "args": [3]}}]), "high_pddl[0].discrete_action needs"),
-    (_with(anns=[5, None]), "no annotation"),
+    (_with(anns=[5, None]), "field 'anns' must be a list of JSON objects"),
+    (_with(scene={"objects": "x"}), "field 'scene.objects' must map"),
+    (_with(pddl_params={"object_target": [1]}), "field 'pddl_params' must map"),
     (_with(task_desc="\ud800").replace('"task_desc": "\\ud800"', '"x": "\\ud800"'), "lone surrogate"),
     (b'{"task_type": "\xff"}\n', "not UTF-8 (byte 0xff"),
 ])
@@ -225,6 +227,34 @@ def test_data_alfred_fuzz(tmp_path, generated):
     content = b"\n".join(x.encode("utf-8", "surrogatepass") if isinstance(x, str) else x for x in generated) + b"\n"
     rc, _, err = _alfred(tmp_path, content)
     assert_clean(rc, err, {0, 2})
+
+
+def _mutated(fields):
+    rec = json.loads(GOOD_TRAJ)
+    rec.update(fields)
+    return json.dumps(rec)
+
+
+# the real trajectory with some fields replaced: deeper into conversion, rendering and the SFT episode builder
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(trajectory_fields, st.booleans())
+def test_data_alfred_and_sft_expert_fuzz_on_a_real_trajectory(tmp_path, fields, render):
+    content = _mutated(fields)
+    rc, _, err = _alfred(tmp_path, content, "data.max_samples=2", render=render)
+    assert_clean(rc, err, {0, 2})
+    rc, _, err = run("data", "sft-expert", "--src", str(tmp_path / "src.jsonl"), "--out", str(tmp_path / "sft"),
+                     f"data.render_observations={render}")
+    assert_clean(rc, err, {0, 2})
+
+
+@pytest.mark.parametrize("content, needle", [("", "no trajectory"), (_with(scene={"objects": "x"}), "scene.objects"),
+                                             (_with(high_pddl=[]), "no SFT row"), (b"\xff\n", "not UTF-8")])
+def test_sft_expert_bad_files(tmp_path, content, needle):
+    src = tmp_path / "src.jsonl"
+    src.write_bytes(content if isinstance(content, bytes) else content.encode("utf-8"))
+    rc, _, err = run("data", "sft-expert", "--src", str(src), "--out", str(tmp_path / "sft"))
+    assert_clean(rc, err, {2})
+    assert needle in err
 
 
 # ------------------------------------------------------------------------------------------------ config
