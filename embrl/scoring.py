@@ -134,6 +134,8 @@ def _json_line(row: dict) -> str:
 def score_file(path: str, out_path: str, cfg: Any) -> ScoreReport:
     if os.path.isdir(out_path):
         raise InputError(f"--out {out_path} is a directory; give a file name")
+    if not os.path.isdir(os.path.dirname(os.path.abspath(out_path))):
+        raise InputError(f"--out {out_path}: its directory does not exist")
     numbered, errors = read_rows(path)
     report = score_rows(numbered, cfg, source=path)
     report.errors = errors + report.errors

@@ -59,6 +59,12 @@ def test_score_directory_as_input_or_out(tmp_path):
     assert "--out" in err and "directory" in err
 
 
+def test_score_out_in_a_missing_directory(tmp_path):
+    rc, err, _ = _score(tmp_path, GOOD_ROW + "\n", out=tmp_path / "no" / "o.jsonl")
+    assert_clean(rc, err, {2})
+    assert "its directory does not exist" in err
+
+
 def test_score_missing_input_is_exit_3(tmp_path):
     rc, _, err = run("score", "--input", str(tmp_path / "nope.jsonl"), "--out", str(tmp_path / "o.jsonl"))
     assert_clean(rc, err, {3})
