@@ -32,7 +32,7 @@ def bind_local_to_loopback(cfg: Any) -> None:
     it a local cluster's GCS, raylet and workers listen on every interface. Only for a cluster this process starts:
     the variable also stops a driver from joining a multi-node cluster."""
     if starts_local_cluster(cfg):
-        os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
+        os.environ["RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER"] = "0"  # even when set to 1: a local run never listens outside
     os.environ.setdefault("RAY_USAGE_STATS_ENABLED", "0")
 
 
