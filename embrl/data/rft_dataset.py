@@ -20,6 +20,8 @@ from embrl.data.alfred import (
     rft_actions,
     step_image,
 )
+from embrl.errors import InputError
+from embrl.filenames import safe_filename
 from embrl.prompts import check_length, eval_prompt, rft_prompt, user_message
 
 
@@ -32,7 +34,7 @@ def _eb_alfred_steps(traj):
            "scene": traj.scene, "anns": traj.anns, "high_pddl": traj.high_pddl}
     try:
         ep = build_episode(rec)
-    except (ExpertError, KeyError, ValueError):
+    except (ExpertError, KeyError, ValueError, TypeError, AttributeError):  # the row's fields, not our code
         return None
     env = ep.make_env(max_steps=10_000, render=False)
     for a in ep.expert_actions:
@@ -100,7 +102,12 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
             report.skipped["no_annotation"] += 1
             report.errors.append(f"{traj.source}: no annotation with a task description")
             continue
-        views = renderer(traj) if renderer is not None else []
+        try:
+            views = renderer(traj) if renderer is not None else []
+        except (KeyError, ValueError, TypeError, AttributeError) as e:  # a scene the renderer cannot draw
+            report.skipped["bad_scene"] += 1
+            report.errors.append(f"{traj.source}: cannot render its scene: {type(e).__name__}: {e}")
+            continue
         steps_per_traj.append(len(actions))
         task_types[traj.task_type] += 1
         for ann_idx, ann in anns:
@@ -119,7 +126,7 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
                 if image is not None:
                     image_source["frames"] += 1
                 elif n < len(views):
-                    image = os.path.join(image_dir, f"{traj.trial}_{n}.png")
+                    image = os.path.join(image_dir, f"{safe_filename(traj.trial)}_{n}.png")
                     if not os.path.exists(image):
                         views[n].save(image)
                     image_source["rendered"] += 1
@@ -187,7 +194,8 @@ def build_rft_dataset(src: str, out: str, cfg: Any, images_root: Optional[str] =
     os.makedirs(out, exist_ok=True)
     rows, stats = build_rft_samples(src, cfg, images_root or cfg.data.images_root, tokenizer_path, image_dir=os.path.join(out, "images"), progress=progress)
     if not rows:
-        raise ValueError(f"{src}: no sample could be built; first errors: {stats['errors'][:5]}")
+        first = "; ".join(stats["errors"][:3]) or "the file holds no trajectory"
+        raise InputError(f"{src}: no sample could be built from {stats['trajectories_read']} trajectories ({first})")
     ds = Dataset.from_list(rows)
     ds.save_to_disk(os.path.join(out, "hf"))
     ds.to_parquet(os.path.join(out, "train.parquet"))
