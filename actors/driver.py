@@ -26,7 +26,7 @@ from embrl import checkpoint as ckpt
 from embrl.buffer import GroupBuffer
 from embrl.config import EmbrlConfig, to_dict
 from embrl.data.feeder import PromptFeeder
-from embrl.learner.weight_sync import fingerprint, ipc_owner
+from embrl.learner.weight_sync import check_synced, fingerprint, ipc_owner
 from embrl.metrics import MetricsLogger, mean
 from embrl.rollout.types import Group, PromptRequest
 
@@ -349,10 +349,7 @@ class RFTDriver:
         ray.get(release)
         if self._sleep_engines():
             ray.get([e.wake_up.remote(["kv_cache"]) for e in self.engines])
-        bad = [(i, v, fp) for i, (v, fp) in enumerate(held) if v != self.version or fp != want]
-        if bad:
-            raise RuntimeError(f"weight sync ({path}): engines {[b[0] for b in bad]} hold (version, fingerprint) "
-                               f"{[(b[1], b[2]) for b in bad]}, the learner sent ({self.version}, {want})")
+        check_synced(held, self.version, want, path)
         self._unsynced.clear()
         return held
 

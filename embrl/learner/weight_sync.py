@@ -226,3 +226,12 @@ def ipc_owner(engine_index: int, learner_world: int) -> int:
     """Which learner rank's handles an engine opens: the rank on its own GPU (colocated layouts put engine i and
     learner rank i on bundle i)."""
     return engine_index % max(learner_world, 1)
+
+
+def check_synced(held: Sequence[Tuple[int, str]], version: int, want: str, path: str) -> None:
+    """Every engine must hold `version` with the learner's fingerprint; anything else (a stale or partial update, a
+    transport that delivered empty tensors) stops the run instead of sampling from weights the learner never had."""
+    bad = [(i, v, fp) for i, (v, fp) in enumerate(held) if v != version or fp != want]
+    if bad:
+        raise RuntimeError(f"weight sync ({path}): engines {[b[0] for b in bad]} hold (version, fingerprint) "
+                           f"{[(b[1], b[2]) for b in bad]}, the learner sent ({version}, {want})")

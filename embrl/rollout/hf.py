@@ -117,6 +117,10 @@ class HFBackend(WeightReceiver, SleepState):
             for name, value in named:
                 own[name].copy_(value.to(device=own[name].device, dtype=own[name].dtype))
 
+    def _held(self, names: List[str]) -> Dict[str, torch.Tensor]:
+        own = dict(self.model.named_parameters())
+        return {n: own[n] for n in names}
+
     def _offload(self, tags, to_host: bool) -> None:
         if "weights" in tags and self.device.startswith("cuda"):
             self.model.to("cpu" if to_host else self.device)

@@ -95,5 +95,8 @@ class MockBackend(WeightReceiver, SleepState):
         # a test double of the model: it keeps what it received, so the checksum proves which weights arrived
         self._weights.update((n, t.detach().cpu().clone()) for n, t in named)
 
+    def _held(self, names: List[str]) -> Dict[str, Any]:
+        return {n: self._weights[n] for n in names}
+
     def weights_checksum(self) -> str:
         return tensor_checksum(self._weights) if self._weights else "initial"

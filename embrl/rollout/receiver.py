@@ -3,7 +3,7 @@ the same receive functions the vLLM workers run (`embrl/rollout/vllm_worker.py`)
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Sequence, Tuple
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import torch
 
@@ -20,7 +20,14 @@ class WeightReceiver:
     def _load_named(self, named: List[Tuple[str, torch.Tensor]]) -> None:
         raise NotImplementedError
 
-    def _updated(self, version: int, fp: str) -> str:
+    def _held(self, names: List[str]) -> Optional[Dict[str, torch.Tensor]]:
+        """The tensors the engine now holds under those names (None: it cannot tell, so what arrived must do)."""
+        return None
+
+    def _updated(self, version: int, fp: str, names: List[str]) -> str:
+        held = self._held(names)
+        if held is not None:  # prove the update landed: the digest of what is held, not of what arrived
+            fp = fingerprint((n, held[n]) for n in names)
         self.version = version
         self.received_fingerprint = fp
         return fp
@@ -29,7 +36,7 @@ class WeightReceiver:
         """The object-store path: named CPU tensors."""
         self._check_awake("weights")
         self._load_named(list(state.items()))
-        return self._updated(version, fingerprint(state.items()))
+        return self._updated(version, fingerprint(state.items()), list(state))
 
     def init_weight_group(self, master_address: str, master_port: int, rank_offset: int, world_size: int) -> None:
         self._group = BroadcastGroup(master_address, master_port, rank_offset, world_size, self.device)
@@ -37,11 +44,17 @@ class WeightReceiver:
     def receive_broadcast(self, meta: Sequence[tuple], version: int) -> str:
         self._check_awake("weights")
         fp = receive_params(self._group, meta, self.device, lambda n, t: self._load_named([(n, t)]))
-        return self._updated(version, fp)
+        return self._updated(version, fp, [m[0] for m in meta])
 
     def receive_ipc(self, handles: Dict[str, Any], version: int) -> str:
         self._check_awake("weights")
-        return self._updated(version, open_ipc(handles, self._load_named))
+        names: List[str] = []
+
+        def load(named):
+            names.extend(n for n, _ in named)
+            self._load_named(named)
+
+        return self._updated(version, open_ipc(handles, load), names)
 
 
 class SleepState:

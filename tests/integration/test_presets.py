@@ -54,10 +54,10 @@ def _run(cfg):
     d = StepRecorder(cfg)
     d.start()
     try:
-        initial = ray.get(d.learner.ranks[0].trainable_state.remote())
+        initial = d.learner.collective("trainable_state")  # collective: ZeRO-3 gathers on every rank
         d.run()
         return {"initial": initial, "states": d.states, "history": d.history,
-                "learner": ray.get(d.learner.ranks[0].checksum.remote(True)),
+                "learner": d.learner.collective("checksum", True),
                 "engines": ray.get([e.weights_checksum.remote() for e in d.engines]),
                 "calls": ray.get([e.call_log.remote() for e in d.engines])}
     finally:

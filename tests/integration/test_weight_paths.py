@@ -27,9 +27,9 @@ def _run(tmp, shared, *extra):
     try:
         d.run()
         return {"synced": d.synced, "history": d.history, "path": d._sync_path(),
-                "learner": ray.get(d.learner.ranks[0].checksum.remote(True)),
+                "learner": d.learner.collective("checksum", True),  # collective: ZeRO-3 gathers on every rank
                 "engines": ray.get([e.weights_checksum.remote() for e in d.engines]),
-                "fingerprint": ray.get(d.learner.ranks[0].trainable_fingerprint.remote()),
+                "fingerprint": d.learner.collective("trainable_fingerprint"),
                 "calls": ray.get([e.call_log.remote() for e in d.engines])}
     finally:
         d.shutdown()
