@@ -29,3 +29,29 @@ def test_torch_ddp_and_zero3_match_single_rank(ray_cluster, shared_models, tmp_p
             for k in ("train/grad_norm", "train/entropy", "train/reward", "train/accuracy_rewards_original"):
                 assert (k in a) == (k in b) and a.get(k, 0.0) == pytest.approx(b.get(k, 0.0), rel=1e-4, abs=1e-6), k
     assert len(set(z3_engines)) == 1  # every engine got the same (gathered) weights
+
+
+def test_zero3_ranks_with_unequal_shards_run_equal_forwards(ray_cluster, shared_models, tmp_path):
+    """3 samples on 2 ranks with micro-batch 1: rank 0 has 2 micro-batches and rank 1 one. ZeRO-3's forwards gather
+    collectively, so rank 1 repeats its micro-batch with weight 0; before, the round hung in the all-gather. The update
+    equals one torch rank's on the same round."""
+    import threading
+
+    out = {}
+
+    def run():
+        out["z3"] = _history(tmp_path / "z3", shared_models, "learner.backend=deepspeed", "learner.zero_stage=3", "learner.num_gpus_per_node=2",
+                             *UNEQUAL)
+
+    t = threading.Thread(target=run, daemon=True)
+    t.start()
+    t.join(timeout=600)
+    assert not t.is_alive(), "ZeRO-3 ranks with unequal shards hung"
+    ref, _ = _history(tmp_path / "ref", shared_models, *UNEQUAL)
+    for a, b in zip(ref, out["z3"][0]):
+        assert a["train/grad_norm"] == pytest.approx(b["train/grad_norm"], rel=1e-4)
+        assert a["train/policy_loss"] == pytest.approx(b["train/policy_loss"], rel=1e-4, abs=1e-7)
+
+
+UNEQUAL = ["rollout.n_samples_per_prompt=3", "rft.rollout_batch_size=1", "rft.train_batch_size=3", "rft.micro_train_batch_size=1",
+           "rollout.micro_rollout_batch_size=1"]
