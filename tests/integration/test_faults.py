@@ -18,8 +18,12 @@ from tests.integration.conftest import mock_cfg
 pytestmark = [pytest.mark.ray]
 
 
-def test_engine_killed_mid_round_is_replaced_and_accounting_is_exact(ray_cluster, shared_models, tmp_path):
-    cfg = mock_cfg(tmp_path, shared_models, "rft.max_steps=3", "rollout.mock.latency_base_s=0.3", "filter.lower=0.25", "filter.upper=0.75")
+@pytest.mark.parametrize("sync", ["object_store", "nccl"])
+def test_engine_killed_mid_round_is_replaced_and_accounting_is_exact(ray_cluster, shared_models, tmp_path, sync):
+    """On the broadcast path the dead engine's workers were members of the weight group: every member joins a new
+    one at the next sync (with the old group the broadcast would wait for a dead receiver)."""
+    cfg = mock_cfg(tmp_path, shared_models, "rft.max_steps=3", "rollout.mock.latency_base_s=0.3", "filter.lower=0.25", "filter.upper=0.75",
+                   f"rollout.sync_backend={sync}")
     d = RFTDriver(cfg)
     d.start()
     killed = []
@@ -42,6 +46,8 @@ def test_engine_killed_mid_round_is_replaced_and_accounting_is_exact(ray_cluster
         assert c["groups_kept"] == c["groups_trained"] + leftover
         assert c["samples_trained"] == 4 * c["groups_trained"] == 3 * 16
         assert d.engines[0] is not killed[0] and ray.get(d.engines[0].version.remote()) == 3
+        learner = d.learner.collective("checksum", True)
+        assert set(ray.get([e.weights_checksum.remote() for e in d.engines])) == {learner}
     finally:
         d.shutdown()
 

@@ -24,6 +24,7 @@ import torch
 from actors.driver import RFTDriver
 from embrl.config import load_config
 from tests.conftest import CONFIGS, ROOT
+from tests.integration.test_weight_paths import assert_sleep_order
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
@@ -94,8 +95,7 @@ def test_preset_trains_syncs_and_sleeps_as_configured(ray_cluster, shared_models
     for calls in ds["calls"]:
         assert calls.count("update") == 2
         if release:  # colocated with sleep mode: sleep for the learner, wake the weights for the update, then the cache
-            order = [c for i, c in enumerate(calls) if c != "generate" or i == 0 or calls[i - 1] != "generate"]
-            assert order == ["generate", "sleep", "wake:weights", "update", "wake:kv_cache"] * 2
+            assert_sleep_order(calls, steps=2)
         else:  # engines on GPUs of their own: sleeping would only cost wake-ups
             assert "sleep" not in calls
 

@@ -21,6 +21,18 @@ class RecordingDriver(RFTDriver):
         return held
 
 
+def assert_sleep_order(calls, steps):
+    """Per step: sleep, wake the weights, take the update, wake the KV cache; generation only while fully awake (a step
+    served from the buffer generates nothing, so generate may be absent between two steps)."""
+    assert [c for c in calls if c != "generate"] == ["sleep", "wake:weights", "update", "wake:kv_cache"] * steps, calls
+    awake = True
+    for c in calls:
+        if c == "generate":
+            assert awake, calls
+        awake = {"sleep": False, "wake:kv_cache": True}.get(c, awake)
+    assert calls[0] == "generate"
+
+
 def _run(tmp, shared, *extra):
     d = RecordingDriver(mock_cfg(tmp, shared, "rft.max_steps=2", "filter.enabled=false", "rollout.num_engines=2", *extra))
     d.start()
@@ -54,8 +66,7 @@ def test_colocated_engines_sleep_for_the_learner_and_wake_for_the_update(ray_clu
     s = _run(tmp_path, shared_models, "resources.colocate_all=true", "rollout.enable_sleep=true", "learner.num_gpus_per_node=2",
              "rollout.sync_backend=ipc")
     for calls in s["calls"]:
-        order = [c for i, c in enumerate(calls) if c != "generate" or i == 0 or calls[i - 1] != "generate"]  # runs of generate as one
-        assert order == ["generate", "sleep", "wake:weights", "update", "wake:kv_cache"] * 2
+        assert_sleep_order(calls, steps=2)
 
 
 def test_sleep_is_not_used_without_colocation(ray_cluster, shared_models, tmp_path):
