@@ -73,7 +73,7 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
     task_types = Counter()
     renderer = None
     if image_dir and not images_root and d.render_observations:
-        from embrl.envs.render import render_trajectory
+        from embrl.envs.episode import render_trajectory
 
         renderer = render_trajectory
         os.makedirs(image_dir, exist_ok=True)

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Tuple, Union
 
 from embrl.actions import ActionSpace, eb_alfred, eb_alfred_objects
+from embrl.envs.limits import MAX_ENV_STEPS, MAX_INVALID_ACTIONS
+from embrl.envs.render import render_world
 from embrl.envs.scene import CUTTERS, SLICEABLE, Entity, Scene
 
 OK = "Last action executed successfully."
@@ -291,7 +293,8 @@ def goal_conditions(world: SymbolicWorld, goal: Goal) -> List[bool]:
 class AlfredEnv:
     """One episode of the symbolic EB-ALFRED."""
 
-    def __init__(self, scene: Scene, goal: Goal, instruction: str, max_steps: int = 30, max_invalid: int = 10, render: bool = True):
+    def __init__(self, scene: Scene, goal: Goal, instruction: str, max_steps: int = MAX_ENV_STEPS, max_invalid: int = MAX_INVALID_ACTIONS,
+                 render: bool = True):
         self._template = scene
         self.goal = goal
         self.instruction = instruction
@@ -320,8 +323,6 @@ class AlfredEnv:
     def observation(self) -> Dict[str, Any]:
         obs = {"instruction": self.instruction}
         if self.render_images:
-            from embrl.envs.render import render_world
-
             obs["image"] = render_world(self.world)
         return obs
 

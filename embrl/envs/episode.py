@@ -7,8 +7,12 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Tuple
 
+from PIL import Image
+
 from embrl.actions import eb_alfred_objects
 from embrl.envs.alfred_env import AlfredEnv, Goal, InvalidAction, SymbolicWorld
+from embrl.envs.limits import MAX_ENV_STEPS, MAX_INVALID_ACTIONS
+from embrl.envs.render import render_world
 from embrl.envs.scene import FIXED_EXTRA, ROOM_RECEPTACLES, Entity, Scene, eb_name, room_of, stable_choice
 
 _O = eb_alfred_objects()
@@ -31,7 +35,7 @@ class Episode:
     expert_actions: List[str]
     step_spans: List[Tuple[int, int]] = field(default_factory=list)  # ALFRED high step -> [start, end) of expert_actions
 
-    def make_env(self, max_steps: int = 30, max_invalid: int = 10, render: bool = True) -> AlfredEnv:
+    def make_env(self, max_steps: int = MAX_ENV_STEPS, max_invalid: int = MAX_INVALID_ACTIONS, render: bool = True) -> AlfredEnv:
         return AlfredEnv(self.scene, self.goal, self.instruction, max_steps, max_invalid, render)
 
 
@@ -300,7 +304,7 @@ def _reset_states(b: _Builder) -> None:
         b.scene.order.remove("Floor")
 
 
-EPISODE_STEP_LIMIT = 30
+EPISODE_STEP_LIMIT = MAX_ENV_STEPS
 
 
 def _succeeds(scene: Scene, goal: Goal, actions: List[str]) -> bool:
@@ -359,3 +363,22 @@ def build_episode(rec: dict, instruction: Optional[str] = None, annotation: int 
         anns = rec.get("anns") or [{"task_desc": ""}]
         instruction = anns[min(annotation, len(anns) - 1)].get("task_desc", "")
     return Episode(uid, rec["task_type"], instruction, b.scene, goal, actions, spans)
+
+
+def render_trajectory(traj) -> List[Image.Image]:
+    """One view per ALFRED high-level step n: the scene after the expert's EB-ALFRED actions of steps 0..n-1."""
+    rec = {"task_dir": traj.task_dir, "trial": traj.trial, "task_type": traj.task_type, "pddl_params": traj.pddl_params,
+           "scene": traj.scene, "anns": traj.anns, "high_pddl": traj.high_pddl}
+    try:
+        ep = build_episode(rec)
+    except (ExpertError, KeyError, ValueError):
+        return []
+    env = ep.make_env(max_steps=10_000, render=False)
+    views, done = [], 0
+    for start, end in ep.step_spans:
+        views.append(render_world(env.world))
+        for a in ep.expert_actions[done:end]:
+            if not env.done:
+                env.step(a)
+        done = end
+    return views
