@@ -12,9 +12,10 @@ from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Tuple, Union
 
 from embrl.actions import ActionSpace, eb_alfred, eb_alfred_objects
+from embrl.envs.alfred_goals import alfred_goal_conditions
 from embrl.envs.limits import MAX_ENV_STEPS, MAX_INVALID_ACTIONS
 from embrl.envs.render import render_world
-from embrl.envs.scene import CUTTERS, SLICEABLE, Entity, Scene
+from embrl.envs.scene import CUTTERS, RECEPTACLE_TYPES, SLICEABLE, Entity, Scene
 
 OK = "Last action executed successfully."
 _INSTANCE = re.compile(r"^\w+_\d+$")
@@ -46,11 +47,21 @@ class Goal:
     sliced: bool = False
 
 
-class SymbolicWorld:
-    """Scene + agent state + the dynamics of each action. Raises InvalidAction with EB-style reasons."""
+PROTOCOLS = ("embodiedbench", "embrl_v0")
 
-    def __init__(self, scene: Scene):
+
+class SymbolicWorld:
+    """Scene + agent state + the dynamics of each action. Raises InvalidAction with EB-style reasons.
+
+    protocol "embodiedbench" keeps EmbodiedBench's bookkeeping (thor_connector.py): `put down` goes into the target of
+    the last `find`, which every action but put/open forgets, and drops the object when there is none; its feedback
+    strings are EmbodiedBench's. "embrl_v0" is embrl's earlier reading (put down falls back to where the robot is)."""
+
+    def __init__(self, scene: Scene, protocol: str = "embrl_v0"):
+        if protocol not in PROTOCOLS:
+            raise ValueError(f"unknown evaluation protocol '{protocol}' ({' | '.join(PROTOCOLS)})")
         self.scene = scene
+        self.eb = protocol == "embodiedbench"
         self.place: Optional[str] = None  # the fixed entity the robot stands at
         self.focus: Optional[str] = None  # the entity it found last (the receptacle `put down` targets)
         self.holding: Optional[str] = None
@@ -87,13 +98,20 @@ class SymbolicWorld:
         """`X_2` names one instance; a bare type name means any instance of it (EB-ALFRED's `pick up the X`)."""
         if _INSTANCE.match(token) and token in self.scene.entities:
             return [self.ent(token)]
-        return self.scene.of_type(token)
+        # by instance number, not creation order: a bare name means instance 1 (EB-ALFRED's first in metadata order)
+        return sorted(self.scene.of_type(token), key=lambda e: e.index)
 
     def _existing(self, token: str, verb: str) -> List[Entity]:
         ents = self._resolve(token)
         if not ents:
-            raise InvalidAction(f"Cannot {verb} {token}: there is no {token} in the scene.")
+            eb = {"find": f"Cannot find {token}. This object may not exist in this scene. Try to explore other instances instead.",
+                  "pick up": f"Cannot find {token} to pick up. Find the object before picking up it",
+                  "open": f"Cannot find {token} to open. Find the object before opening it"}.get(verb, f"Cannot find {token} to {verb}")
+            raise InvalidAction(self._say(f"Cannot {verb} {token}: there is no {token} in the scene.", eb))
         return ents
+
+    def _say(self, v0: str, eb: str) -> str:
+        return eb if self.eb else v0
 
     def _close_candidates(self, token: str) -> List[Entity]:
         cands = [e for e in self._resolve(token) if self.is_close(e.name)]
@@ -106,14 +124,20 @@ class SymbolicWorld:
         for kind, pat in _PATTERNS:
             m = pat.match(name.strip())
             if m:
-                return getattr(self, f"_do_{kind}")(*m.groups())
+                try:
+                    return getattr(self, f"_do_{kind}")(*m.groups())
+                finally:
+                    # EmbodiedBench's cur_receptacle: find sets it, put and open keep it, all else forgets it (after
+                    # acting: the instance just found is still the nearest one to pick up or slice)
+                    if self.eb and kind not in ("find", "put", "open"):
+                        self.focus = None
         raise InvalidAction(f"'{name}' is not an action the robot can perform.")
 
     def _do_find(self, token: str) -> str:
         ents = self._existing(token, "find")
         free = [e for e in ents if not self._in_held(e)]
         if not free:
-            raise InvalidAction(f"The {token} is in the robot's hand already.")
+            raise InvalidAction(self._say(f"The {token} is in the robot's hand already.", f"Cannot move to {token}"))
         target = free[0]
         self.place = self.scene.place_of(target.name)
         self.focus = target.name
@@ -122,15 +146,18 @@ class SymbolicWorld:
     def _do_pickup(self, token: str) -> str:
         ents = self._existing(token, "pick up")
         if ents[0].type not in _PICKABLE:
-            raise InvalidAction(f"The {token} cannot be picked up.")
+            raise InvalidAction(self._say(f"The {token} cannot be picked up.", f"Cannot find {token} to pick up. Find the object before picking up it"))
         if self.holding is not None:
-            raise InvalidAction(f"The robot is already holding the {self.holding}; put it down before picking up another object.")
+            raise InvalidAction(self._say(f"The robot is already holding the {self.holding}; put it down before picking up another object.",
+                                          f"Robot is currently holding {self.ent(self.holding).type}"))
         close = self._close_candidates(token)
         if not close:
-            raise InvalidAction(f"The {token} is not near the robot; find it first.")
+            raise InvalidAction(self._say(f"The {token} is not near the robot; find it first.",
+                                          f"Cannot find {token} to pick up. Find the object before picking up it"))
         reachable = [e for e in close if not self.enclosed(e)]
         if not reachable:
-            raise InvalidAction(f"The {token} is inside a closed receptacle; open it first.")
+            raise InvalidAction(self._say(f"The {token} is inside a closed receptacle; open it first.",
+                                          f"{token} is not visible because it is in {close[0].parent}. Go there to pick the object instead."))
         e = reachable[0]
         e.parent = None
         self.holding = e.name
@@ -151,7 +178,9 @@ class SymbolicWorld:
 
     def _do_put(self) -> str:
         if self.holding is None:
-            raise InvalidAction("The robot is not holding any object.")
+            raise InvalidAction(self._say("The robot is not holding any object.", "Robot is not holding any object"))
+        if self.eb:
+            return self._do_put_eb()
         target = self._put_target()
         if target is None:
             raise InvalidAction("There is no receptacle near the robot to put the object in; find one first.")
@@ -163,9 +192,22 @@ class SymbolicWorld:
         self.focus = target.name
         return OK
 
+    def _do_put_eb(self) -> str:
+        if self.focus is None:  # nothing found since the last other action: EmbodiedBench drops the object
+            return self._do_drop()
+        target = self.ent(self.focus)
+        fails = (not target.is_receptacle or self._in_held(target) or not self.is_close(target.name)
+                 or (target.openable and not target.is_open))
+        if fails:
+            raise InvalidAction(f"Putting the object on {target.name} failed. First check whether the receptacle is open or not. "
+                                "Also try other instances of the receptacle")
+        self.ent(self.holding).parent = target.name
+        self.holding = None
+        return OK
+
     def _do_drop(self) -> str:
         if self.holding is None:
-            raise InvalidAction("The robot is not holding any object.")
+            raise InvalidAction(self._say("The robot is not holding any object.", "Drop action failed"))
         floor = self.scene.ensure("Floor", fixed=True)
         self.ent(self.holding).parent = floor.name
         self.holding = None
@@ -173,27 +215,33 @@ class SymbolicWorld:
 
     def _one_close(self, token: str, what: str, pred) -> Entity:
         ents = self._existing(token, what)
+        eb_missing = {"open": f"Cannot find {token} to open. Find the object before opening it"}.get(what, f"Cannot find {token} to {what}")
         if not pred(ents[0]):
             past = {"open": "opened", "close": "closed", "turn on": "turned on", "turn off": "turned off"}[what]
-            raise InvalidAction(f"The {token} cannot be {past}.")
+            raise InvalidAction(self._say(f"The {token} cannot be {past}.", self._failed(what, token)))
         close = self._close_candidates(token)
         if not close:
-            raise InvalidAction(f"The robot is not near the {token}; find it first.")
+            raise InvalidAction(self._say(f"The robot is not near the {token}; find it first.", eb_missing))
         return close[0]
+
+    @staticmethod
+    def _failed(what: str, token: str) -> str:
+        return {"open": f"Open action failed. The {token} is already open", "close": f"Close action failed. The {token} is already closed",
+                "turn on": "Turn on action failed", "turn off": "Turn off action failed"}[what]
 
     def _do_open(self, token: str) -> str:
         e = self._one_close(token, "open", lambda x: x.openable)
         if e.is_open:
-            raise InvalidAction(f"The {e.name} is already open.")
+            raise InvalidAction(self._say(f"The {e.name} is already open.", self._failed("open", token)))
         if self._in_held(e):
-            raise InvalidAction(f"The {e.name} is in the robot's hand.")
+            raise InvalidAction(self._say(f"The {e.name} is in the robot's hand.", self._failed("open", token)))
         e.is_open = True
         return OK
 
     def _do_close(self, token: str) -> str:
         e = self._one_close(token, "close", lambda x: x.openable)
         if not e.is_open:
-            raise InvalidAction(f"The {e.name} is already closed.")
+            raise InvalidAction(self._say(f"The {e.name} is already closed.", self._failed("close", token)))
         e.is_open = False
         if e.type == "Fridge":  # cooling: an object left in the closed fridge gets cold
             for c in self._contents(e.name):
@@ -211,9 +259,9 @@ class SymbolicWorld:
     def _do_on(self, token: str) -> str:
         e = self._one_close(token, "turn on", lambda x: x.toggleable)
         if e.is_on:
-            raise InvalidAction(f"The {e.name} is already turned on.")
+            raise InvalidAction(self._say(f"The {e.name} is already turned on.", self._failed("turn on", token)))
         if e.type == "Microwave" and e.is_open:
-            raise InvalidAction(f"The {e.name} is open; close it before turning it on.")
+            raise InvalidAction(self._say(f"The {e.name} is open; close it before turning it on.", self._failed("turn on", token)))
         e.is_on = True
         if e.type == "Microwave":  # heating
             for c in self._contents(e.name):
@@ -227,23 +275,24 @@ class SymbolicWorld:
     def _do_off(self, token: str) -> str:
         e = self._one_close(token, "turn off", lambda x: x.toggleable)
         if not e.is_on:
-            raise InvalidAction(f"The {e.name} is already turned off.")
+            raise InvalidAction(self._say(f"The {e.name} is already turned off.", self._failed("turn off", token)))
         e.is_on = False
         return OK
 
     def _do_slice(self, token: str) -> str:
         ents = self._existing(token, "slice")
         if ents[0].type not in SLICEABLE:
-            raise InvalidAction(f"The {token} is not sliceable.")
+            raise InvalidAction(self._say(f"The {token} is not sliceable.", "Slice action failed"))
+        # a knife in hand, as ALFRED's thor_env requires before it sends SliceObject to AI2-THOR
         if self.holding is None or self.ent(self.holding).type not in CUTTERS:
-            raise InvalidAction("The robot must hold a knife to slice.")
+            raise InvalidAction(self._say("The robot must hold a knife to slice.", "Slice action failed"))
         close = [e for e in self._close_candidates(token) if not self.enclosed(e)]
         if not close:
-            raise InvalidAction(f"The {token} is not near the robot; find it first.")
+            raise InvalidAction(self._say(f"The {token} is not near the robot; find it first.", f"Cannot find {token} to slice"))
         whole = [e for e in close if not e.sliced]
         e = whole[0] if whole else close[0]
         if e.sliced:
-            raise InvalidAction(f"The {e.name} is already sliced.")
+            raise InvalidAction(self._say(f"The {e.name} is already sliced.", "Slice action failed"))
         e.sliced = True
         return OK
 
@@ -290,35 +339,58 @@ def goal_conditions(world: SymbolicWorld, goal: Goal) -> List[bool]:
 # ------------------------------------------------------------------------------------------------- env
 
 
+def embodiedbench_space(scene: Scene) -> ActionSpace:
+    """EBAlfEnv's per-scene ids after the global 162: `find` for receptacle instances beyond the first (names sorted
+    as strings, so Cabinet_10 precedes Cabinet_2), then open/close pairs for the openable ones among them, then
+    `find` for the extra instances of pickable non-receptacle types."""
+    extra = sorted(e.name for e in scene.entities.values() if e.index > 1)
+    receps = [n for n in extra if scene.entities[n].type in RECEPTACLE_TYPES]
+    acts = list(eb_alfred().actions)
+    acts += [f"find a {n}" for n in receps]
+    for n in receps:
+        if scene.entities[n].openable:
+            acts += [f"open the {n}", f"close the {n}"]
+    acts += [f"find a {n}" for n in extra if scene.entities[n].type in _PICKABLE and scene.entities[n].type not in RECEPTACLE_TYPES]
+    return ActionSpace("eb_alfred", acts)
+
+
 class AlfredEnv:
     """One episode of the symbolic EB-ALFRED."""
 
     def __init__(self, scene: Scene, goal: Goal, instruction: str, max_steps: int = MAX_ENV_STEPS, max_invalid: int = MAX_INVALID_ACTIONS,
-                 render: bool = True):
+                 render: bool = True, protocol: str = "embrl_v0"):
         self._template = scene
         self.goal = goal
         self.instruction = instruction
         self.max_steps = max_steps
         self.max_invalid = max_invalid
         self.render_images = render
-        self.action_space: ActionSpace = eb_alfred(scene.instance_counts())
+        self.protocol = protocol
+        self.action_space: ActionSpace = embodiedbench_space(scene) if protocol == "embodiedbench" else eb_alfred(scene.instance_counts())
         self.reset()
 
     def reset(self) -> Dict[str, Any]:
-        self.world = SymbolicWorld(copy.deepcopy(self._template))
+        self.world = SymbolicWorld(copy.deepcopy(self._template), self.protocol)
         self.env_step = 0
         self.num_invalid = 0
         self.done = False
         self.progress = self._progress()
         return self.observation()
 
-    def _progress(self) -> float:
+    def _conditions(self) -> Tuple[int, int]:
+        if self.protocol == "embodiedbench":
+            return alfred_goal_conditions(self.world, self.goal)
         conds = goal_conditions(self.world, self.goal)
-        return sum(conds) / len(conds) if conds else 0.0
+        return sum(conds), len(conds)
+
+    def _progress(self) -> float:
+        s, total = self._conditions()
+        return s / total if total else 0.0
 
     @property
     def success(self) -> bool:
-        return all(goal_conditions(self.world, self.goal))
+        s, total = self._conditions()
+        return s == total
 
     def observation(self) -> Dict[str, Any]:
         obs = {"instruction": self.instruction}

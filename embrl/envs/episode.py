@@ -4,6 +4,7 @@ style: find, open, put down, close, turn on/off the microwave or faucet...)."""
 
 from __future__ import annotations
 
+import random
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Tuple
 
@@ -35,15 +36,18 @@ class Episode:
     expert_actions: List[str]
     step_spans: List[Tuple[int, int]] = field(default_factory=list)  # ALFRED high step -> [start, end) of expert_actions
 
+    protocol: str = "embrl_v0"
+
     def make_env(self, max_steps: int = MAX_ENV_STEPS, max_invalid: int = MAX_INVALID_ACTIONS, render: bool = True) -> AlfredEnv:
-        return AlfredEnv(self.scene, self.goal, self.instruction, max_steps, max_invalid, render)
+        return AlfredEnv(self.scene, self.goal, self.instruction, max_steps, max_invalid, render, self.protocol)
 
 
 class _Builder:
-    def __init__(self, rec: dict):
+    def __init__(self, rec: dict, protocol: str = "embrl_v0", numbering: Optional[Dict[str, List[int]]] = None):
         self.rec = rec
-        self.scene = Scene()
-        self.world = SymbolicWorld(self.scene)
+        self.protocol = protocol
+        self.scene = Scene(numbering=dict(numbering or {}))
+        self.world = SymbolicWorld(self.scene, protocol)
         self.allocated: Dict[str, int] = {}  # type -> instances handed to the plan
         self.current: Dict[str, str] = {}  # type -> the instance the plan is working with
         self.initial_parent: Dict[str, Optional[str]] = {}
@@ -166,7 +170,10 @@ class _Builder:
 
     def appliance(self, t: str) -> Entity:
         e = self.fixed(t)
-        self.ensure_close(e)
+        if self.world.eb:  # put down goes where the last find went
+            self.ensure_focus(e)
+        else:
+            self.ensure_close(e)
         return e
 
     def run(self) -> Tuple[List[str], List[Tuple[int, int]]]:
@@ -283,16 +290,25 @@ def _prepare_scene(b: _Builder, rec: dict) -> None:
             b.scene.add(eb_name(t), fixed=False)
 
 
-def _place_distractors(b: _Builder, uid: str) -> None:
+def _place_distractors(b: _Builder, uid: str, goal: Goal) -> None:
     fixed = [e.name for e in b.scene.entities.values() if e.fixed and e.is_receptacle and e.type not in FIXED_EXTRA]
     open_spots = [n for n in fixed if not b.scene.entities[n].openable] or fixed
     for name in list(b.scene.order):
         e = b.scene.entities[name]
         if e.fixed or name in b.initial_parent:
             continue
-        spots = fixed if stable_choice(uid + name + "o", ["a", "b", "c"]) == "a" else open_spots
-        e.parent = stable_choice(uid + name, spots)
+        # keyed on the creation name, so that renumbering instances moves no distractor
+        spots = fixed if stable_choice(uid + e.key + "o", ["a", "b", "c"]) == "a" else open_spots
+        if b.world.eb and _goal_typed(e.type, goal):
+            # a target-type distractor already in the goal receptacle would hand out progress (or success) for free
+            spots = [n for n in spots if not (goal.parent_target and goal.parent_target in b.scene.entities[n].type)] or spots
+        e.parent = stable_choice(uid + e.key, spots)
         b.initial_parent[name] = e.parent
+
+
+def _goal_typed(t: str, goal: Goal) -> bool:
+    """Counts toward a goal condition under ALFRED's substring match (Pen -> Pencil)."""
+    return any(x and x in t for x in (goal.object_target, goal.mrecep_target))
 
 
 def _reset_states(b: _Builder) -> None:
@@ -307,8 +323,8 @@ def _reset_states(b: _Builder) -> None:
 EPISODE_STEP_LIMIT = MAX_ENV_STEPS
 
 
-def _succeeds(scene: Scene, goal: Goal, actions: List[str]) -> bool:
-    env = AlfredEnv(scene, goal, "", max_steps=10_000, max_invalid=1, render=False)
+def _succeeds(scene: Scene, goal: Goal, actions: List[str], protocol: str) -> bool:
+    env = AlfredEnv(scene, goal, "", max_steps=10_000, max_invalid=1, render=False, protocol=protocol)
     for a in actions:
         _, _, done, info = env.step(a)
         if not info["last_action_success"]:
@@ -318,7 +334,7 @@ def _succeeds(scene: Scene, goal: Goal, actions: List[str]) -> bool:
     return env.success
 
 
-def _compact(scene: Scene, goal: Goal, actions: List[str], spans: List[Tuple[int, int]]):
+def _compact(scene: Scene, goal: Goal, actions: List[str], spans: List[Tuple[int, int]], protocol: str):
     """ALFRED's planner sometimes wanders (Goto then Goto elsewhere, close-then-reopen); when the translated plan
     exceeds the episode's step limit, drop each such redundancy that the simulation shows changes nothing."""
     keep = list(range(len(actions)))
@@ -329,7 +345,7 @@ def _compact(scene: Scene, goal: Goal, actions: List[str], spans: List[Tuple[int
             a.startswith("close the ") and b == "open the " + a[len("close the "):])
         if redundant:
             trial = keep[:i] + keep[i + (1 if a.startswith("find") else 2):]
-            if _succeeds(scene, goal, [actions[k] for k in trial]):
+            if _succeeds(scene, goal, [actions[k] for k in trial], protocol):
                 keep = trial
                 continue
         i += 1
@@ -341,28 +357,72 @@ def _compact(scene: Scene, goal: Goal, actions: List[str], spans: List[Tuple[int
     return [actions[k] for k in keep], [(remap(a), remap(b)) for a, b in spans]
 
 
-def build_episode(rec: dict, instruction: Optional[str] = None, annotation: int = 0) -> Episode:
-    """Raises ExpertError when the plan cannot be executed in the symbolic scene (reported by the caller)."""
-    b = _Builder(rec)
+def _numbering(counts: Dict[str, int], uid: str) -> Dict[str, List[int]]:
+    """A seeded shuffle of each multi-instance type's numbers: which instance is `X` (= X_1) is unrelated to the plan,
+    as AI2-THOR's metadata order is to ALFRED's targets."""
+    out = {}
+    for t, n in sorted(counts.items()):
+        perm = list(range(1, n + 1))
+        random.Random(f"{uid}/{t}").shuffle(perm)
+        out[t] = perm
+    return out
+
+
+def build_episode(rec: dict, instruction: Optional[str] = None, annotation: int = 0, protocol: str = "embrl_v0") -> Episode:
+    """Raises ExpertError when the plan cannot be executed in the symbolic scene (reported by the caller).
+
+    protocol "embodiedbench": instances numbered by a seeded shuffle (a first build counts them), no target-type
+    distractor in the goal receptacle, and the expert translated under EmbodiedBench's put-down bookkeeping."""
+    uid = f"{rec.get('task_dir', '')}/{rec.get('trial', '')}"
+    goal = _goal(rec)
+    numbering, placed = None, {}
+    if protocol == "embodiedbench":
+        first = _Builder(rec, protocol)
+        _prepare_scene(first, rec)
+        first.run()
+        _reset_states(first)
+        counts = {t: len(first.scene.of_type(t)) for t in {e.type for e in first.scene.entities.values()}}
+        numbering = _numbering({t: n for t, n in counts.items() if n > 1}, uid)
+        fresh = {e.key for e in first.scene.entities.values() if not e.fixed and e.name not in first.initial_parent}
+        _place_distractors(first, uid, goal)
+        # where each distractor sits, by creation name: the second build places them before its expert runs, so
+        # that the expert's `pick up the X` takes the instance it means with the distractors in the scene
+        placed = {k: first.scene.entities[n].key for k, n in ((e.key, e.parent) for e in first.scene.entities.values() if e.key in fresh)}
+    b = _Builder(rec, protocol, numbering)
     _prepare_scene(b, rec)
+    _preplace(b, placed)
     actions, spans = b.run()
     _reset_states(b)
-    uid = f"{rec.get('task_dir', '')}/{rec.get('trial', '')}"
-    _place_distractors(b, uid)
+    _place_distractors(b, uid, goal)
+    if len(actions) > EPISODE_STEP_LIMIT:
+        actions, spans = _compact(b.scene, goal, actions, spans, protocol)
+    if instruction is None:
+        anns = rec.get("anns") or [{"task_desc": ""}]
+        instruction = anns[min(annotation, len(anns) - 1)].get("task_desc", "")
+    return Episode(uid, rec["task_type"], instruction, b.scene, goal, actions, spans, protocol)
+
+
+def _preplace(b: _Builder, placed: Dict[str, str]) -> None:
+    by_key = {e.key: e for e in b.scene.entities.values()}
+    for key, spot_key in placed.items():
+        spot = by_key.get(spot_key)
+        if spot is None:  # a receptacle the first build's expert created on the way: the same one, made earlier
+            spot = b.fixed(spot_key.rsplit("_", 1)[0] if "_" in spot_key and spot_key.rsplit("_", 1)[1].isdigit() else spot_key)
+            by_key[spot.key] = spot
+        if key in by_key:
+            by_key[key].parent = spot.name
+            b.initial_parent[by_key[key].name] = spot.name
+
+
+def _goal(rec: dict) -> Goal:
     p = rec.get("pddl_params", {})
-    goal = Goal(
+    return Goal(
         task_type=rec["task_type"], object_target=eb_name(p.get("object_target", "")),
         parent_target=eb_name(p["parent_target"]) if p.get("parent_target") else "",
         mrecep_target=eb_name(p["mrecep_target"]) if p.get("mrecep_target") else "",
         toggle_target=eb_name(p["toggle_target"]) if p.get("toggle_target") else "",
         sliced=bool(p.get("object_sliced")),
     )
-    if len(actions) > EPISODE_STEP_LIMIT:
-        actions, spans = _compact(b.scene, goal, actions, spans)
-    if instruction is None:
-        anns = rec.get("anns") or [{"task_desc": ""}]
-        instruction = anns[min(annotation, len(anns) - 1)].get("task_desc", "")
-    return Episode(uid, rec["task_type"], instruction, b.scene, goal, actions, spans)
 
 
 def render_trajectory(traj) -> List[Image.Image]:

@@ -70,6 +70,7 @@ class Entity:
     clean: bool = False
     hot: bool = False
     cold: bool = False
+    key: str = ""  # the instance name in creation order: what scene building keys on, whatever the numbering
 
     @property
     def openable(self) -> bool:
@@ -90,11 +91,15 @@ RECEPTACLE_TYPES = set(eb_alfred_objects()["receptacles"]) | {"HandTowelHolder"}
 @dataclass
 class Scene:
     entities: Dict[str, Entity] = field(default_factory=dict)
-    order: List[str] = field(default_factory=list)  # insertion order = instance order per type
+    order: List[str] = field(default_factory=list)  # creation order (the builder's); instance numbers may differ
+    # type -> the instance number of its k-th created entity (a permutation of 1..n); absent: creation order
+    numbering: Dict[str, List[int]] = field(default_factory=dict)
 
     def add(self, obj_type: str, fixed: bool, parent: Optional[str] = None) -> Entity:
-        index = 1 + sum(1 for e in self.entities.values() if e.type == obj_type)
-        e = Entity(instance_name(obj_type, index), obj_type, index, fixed, parent)
+        k = sum(1 for e in self.entities.values() if e.type == obj_type)
+        perm = self.numbering.get(obj_type, [])
+        index = perm[k] if k < len(perm) else max(len(perm), k) + 1
+        e = Entity(instance_name(obj_type, index), obj_type, index, fixed, parent, key=instance_name(obj_type, k + 1))
         self.entities[e.name] = e
         self.order.append(e.name)
         return e
