@@ -248,9 +248,15 @@ class EvalConfig:
     out: str = "runs/eval"
     max_env_steps: int = 30
     max_invalid_actions: int = 10
-    max_new_tokens: int = 512
+    max_new_tokens: int = 2048  # EmbodiedBench's budget for local models
     temperature: float = 0.0
     seed: int = 0
+    # embodiedbench (EB_ALFRED_PROTOCOL.md: its prompt, ids-only parsing, goal conditions, bookkeeping) | embrl_v0
+    protocol: str = "embodiedbench"
+    # folder with EmbodiedBench's eb_alfred_system_prompt.txt and in-context examples (not shipped); null: the folder of
+    # eval.splits. Only a model policy reads it.
+    prompt_dir: Optional[str] = None
+    n_shot: int = 10  # in-context examples in the prompt (long_horizon takes its own file's)
 
 
 @dataclass
@@ -329,6 +335,7 @@ _CHOICES = {
     "sft.overlong": ("truncate", "drop"),
     "sft.lr_scheduler": ("constant", "cosine"),
     "eval.policy": ("model", "expert", "random"),
+    "eval.protocol": ("embodiedbench", "embrl_v0"),
     "repro.rft_action_space": ("rft225", "eb_alfred"),
 }
 
@@ -468,10 +475,13 @@ def validate(cfg: EmbrlConfig) -> None:
         "sft.grad_accum_steps": cfg.sft.grad_accum_steps,
         "sft.cutoff_len": cfg.sft.cutoff_len,
         "eval.max_env_steps": cfg.eval.max_env_steps,
+        "eval.max_new_tokens": cfg.eval.max_new_tokens,
     }
     for key, value in positive.items():
         if value is None or value <= 0:
             raise ConfigError(f"config key '{key}' must be > 0 (got {value})")
+    if cfg.eval.n_shot < 0:
+        raise ConfigError(f"config key 'eval.n_shot' must be >= 0 (got {cfg.eval.n_shot})")
     if r.max_steps is not None and r.max_steps <= 0:
         raise ConfigError(f"config key 'rft.max_steps' must be > 0 or null (got {r.max_steps})")
 

@@ -2,7 +2,7 @@ import os
 import sys
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-SHARED = os.path.abspath(os.path.join(ROOT, "..", "shared"))
+SHARED = os.path.abspath(os.environ.get("EMBRL_SHARED") or os.path.join(ROOT, "..", "shared"))  # a worktree sits elsewhere
 CONFIGS = os.path.join(ROOT, "configs")
 SUBSET_TRAIN = os.path.join(ROOT, "data", "alfred", "alfred_subset_train.jsonl")
 SUBSET_VALID = os.path.join(ROOT, "data", "alfred", "alfred_subset_valid_seen.jsonl")

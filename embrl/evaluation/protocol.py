@@ -1,6 +1,12 @@
 """The EmbodiedBench protocol, batched over many episodes: each round the planner sees the instruction, the current
 image and the history of (action, feedback); its plan runs in order until an action fails or the episode ends;
-then it replans. Limits: 30 environment steps, 10 invalid actions; an empty or unparseable plan ends the episode."""
+then it replans. Limits: 30 environment steps, 10 invalid actions.
+
+Two readings of the details (`eval.protocol`): "embodiedbench" (EB_ALFRED_PROTOCOL.md: ids only, plain JSON; an
+unreadable plan costs one invalid action and one output error and the planner is asked again; an empty plan ends
+the episode; both endings record progress 0) and "embrl_v0" (embrl's earlier one: names recover actions, code
+fences are unwrapped, an empty or unreadable plan ends the episode). The loop is domain-free: an env with
+action_space, step(id), num_invalid / max_invalid, success and progress, and a prompt builder per episode."""
 
 from __future__ import annotations
 
@@ -8,10 +14,9 @@ import json
 import os
 import time
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Callable, Dict, List, Optional, Sequence, Union
 
 from embrl.actions import ActionSpace
-from embrl.envs.episode import Episode
 from embrl.plan import is_int_id, parse_response, plan_items
 from embrl.prompts import eval_prompt, user_message
 from embrl.reward import RewardRules, score_response
@@ -23,7 +28,7 @@ _RULES = RewardRules()  # the paper's format reward: 0.5 for a well-formed plan 
 class EpisodeState:
     key: str
     subset: str
-    episode: Episode
+    episode: Any  # has uid, instruction, task_type (and expert_actions for the expert policy)
     env: Any
     image_dir: Optional[str]
     examples: Sequence[str] = ()
@@ -36,11 +41,18 @@ class EpisodeState:
     outputs: List[str] = field(default_factory=list)
     format_rewards: List[float] = field(default_factory=list)  # of each planner output, under the scene's action space
     started: float = field(default_factory=time.time)
+    protocol: str = "embrl_v0"
+    prompt_fn: Optional[Callable[["EpisodeState"], str]] = None  # the domain's prompt; None: embrl_v0's eb_alfred template
+    empty_plan: int = 0
+    recorded_progress: Optional[float] = None  # EmbodiedBench records 0 for episodes its planner ended
 
     def message(self) -> str:
-        text = eval_prompt("eb_alfred", self.episode.instruction, self.env.action_space,
-                           [{"action_id": h["action_id"], "action_name": h["action_name"], "env_feedback": h["env_feedback"]} for h in self.history],
-                           self.examples)
+        if self.prompt_fn is not None:
+            text = self.prompt_fn(self)
+        else:
+            text = eval_prompt("eb_alfred", self.episode.instruction, self.env.action_space,
+                               [{"action_id": h["action_id"], "action_name": h["action_name"], "env_feedback": h["env_feedback"]}
+                                for h in self.history], self.examples)
         image = None
         if self.with_image and self.image_dir:
             image = os.path.join(self.image_dir, f"{self.key.replace('/', '_')}_{self.planner_steps}.png")
@@ -63,6 +75,44 @@ def plan_actions(text: str, space: ActionSpace) -> Optional[List[Any]]:
         else:
             out.append(str(it))
     return out
+
+
+EMPTY_PLAN = "empty"
+UNREADABLE = "unreadable"  # an output error: no JSON object, no executable_plan list, an item without an integer id
+BAD_FIRST_ID = "bad_first_id"  # the first id is out of range: an invalid action, but the output itself was read
+
+
+def plan_ids(text: str, n_actions: int) -> Union[List[int], str]:
+    """EmbodiedBench's json_to_action: plain json.loads (no fence unwrapping), ids only (action_name is ignored), a
+    later id out of range cuts the plan before it."""
+    parsed = parse_response(text, strip_code_fence=False)
+    items = plan_items(parsed.obj)
+    if items is None or not all(isinstance(it, dict) and is_int_id(it.get("action_id")) for it in items):
+        return UNREADABLE
+    ids = [it["action_id"] for it in items]
+    if not ids:
+        return EMPTY_PLAN
+    for i, a in enumerate(ids):
+        if not 0 <= a < n_actions:
+            return BAD_FIRST_ID if i == 0 else ids[:i]
+    return ids
+
+
+def _step_embodiedbench(st: EpisodeState, text: str) -> None:
+    ids = plan_ids(text, len(st.env.action_space))
+    if ids == EMPTY_PLAN:
+        st.empty_plan = 1
+        st.done = True
+        st.recorded_progress = 0.0
+        return
+    if isinstance(ids, str):  # no step is taken and nothing enters the history: the planner is asked again
+        st.planner_output_error += ids == UNREADABLE
+        st.env.num_invalid += 1
+        if st.env.num_invalid >= st.env.max_invalid:
+            st.env.done = st.done = True
+            st.recorded_progress = 0.0
+        return
+    execute_plan(st, ids)
 
 
 def execute_plan(st: EpisodeState, actions: List[Any]) -> None:
@@ -89,6 +139,9 @@ def run_protocol(states: List[EpisodeState], policy: Any, max_planner_steps: int
             st.planner_steps += 1
             st.outputs.append(text)
             st.format_rewards.append(score_response(text, [], st.env.action_space.as_map(), _RULES).format_reward)
+            if st.protocol == "embodiedbench":
+                _step_embodiedbench(st, text)
+                continue
             actions = plan_actions(text, st.env.action_space)
             if not actions:
                 st.planner_output_error += 1
@@ -102,10 +155,11 @@ def run_protocol(states: List[EpisodeState], policy: Any, max_planner_steps: int
 def episode_record(st: EpisodeState) -> Dict[str, Any]:
     """In the shape of EmbodiedBench's per-episode results."""
     env = st.env
+    progress = float(env.progress) if st.recorded_progress is None else st.recorded_progress
     return {
         "task": st.episode.uid, "subset": st.subset, "index": int(st.key.rsplit("/", 1)[1]), "instruction": st.episode.instruction, "task_type": st.episode.task_type,
-        "task_success": float(env.success), "task_progress": float(env.progress), "num_steps": env.env_step,
-        "planner_steps": st.planner_steps, "planner_output_error": st.planner_output_error,
+        "protocol": st.protocol, "task_success": float(env.success), "task_progress": progress, "num_steps": env.env_step,
+        "planner_steps": st.planner_steps, "planner_output_error": st.planner_output_error, "empty_plan": st.empty_plan,
         "num_invalid_actions": env.num_invalid, "episode_elapsed_seconds": time.time() - st.started,
         "trajectory": st.history, "last_output": st.outputs[-1] if st.outputs else "", "format_rewards": st.format_rewards,
     }
@@ -118,6 +172,12 @@ def _output_quality(format_rewards: List[float], outputs: int, unreadable: int) 
             "format_reward_mean": sum(format_rewards) / len(format_rewards) if format_rewards else 0.0}
 
 
+def _invalid_ratio(r: Dict[str, Any]) -> float:
+    if r["num_steps"]:
+        return r["num_invalid_actions"] / r["num_steps"]
+    return 1.0 if r["num_invalid_actions"] else 0.0
+
+
 def summarize(records: List[Dict[str, Any]]) -> Dict[str, Dict[str, float]]:
     by: Dict[str, List[Dict[str, Any]]] = {}
     for r in records:
@@ -126,13 +186,17 @@ def summarize(records: List[Dict[str, Any]]) -> Dict[str, Dict[str, float]]:
     for name, rs in list(by.items()) + ([("all", records)] if len(by) > 1 else []):
         n = len(rs)
         steps = sum(r["num_steps"] for r in rs)
+        eb = all(r.get("protocol") == "embodiedbench" for r in rs)
         out[name] = {
             "episodes": n,
             "success_rate": sum(r["task_success"] for r in rs) / n,
             "progress_rate": sum(r["task_progress"] for r in rs) / n,
             "env_steps": steps / n,
-            "invalid_action_ratio": (sum(r["num_invalid_actions"] for r in rs) / steps) if steps else 0.0,
+            # EmbodiedBench: per episode, then averaged (an episode with invalid actions and no step counts 1)
+            "invalid_action_ratio": (sum(_invalid_ratio(r) for r in rs) / n if eb else
+                                     (sum(r["num_invalid_actions"] for r in rs) / steps) if steps else 0.0),
             "planner_output_errors": sum(r["planner_output_error"] for r in rs),
+            "empty_plans": sum(r.get("empty_plan", 0) for r in rs),
             "planner_steps": sum(r["planner_steps"] for r in rs) / n,
             **_output_quality([x for r in rs for x in r.get("format_rewards", [])], sum(r["planner_steps"] for r in rs),
                               sum(r["planner_output_error"] for r in rs)),

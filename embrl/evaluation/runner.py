@@ -9,6 +9,7 @@ from collections import Counter
 from typing import Any, Dict, List
 
 from embrl.envs.episode import ExpertError, build_episode
+from embrl.evaluation.eb_prompts import PromptFiles, eb_prompt, load_prompt_files
 from embrl.evaluation.policies import ExpertPolicy, ModelPolicy, RandomPolicy
 from embrl.evaluation.protocol import EpisodeState, episode_record, run_protocol, summarize
 from embrl.evaluation.tasks import load_tasks
@@ -33,6 +34,10 @@ def make_policy(cfg: Any):
 def failure_cause(rec: Dict[str, Any], policy: str = "model") -> str:
     if rec.get("build_error"):
         return "scene: " + rec["build_error"]
+    if rec.get("empty_plan"):
+        return "empty plan"
+    if rec["planner_output_error"] and rec["num_invalid_actions"] >= 10 and rec.get("protocol") == "embodiedbench":
+        return "invalid-action limit, reached on unreadable plans"
     if rec["planner_output_error"]:
         if policy == "expert":
             return "the ALFRED expert plan ends before the goal holds (incomplete trajectory)"
@@ -45,9 +50,29 @@ def failure_cause(rec: Dict[str, Any], policy: str = "model") -> str:
     return "plan ended before the goal held"
 
 
+def prompt_files(cfg: Any) -> PromptFiles:
+    from embrl.config import ConfigError
+
+    e = cfg.eval
+    folder = e.prompt_dir or (os.path.dirname(os.path.abspath(e.splits)) if e.splits else None)
+    if folder is None:
+        raise ConfigError("eval.protocol=embodiedbench with a model policy needs EmbodiedBench's prompt files: set "
+                          "'eval.prompt_dir' (or 'eval.splits', whose folder is then used)")
+    return load_prompt_files(folder, "eval.prompt_dir" if e.prompt_dir else "eval.splits' folder ('eval.prompt_dir")
+
+
+def _eb_prompt_fn(files: PromptFiles, n_shot: int):
+    def build(st: EpisodeState) -> str:
+        return eb_prompt(files.system_prompt, st.env.action_space.actions, files.examples_for(st.subset), st.episode.instruction,
+                         st.history, st.with_image, n_shot)
+    return build
+
+
 def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: int = 16) -> Dict[str, Any]:
     e = cfg.eval
     tasks = load_tasks(e.src, e.splits, list(e.subsets), e.max_episodes)
+    needs_prompt = e.protocol == "embodiedbench" and (e.policy == "model" if policy is None else getattr(policy, "name", "") == "model")
+    files = prompt_files(cfg) if needs_prompt else None  # before any model loads
     if policy is None:
         policy, with_image = make_policy(cfg)
     os.makedirs(e.out, exist_ok=True)
@@ -59,14 +84,15 @@ def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: int = 
     states: List[EpisodeState] = []
     for t in tasks:
         try:
-            ep = build_episode(t.record, instruction=t.instruction)
+            ep = build_episode(t.record, instruction=t.instruction, protocol=e.protocol)
         except (ExpertError, KeyError, ValueError) as err:
             records.append({"task": t.uid, "subset": t.subset, "index": t.index, "instruction": t.instruction, "task_type": t.record.get("task_type"),
                             "task_success": 0.0, "task_progress": 0.0, "num_steps": 0, "planner_steps": 0, "planner_output_error": 0,
-                            "num_invalid_actions": 0, "trajectory": [], "build_error": str(err)})
+                            "num_invalid_actions": 0, "trajectory": [], "build_error": str(err), "protocol": e.protocol})
             continue
         env = ep.make_env(e.max_env_steps, e.max_invalid_actions, render=with_image)
-        states.append(EpisodeState(f"{t.subset}/{t.index}", t.subset, ep, env, image_dir, examples, with_image))
+        states.append(EpisodeState(f"{t.subset}/{t.index}", t.subset, ep, env, image_dir, examples, with_image, protocol=e.protocol,
+                                   prompt_fn=_eb_prompt_fn(files, e.n_shot) if files else None))
     for i in range(0, len(states), batch_size):
         run_protocol(states[i: i + batch_size], policy)
     records += [episode_record(s) for s in states]
@@ -79,7 +105,7 @@ def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: int = 
             json.dump(r, f, indent=1)
     summary = summarize(records)
     failures = Counter(failure_cause(r, e.policy) for r in records if not r["task_success"])
-    result = {"policy": e.policy, "summary": summary, "failures": dict(failures.most_common()), "episodes": len(records)}
+    result = {"policy": e.policy, "protocol": e.protocol, "summary": summary, "failures": dict(failures.most_common()), "episodes": len(records)}
     with open(os.path.join(e.out, "summary.json"), "w") as f:
         json.dump(result, f, indent=2)
     with open(os.path.join(e.out, "summary.md"), "w") as f:

@@ -38,6 +38,17 @@ class WrongThenExpert:
         return out
 
 
+def write_prompt_files(folder, system="SYSTEM 0 ~ {}: {}.\n\n{}\n## Guidelines", examples=("Human instruction: a.\nOutput: {}",)):
+    """Stand-ins for EmbodiedBench's prompt files (not shipped) in their shape: three slots, lists of strings."""
+    os.makedirs(folder, exist_ok=True)
+    with open(os.path.join(folder, "eb_alfred_system_prompt.txt"), "w") as f:
+        f.write(system)
+    for name in ("eb_alfred_examples.json", "eb_alfred_long_horizon_examples.json"):
+        with open(os.path.join(folder, name), "w") as f:
+            json.dump(list(examples), f)
+    return str(folder)
+
+
 def _cfg(tmp_path, *extra):
     return load_config(None, [f"eval.src={SUBSET_VALID}", f"eval.out={tmp_path}/eval", *extra])
 
@@ -52,7 +63,9 @@ def test_replanning_after_an_invalid_action(tmp_path):
         assert all(h["action_name"] != "fly to the moon" for h in r["trajectory"])  # the rest of a failed plan is dropped
     s = res["summary"]["base"]
     assert s["success_rate"] == 1.0 and s["env_steps"] == pytest.approx(sum(r["num_steps"] for r in recs) / 12)
-    assert s["invalid_action_ratio"] == pytest.approx(12 / sum(r["num_steps"] for r in recs))
+    # EmbodiedBench's ratio: per episode, then averaged (embrl_v0 pooled the steps)
+    assert s["invalid_action_ratio"] == pytest.approx(sum(1 / r["num_steps"] for r in recs) / 12)
+    assert s["invalid_action_ratio"] != pytest.approx(12 / sum(r["num_steps"] for r in recs))
     # both plans parse; the first names an unknown action, so it loses that part of the format reward
     assert all(len(r["format_rewards"]) == 2 and r["format_rewards"][0] < r["format_rewards"][1] for r in recs)
     assert s["parseable_fraction"] == 1.0 and s["format_reward_mean"] == pytest.approx(sum(sum(r["format_rewards"]) for r in recs) / 24)
@@ -83,7 +96,9 @@ def test_expert_on_the_six_eb_alfred_subsets(tmp_path):
 def test_model_policy_runs_batched_and_summary_matches_records(tmp_path):
     model = tmp_path / "m"
     subprocess.run([sys.executable, "-m", "launch.cli", "model", "tiny", "--kind", "qwen2", "--out", str(model)], cwd=ROOT, check=True, capture_output=True)
-    res = evaluate(_cfg(tmp_path, f"model.path={model}", "eval.max_episodes=6", "eval.max_new_tokens=12", "resources.use_gpu=false"))
+    prompts = write_prompt_files(tmp_path / "prompts")
+    res = evaluate(_cfg(tmp_path, f"model.path={model}", "eval.max_episodes=6", "eval.max_new_tokens=12", "resources.use_gpu=false",
+                        f"eval.prompt_dir={prompts}"))
     recs = [json.load(open(os.path.join(tmp_path, "eval", "episodes", "base", f))) for f in os.listdir(tmp_path / "eval" / "episodes" / "base")]
     s = res["summary"]["base"]
     assert s["episodes"] == len(recs) == 6

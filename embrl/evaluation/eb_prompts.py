@@ -1,0 +1,83 @@
+"""EmbodiedBench's planner prompt (vlm_planner.py `process_prompt`, no chat history), built from the benchmark's
+own system prompt and in-context examples, which the user gives as files (embrl does not ship them)."""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from typing import List, Sequence
+
+SYSTEM_PROMPT = "eb_alfred_system_prompt.txt"
+EXAMPLES = "eb_alfred_examples.json"
+LONG_HORIZON_EXAMPLES = "eb_alfred_long_horizon_examples.json"
+
+
+@dataclass(frozen=True)
+class PromptFiles:
+    system_prompt: str  # three `{}` slots: max action id, action list, examples
+    examples: List[str]
+    long_horizon_examples: List[str]
+
+    def examples_for(self, subset: str) -> List[str]:
+        return self.long_horizon_examples if subset == "long_horizon" else self.examples
+
+
+def load_prompt_files(folder: str, key: str = "eval.prompt_dir") -> PromptFiles:
+    from embrl.config import ConfigError
+
+    def need(name: str) -> str:
+        path = os.path.join(folder, name)
+        if not os.path.isfile(path):
+            raise ConfigError(f"'{key}' ({folder}) has no {name}: give the folder of EmbodiedBench's EB-ALFRED prompt files")
+        return path
+
+    with open(need(SYSTEM_PROMPT)) as f:
+        system = f.read()
+    if system.count("{}") != 3:
+        raise ConfigError(f"{need(SYSTEM_PROMPT)}: expected three '{{}}' slots (max id, actions, examples), found {system.count('{}')}")
+    lists = []
+    for name in (EXAMPLES, LONG_HORIZON_EXAMPLES):
+        with open(need(name)) as f:
+            try:
+                data = json.load(f)
+            except ValueError as e:
+                raise ConfigError(f"{need(name)}: not JSON ({e})") from e
+        if not isinstance(data, list) or not all(isinstance(x, str) for x in data):
+            raise ConfigError(f"{need(name)}: expected a JSON list of example strings")
+        lists.append(data)
+    return PromptFiles(system, lists[0], lists[1])
+
+
+def action_list(actions: Sequence[str]) -> str:
+    return ", ".join(f"\naction id {i}: {a}" for i, a in enumerate(actions))
+
+
+def system_part(system_prompt: str, actions: Sequence[str], examples: Sequence[str], n_shot: int, instruction: str) -> str:
+    shots = "\n\n".join(f"## Task Execution Example {i}: \n {x}" for i, x in enumerate(list(examples)[:n_shot])) if n_shot >= 1 else ""
+    return system_prompt.format(len(actions) - 1, action_list(actions), shots) + f"\n\n## Now the human instruction is: {instruction}."
+
+
+def eb_prompt(system_prompt: str, actions: Sequence[str], examples: Sequence[str], instruction: str, history: Sequence[dict],
+              vision: bool, n_shot: int = 10) -> str:
+    """history: the executed steps, each with action_id, action_name, env_feedback (parse failures add none)."""
+    instruction = instruction.rstrip(".")
+    n = len(actions) - 1
+    prompt = system_part(system_prompt, actions, examples, n_shot, instruction)
+    if not history:
+        seen = "describe current visual state from the image, " if vision else ""
+        return prompt + (f" You are supposed to output in json. You need to {seen}output your reasoning steps and plan. "
+                         f"At the end, output the action id (0 ~ {n}) from the available actions to excute.")
+    prompt += "\n\n The action history:"
+    for i, h in enumerate(history):
+        prompt += f"\nStep {i}, action id {h['action_id']}, {h['action_name']}, env feedback: {h['env_feedback']}"
+    if vision:
+        return prompt + (f"\n\n Considering the above interaction history and the current image state, to achieve the human instruction: "
+                         f"'{instruction}', you are supposed to output in json. You need to describe current visual state from the image, "
+                         "summarize interaction history and environment feedback and reason why the last action or plan failed and did "
+                         "not finish the task, output your new plan to achieve the goal from current state. At the end, output the "
+                         f"excutable plan with action ids(0 ~ {n}) from the available actions.")
+    return prompt + (f"\n\n Considering the above interaction history, to achieve the human instruction: '{instruction}', you are "
+                     "supposed to output in json. You need to summarize interaction history and environment feedback and reason why "
+                     "the last action or plan failed and did not finish the task, output your new plan to achieve the goal from "
+                     f"current state. At the end, output the excutable plan with action ids(0 ~ {n}) from the available actions.")
