@@ -11,6 +11,8 @@ rft:
 filter:
   enabled: false  # a few steps at accuracy ~0 would starve the filter; 20 steps of format learning test the loop
 eval:
+  # the miniature models learn embrl's SFT prompt and action ids; EmbodiedBench's needs its prompt files
+  protocol: embrl_v0
   max_new_tokens: 24
 repro:
   out_dir: runs/repro_fast

@@ -68,6 +68,8 @@ sft:
   eval_fraction: 0.0
   group_by_prompt: true
 eval:
+  # the miniature models learn embrl's SFT prompt and action ids; EmbodiedBench's needs its prompt files
+  protocol: embrl_v0
   max_new_tokens: 256
 logging:
   progress_bar: false

@@ -95,6 +95,10 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
     from embrl.sft import run_sft
 
     R = cfg.repro
+    if cfg.eval.protocol == "embodiedbench":  # its prompt files are checked before anything trains
+        from embrl.evaluation.runner import prompt_files
+
+        prompt_files(_with(cfg, eval__splits=R.eval_splits))
     root = R.out_dir
     t0 = time.time()
     data = os.path.join(root, "data")
