@@ -99,6 +99,8 @@ def plan_ids(text: str, n_actions: int) -> Union[List[int], str]:
 
 
 def _step_embodiedbench(st: EpisodeState, text: str) -> None:
+    # output errors as EmbodiedBench's planner counts them (output_json_error: only where json_to_action raises), so a
+    # first id out of range is an invalid action but no output error
     ids = plan_ids(text, len(st.env.action_space))
     if ids == EMPTY_PLAN:
         st.empty_plan = 1
@@ -160,7 +162,8 @@ def episode_record(st: EpisodeState) -> Dict[str, Any]:
         "task": st.episode.uid, "subset": st.subset, "index": int(st.key.rsplit("/", 1)[1]), "instruction": st.episode.instruction, "task_type": st.episode.task_type,
         "protocol": st.protocol, "task_success": float(env.success), "task_progress": progress, "num_steps": env.env_step,
         "planner_steps": st.planner_steps, "planner_output_error": st.planner_output_error, "empty_plan": st.empty_plan,
-        "num_invalid_actions": env.num_invalid, "episode_elapsed_seconds": time.time() - st.started,
+        "num_invalid_actions": env.num_invalid, "num_invalid_action_ratio": env.num_invalid / env.env_step if env.env_step else 0.0,
+        "episode_elapsed_seconds": time.time() - st.started,
         "trajectory": st.history, "last_output": st.outputs[-1] if st.outputs else "", "format_rewards": st.format_rewards,
     }
 
@@ -173,9 +176,8 @@ def _output_quality(format_rewards: List[float], outputs: int, unreadable: int) 
 
 
 def _invalid_ratio(r: Dict[str, Any]) -> float:
-    if r["num_steps"]:
-        return r["num_invalid_actions"] / r["num_steps"]
-    return 1.0 if r["num_invalid_actions"] else 0.0
+    """EmbodiedBench's num_invalid_action_ratio: 0 for an episode without an environment step."""
+    return r["num_invalid_actions"] / r["num_steps"] if r["num_steps"] else 0.0
 
 
 def summarize(records: List[Dict[str, Any]]) -> Dict[str, Dict[str, float]]:
@@ -192,7 +194,7 @@ def summarize(records: List[Dict[str, Any]]) -> Dict[str, Dict[str, float]]:
             "success_rate": sum(r["task_success"] for r in rs) / n,
             "progress_rate": sum(r["task_progress"] for r in rs) / n,
             "env_steps": steps / n,
-            # EmbodiedBench: per episode, then averaged (an episode with invalid actions and no step counts 1)
+            # EmbodiedBench: per episode, then averaged
             "invalid_action_ratio": (sum(_invalid_ratio(r) for r in rs) / n if eb else
                                      (sum(r["num_invalid_actions"] for r in rs) / steps) if steps else 0.0),
             "planner_output_errors": sum(r["planner_output_error"] for r in rs),

@@ -56,9 +56,11 @@ def test_parity_goal_conditions_substring_types_and_pick_two_in_one_receptacle()
     two = Goal("pick_two_obj_and_place", "Apple", parent_target="Cabinet")
     assert goal_conditions(world, two) == [True, True]  # v0: success with the two apples in two cabinets
     assert alfred_goal_conditions(world, two) == (1, 2)  # the most in ONE receptacle
-    world.ent("Apple").sliced = world.ent("Apple_2").sliced = True
+    world.ent("Apple").sliced = True
     two_sliced = Goal("pick_two_obj_and_place", "Apple", parent_target="Cabinet", sliced=True)
-    assert len(goal_conditions(world, two_sliced)) == 3 and alfred_goal_conditions(world, two_sliced) == (3, 4)  # slices count
+    assert goal_conditions(world, two_sliced) == [True, True, False]
+    # one cut apple is several slices in AI2-THOR: min(slices, 2) = 2, and one slice sits in a cabinet
+    assert alfred_goal_conditions(world, two_sliced) == (3, 4)
 
 
 def test_parity_goal_conditions_look_at_needs_the_lamp_where_the_robot_is():
@@ -128,7 +130,7 @@ def test_parity_unreadable_until_the_invalid_limit_records_progress_zero(tmp_pat
     for r in recs:
         assert r["num_invalid_actions"] == 10 and r["planner_output_error"] == 10 and r["num_steps"] == 0
         assert r["planner_steps"] == 10 and r["task_progress"] == 0.0 and r["trajectory"] == []
-    assert s["invalid_action_ratio"] == 1.0
+    assert s["invalid_action_ratio"] == 0.0  # EmbodiedBench: no environment step, ratio 0
 
 
 def test_parity_empty_plan_ends_without_an_output_error(tmp_path):
@@ -317,3 +319,13 @@ def test_protocol_config_errors_name_the_key(tmp_path):
     cfg = load_config(None, [f"eval.src={SUBSET_VALID}", f"eval.out={tmp_path}/e", f"eval.prompt_dir={tmp_path}"])
     with pytest.raises(ConfigError, match="eb_alfred_system_prompt.txt"):
         evaluate(cfg)
+
+
+def test_parity_first_id_out_of_range_is_an_invalid_action_without_a_step(tmp_path):
+    bad = json.dumps({"executable_plan": [{"action_id": 99999, "action_name": "find a Apple"}]})
+    _, old = _run(tmp_path, "embrl_v0", Scripted(bad), n=2)
+    _, new = _run(tmp_path, "embodiedbench", Scripted(bad), n=2)
+    for o, r in zip(old, new):
+        assert o["trajectory"][0]["success"] is False  # v0: the name was tried as an action: one step spent
+        assert r["num_invalid_actions"] == 1 and r["planner_output_error"] == 0 and r["task_success"] == 1.0
+        assert r["num_steps"] == o["num_steps"] - 1 and r["trajectory"][0]["success"]
