@@ -257,6 +257,7 @@ class EvalConfig:
     # eval.splits. Only a model policy reads it.
     prompt_dir: Optional[str] = None
     n_shot: int = 10  # in-context examples in the prompt (long_horizon takes its own file's)
+    guided_json: bool = False  # decode under EmbodiedBench's plan JSON schema (hf engine, xgrammar)
 
 
 @dataclass

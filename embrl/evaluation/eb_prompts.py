@@ -13,6 +13,22 @@ EXAMPLES = "eb_alfred_examples.json"
 LONG_HORIZON_EXAMPLES = "eb_alfred_long_horizon_examples.json"
 
 
+# EmbodiedBench's planner_config/generation_guide.py for local models, keys in its order
+PLAN_SCHEMA = {
+    "type": "object",
+    "properties": {
+        "visual_state_description": {"type": "string"},
+        "reasoning_and_reflection": {"type": "string"},
+        "language_plan": {"type": "string"},
+        "executable_plan": {"type": "array", "items": {
+            "type": "object",
+            "properties": {"action_id": {"type": "integer"}, "action_name": {"type": "string"}},
+            "required": ["action_id", "action_name"]}},
+    },
+    "required": ["visual_state_description", "reasoning_and_reflection", "language_plan", "executable_plan"],
+}
+
+
 @dataclass(frozen=True)
 class PromptFiles:
     system_prompt: str  # three `{}` slots: max action id, action list, examples

@@ -9,7 +9,7 @@ from collections import Counter
 from typing import Any, Dict, List
 
 from embrl.envs.episode import ExpertError, build_episode
-from embrl.evaluation.eb_prompts import PromptFiles, eb_prompt, load_prompt_files
+from embrl.evaluation.eb_prompts import PLAN_SCHEMA, PromptFiles, eb_prompt, load_prompt_files
 from embrl.evaluation.policies import ExpertPolicy, ModelPolicy, RandomPolicy
 from embrl.evaluation.protocol import EpisodeState, episode_record, run_protocol, summarize
 from embrl.evaluation.tasks import load_tasks
@@ -26,7 +26,7 @@ def make_policy(cfg: Any):
     from embrl.rollout.hf import HFBackend
 
     backend = HFBackend(cfg.model.path, cfg.model, "cuda" if cfg.resources.use_gpu else "cpu")
-    params = SamplingParams(e.temperature, 1.0, -1, e.max_new_tokens)
+    params = SamplingParams(e.temperature, 1.0, -1, e.max_new_tokens, PLAN_SCHEMA if e.guided_json else None)
     vl = model_kind(cfg.model.path) != "qwen2"
     return ModelPolicy(lambda reqs, p: backend.generate(reqs, p, 0), params, e.seed), vl
 

@@ -35,6 +35,16 @@ class HFBackend:
         self.device = device
         self.version = 0
         self.eos = [self.model.generation_config.eos_token_id] if isinstance(self.model.generation_config.eos_token_id, int) else list(self.model.generation_config.eos_token_id or [])
+        self._guided = None
+
+    def _processors(self, params: SamplingParams) -> Dict[str, Any]:
+        if params.json_schema is None:
+            return {}
+        if self._guided is None:
+            from embrl.rollout.guided_json import GuidedJSON
+
+            self._guided = GuidedJSON(self.tok, self.model.config.get_text_config().vocab_size, self.eos)
+        return {"logits_processor": [self._guided.processor(params.json_schema)]}
 
     @torch.no_grad()
     def generate(self, requests: List[PromptRequest], params: SamplingParams, engine_id: int) -> List[Group]:
@@ -58,7 +68,7 @@ class HFBackend:
                 **inputs, do_sample=sample, temperature=params.temperature if sample else None, top_p=params.top_p if sample else None,
                 top_k=params.top_k if (sample and params.top_k > 0) else None, max_new_tokens=params.max_new_tokens,
                 num_return_sequences=n, return_dict_in_generate=True, output_scores=True,
-                pad_token_id=self.tok.pad_token_id, eos_token_id=self.eos,
+                pad_token_id=self.tok.pad_token_id, eos_token_id=self.eos, **self._processors(params),
             )
             plen = inputs["input_ids"].shape[1]
             seqs = out.sequences[:, plen:]
@@ -92,7 +102,7 @@ class HFBackend:
             ids[i, L - len(e):] = e
             att[i, L - len(e):] = 1
         out = self.model.generate(input_ids=ids.to(self.device), attention_mask=att.to(self.device), do_sample=False,
-                                  max_new_tokens=params.max_new_tokens, pad_token_id=pad, eos_token_id=self.eos)
+                                  max_new_tokens=params.max_new_tokens, pad_token_id=pad, eos_token_id=self.eos, **self._processors(params))
         groups = []
         for i, r in enumerate(requests):
             s = self._decode(r, enc[i].tolist(), out[i, L:], None, engine_id, 0)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Protocol
+from typing import Any, Dict, List, Optional, Protocol
 
 
 @dataclass
@@ -74,6 +74,7 @@ class SamplingParams:
     top_p: float = 1.0
     top_k: int = -1
     max_new_tokens: int = 64
+    json_schema: Optional[dict] = None  # guided decoding (hf engine; evaluation's eval.guided_json)
 
 
 class RolloutBackend(Protocol):
