@@ -48,6 +48,7 @@ class _Builder:
         self.protocol = protocol
         self.scene = Scene(numbering=dict(numbering or {}))
         self.world = SymbolicWorld(self.scene, protocol)
+        self.careful = False  # find every instance before taking it (a retry when the plain plan fails)
         self.allocated: Dict[str, int] = {}  # type -> instances handed to the plan
         self.current: Dict[str, str] = {}  # type -> the instance the plan is working with
         self.initial_parent: Dict[str, Optional[str]] = {}
@@ -127,11 +128,16 @@ class _Builder:
         """`pick up the <Type>` (EB-ALFRED has no per-instance pick-up): make sure the wanted instance is the one
         the robot would take, by finding it when another instance of the type is also within reach."""
         cands = [e for e in self.world._close_candidates(inst.type) if not self.world.enclosed(e)]
-        if not cands or cands[0].name != inst.name:
+        if not cands or cands[0].name != inst.name or self._may_meet_another(inst):
             self.emit(f"find a {inst.name}")
         self.emit(f"pick up the {inst.type}")
         if self.world.holding != inst.name:
             raise ExpertError(f"picked {self.world.holding} instead of {inst.name}")
+
+    def _may_meet_another(self, inst: Entity) -> bool:
+        """Under shuffled numbering an instance the plan allocates later may start beside this one with a lower
+        number, and `pick up the X` would take it: find this one first (the found one is the nearest)."""
+        return self.careful and self.world.focus != inst.name and len(self.scene.of_type(inst.type)) > 1
 
     def pickup(self, t: str) -> None:
         cur = self.current.get(t)
@@ -244,7 +250,7 @@ class _Builder:
                     self.open_if_closed(p)
                 self.ensure_close(inst)
                 cands = [e for e in self.world._close_candidates(arg) if not self.world.enclosed(e)]
-                if cands and cands[0].name != inst.name:
+                if cands and cands[0].name != inst.name or self._may_meet_another(inst):
                     self.emit(f"find a {inst.name}")
                 self.emit(f"slice the {arg}")
                 self.current[arg] = inst.name
@@ -388,12 +394,16 @@ def build_episode(rec: dict, instruction: Optional[str] = None, annotation: int 
         # where each distractor sits, by creation name: the second build places them before its expert runs, so
         # that the expert's `pick up the X` takes the instance it means with the distractors in the scene
         placed = {k: first.scene.entities[n].key for k, n in ((e.key, e.parent) for e in first.scene.entities.values() if e.key in fresh)}
-    b = _Builder(rec, protocol, numbering)
-    _prepare_scene(b, rec)
-    _preplace(b, placed)
-    actions, spans = b.run()
-    _reset_states(b)
-    _place_distractors(b, uid, goal)
+    for careful in (False, True):
+        b = _Builder(rec, protocol, numbering)
+        b.careful = careful
+        _prepare_scene(b, rec)
+        _preplace(b, placed)
+        actions, spans = b.run()
+        _reset_states(b)
+        _place_distractors(b, uid, goal)
+        if protocol != "embodiedbench" or _succeeds(b.scene, goal, actions, protocol):
+            break
     if len(actions) > EPISODE_STEP_LIMIT:
         actions, spans = _compact(b.scene, goal, actions, spans, protocol)
     if instruction is None:
