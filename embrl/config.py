@@ -254,12 +254,19 @@ class EvalConfig:
     out: str = "runs/eval"
     max_env_steps: int = 30
     max_invalid_actions: int = 10
-    max_new_tokens: int = 512
+    max_new_tokens: int = 2048  # EmbodiedBench's budget for local models
     temperature: float = 0.0
     seed: int = 0
     domain: str = "eb_alfred"  # eb_alfred | eb_habitat (episodes generated from the families under habitat_src)
     habitat_src: Optional[str] = None  # EmbodiedBench's habitat configs: instructions.yaml, dataset.yaml, examples
     habitat_seed: int = 0  # the EB-Habitat episode generator's seed (same seed -> same episodes)
+    # embodiedbench (EB_ALFRED_PROTOCOL.md: its prompt, ids-only parsing, goal conditions, bookkeeping) | embrl_v0
+    protocol: str = "embodiedbench"
+    # folder with EmbodiedBench's eb_alfred_system_prompt.txt and in-context examples (not shipped); null: the folder of
+    # eval.splits. Only a model policy reads it.
+    prompt_dir: Optional[str] = None
+    n_shot: int = 10  # in-context examples in the prompt (long_horizon takes its own file's)
+    guided_json: bool = False  # decode under EmbodiedBench's plan JSON schema (hf engine, xgrammar)
 
 
 @dataclass
@@ -450,6 +457,7 @@ _CHOICES = {
     "sft.lr_scheduler": ("constant", "cosine"),
     "eval.policy": ("model", "expert", "random"),
     "eval.domain": ("eb_alfred", "eb_habitat"),
+    "eval.protocol": ("embodiedbench", "embrl_v0"),
     "repro.rft_action_space": ("rft225", "eb_alfred"),
 }
 
@@ -607,12 +615,15 @@ def validate(cfg: EmbrlConfig) -> None:
         "sft.grad_accum_steps": cfg.sft.grad_accum_steps,
         "sft.cutoff_len": cfg.sft.cutoff_len,
         "eval.max_env_steps": cfg.eval.max_env_steps,
+        "eval.max_new_tokens": cfg.eval.max_new_tokens,
     }
     for key, value in positive.items():
         if value is None or value <= 0:
             raise ConfigError(f"config key '{key}' must be > 0 (got {value})")
     if cfg.eval.domain == "eb_habitat":
         _check_habitat(cfg.eval)
+    if cfg.eval.n_shot < 0:
+        raise ConfigError(f"config key 'eval.n_shot' must be >= 0 (got {cfg.eval.n_shot})")
     if r.max_steps is not None and r.max_steps <= 0:
         raise ConfigError(f"config key 'rft.max_steps' must be > 0 or null (got {r.max_steps})")
 
