@@ -388,7 +388,7 @@ RANGES: Dict[str, Range] = {
     "sft.warmup_ratio": RATIO, "sft.per_device_batch_size": POS, "sft.grad_accum_steps": POS, "sft.zero_stage": Range(0, 3),
     "sft.image_max_pixels": POS, "sft.eval_fraction": RATIO, "sft.seed": SEED, "sft.save_steps": POS, "sft.max_keep": NONNEG,
     "eval.max_episodes": POS, "eval.max_env_steps": POS, "eval.max_invalid_actions": NONNEG, "eval.max_new_tokens": POS,
-    "eval.temperature": NONNEG, "eval.seed": SEED, "eval.habitat_seed": SEED,
+    "eval.temperature": NONNEG, "eval.seed": SEED, "eval.habitat_seed": SEED, "eval.n_shot": NONNEG,
     "repro.seeds": SEED, "repro.sft_trajectories": POS, "repro.extra_trajectories": POS,
     "repro.eval_episodes_per_subset": POS, "repro.warmup_epochs": NONNEG, "repro.warmup_learning_rate": LR,
 }

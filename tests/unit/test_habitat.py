@@ -301,7 +301,8 @@ def test_habitat_replans_after_an_invalid_action(tmp_path):
     for r in recs:
         assert r["num_invalid_actions"] == 1 and r["trajectory"][1]["env_feedback"].endswith(hw.CANNOT_PLACE_EMPTY)
         assert all(h["action_name"] != "close the cabinet 4" for h in r["trajectory"])  # the failed plan's rest is dropped
-    assert res["summary"]["all"]["invalid_action_ratio"] == pytest.approx(8 / sum(r["num_steps"] for r in recs))
+    # EmbodiedBench's ratio: per episode, then averaged (the protocol both domains share)
+    assert res["summary"]["all"]["invalid_action_ratio"] == pytest.approx(sum(1 / r["num_steps"] for r in recs) / len(recs))
 
 
 def test_habitat_model_policy_asks_with_the_habitat_prompt(tmp_path):
