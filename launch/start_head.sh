@@ -1,12 +1,19 @@
 #!/usr/bin/env bash
-# Start the Ray head of an embrl cluster. NODE_IP defaults to 127.0.0.1 (one machine); on a real cluster set it
-# to this node's address on the cluster network. GPUs are detected; NUM_GPUS overrides.
+# Start the Ray head of an embrl cluster: NODE_IP=<this node's address on the cluster network> launch/start_head.sh
+# NODE_IP defaults to 127.0.0.1 (one machine). Ray's ports (GCS on PORT, raylet, object manager, workers) serve on
+# NODE_IP; the dashboard and its job API (`embrl submit`) on DASHBOARD_HOST, 127.0.0.1 unless you set it.
+# GPUs are detected; NUM_GPUS / NUM_CPUS override, TEMP_DIR moves Ray's session files (default /tmp/ray).
 set -euo pipefail
 NODE_IP=${NODE_IP:-127.0.0.1}
 PORT=${PORT:-6379}
 DASHBOARD_HOST=${DASHBOARD_HOST:-127.0.0.1}
-export RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0   # keep every Ray port on NODE_IP
-args=(--head --node-ip-address "$NODE_IP" --port "$PORT" --dashboard-host "$DASHBOARD_HOST" --disable-usage-stats)
+DASHBOARD_PORT=${DASHBOARD_PORT:-8265}
+# RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 keeps a one-machine head on loopback (without it Ray also listens on the
+# machine's address), but in a worker's environment it makes `ray start --address` refuse to join: a cluster has none
+if [ "$NODE_IP" = 127.0.0.1 ]; then export RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0; else unset RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER; fi
+args=(--head --node-ip-address "$NODE_IP" --port "$PORT" --dashboard-host "$DASHBOARD_HOST"
+      --dashboard-port "$DASHBOARD_PORT" --disable-usage-stats)
 [ -n "${NUM_GPUS:-}" ] && args+=(--num-gpus "$NUM_GPUS")
 [ -n "${NUM_CPUS:-}" ] && args+=(--num-cpus "$NUM_CPUS")
+[ -n "${TEMP_DIR:-}" ] && args+=(--temp-dir "$TEMP_DIR")
 exec ray start "${args[@]}"
