@@ -270,6 +270,7 @@ class RFTDriver:
                   "step": time.time() - t_step}
         m = self._metrics(gen, results, groups, samples, old, train_stats, timing)
         m["buffer/stale_dropped"] = stale["groups"]
+        m.update(getattr(self, "_sync_check", {}))
         return m
 
     def _gpu_sync_path(self) -> str:
@@ -278,11 +279,9 @@ class RFTDriver:
 
     def _init_nccl_group(self) -> None:
         """Learner rank 0 + every engine worker (TP ranks included) in one group, rank 0 the learner."""
-        from actors.learner_group import _free_port
-
         tp = self.cfg.rollout.tensor_parallel_size
         world = 1 + len(self.engines) * tp
-        addr, port = ray.util.get_node_ip_address(), _free_port()
+        addr, port = ray.get(self.learner.ranks[0].node_address.remote())  # rank 0 binds it: its node, its free port
         refs = [e.init_weight_group.remote(addr, port, 1 + i * tp, world) for i, e in enumerate(self.engines)]
         refs.append(self.learner.ranks[0].init_weight_group.remote(addr, port, world))
         ray.get(refs)
@@ -315,7 +314,21 @@ class RFTDriver:
                     versions.append(ray.get(self.engines[i].version.remote()))
         if any(v != self.version for v in versions):
             raise RuntimeError(f"weight sync: engines report versions {versions}, expected {self.version}")
+        if path == "object_store":
+            self._sync_check = self._weights_agree()
         return versions
+
+    def _weights_agree(self) -> Dict[str, float]:
+        """After an object-store sync (CPU, or the GPU fallback): do all learner ranks hold the same weights, and
+        every engine the learner's? Checksums only; vLLM's fused parameter layout has other tensors, so its
+        engines are left out of the second."""
+        full = self.learner.call_all("checksum", False)
+        out = {"sync/learner_ranks_agree": float(len(set(full)) == 1)}
+        if self.cfg.rollout.backend != "vllm":
+            trainable = self.learner.collective("checksum", True)
+            engines = ray.get([e.weights_checksum.remote() for e in self.engines])
+            out["sync/engines_match_learner"] = float(all(c in (trainable, full[0]) for c in engines))
+        return out
 
     def _metrics(self, gen, results, groups, samples, old, train_stats, timing) -> Dict[str, Any]:
         stats: Dict[str, List[float]] = {}
@@ -379,7 +392,7 @@ class RFTDriver:
     # ------------------------------------------------------------------ checkpoints
     def save_checkpoint(self) -> str:
         tmp = ckpt.tmp_dir(self.ckpt_root, self.step)
-        ray.get([r.save.remote(tmp, self.model_path) for r in self.learner.ranks])
+        self.learner.call_all("save", tmp, self.model_path)
         state = {
             "step": self.step, "version": self.version, "feeder": self.feeder.state_dict(), "counters": dict(self.counters),
             "buffer": ray.get(self.buffer.state_dict.remote()), "python_rng": list(random.getstate()[1]), "config": to_dict(self.cfg),
@@ -399,7 +412,7 @@ class RFTDriver:
         self.counters = Counter(st["counters"])
         self._prefetched = st.get("prefetched")
         ray.get(self.buffer.load_state_dict.remote(st["buffer"]))
-        ray.get([r.load_state.remote(path) for r in self.learner.ranks])
+        self.learner.call_all("load_state", path)
         self.sync_weights()
 
     # ------------------------------------------------------------------ the loop

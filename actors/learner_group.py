@@ -4,36 +4,72 @@ from __future__ import annotations
 
 import os
 import socket
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import ray
 
 from embrl.rollout.types import Sample
 
 
-def _free_port() -> int:
+class LearnerLost(RuntimeError):
+    """A learner rank died (usually with its node): the group cannot go on without it."""
+
+
+def free_port(host: str) -> int:
+    """A port free on `host` of the node this runs on; the caller binds it right after (the usual small race)."""
     with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
+        s.bind((host, 0))
         return s.getsockname()[1]
+
+
+def interface_of(ip: str) -> Optional[str]:
+    """The network interface that holds `ip` on this machine, if any."""
+    import psutil
+
+    for name, addrs in psutil.net_if_addrs().items():
+        if any(a.address == ip for a in addrs):
+            return name
+    return None
 
 
 @ray.remote
 class LearnerRank:
-    def __init__(self, cfg: Any, model_path: str, rank: int, world_size: int, total_steps: int, master_port: int):
+    """Created first, set up second: every rank must know rank 0's address and port before joining the group, and
+    only rank 0's node knows its own address and which of its ports are free."""
+
+    def __init__(self, cfg: Any, model_path: str, rank: int, world_size: int, total_steps: int):
         import torch
 
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
         torch.manual_seed(cfg.learner.seed + rank)
+        self.args = (cfg, model_path, rank, world_size, total_steps)
+
+    def node_address(self) -> Tuple[str, int]:
+        """This rank's node IP (as Ray knows it) and a port free there: the rendezvous of the learner group, and of
+        the weight-sync group, which learner rank 0 binds."""
+        ip = ray.util.get_node_ip_address()
+        return ip, free_port(ip)
+
+    def setup(self, master: Tuple[str, int]) -> str:
+        """Joins the process group at rank 0's `master` (address, port) and builds the learner; returns the node IP."""
+        cfg, model_path, rank, world_size, total_steps = self.args
         if world_size > 1 or cfg.learner.backend == "deepspeed":
             import torch.distributed as dist
 
-            os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(master_port), RANK=str(rank), WORLD_SIZE=str(world_size),
+            addr, port = master
+            # gloo picks its interface from the hostname, which often resolves to 127.0.0.1: peers on other nodes
+            # would be told to connect to their own loopback. Use the interface of the address Ray knows this node by.
+            ifname = interface_of(ray.util.get_node_ip_address())
+            if ifname and "GLOO_SOCKET_IFNAME" not in os.environ:
+                os.environ["GLOO_SOCKET_IFNAME"] = ifname
+            os.environ.update(MASTER_ADDR=addr, MASTER_PORT=str(port), RANK=str(rank), WORLD_SIZE=str(world_size),
                               LOCAL_RANK="0" if not cfg.resources.use_gpu else os.environ.get("LOCAL_RANK", "0"))
             backend = "nccl" if cfg.resources.use_gpu else "gloo"
-            dist.init_process_group(backend, init_method=f"tcp://127.0.0.1:{master_port}", rank=rank, world_size=world_size)
+            dist.init_process_group(backend, init_method=f"tcp://{addr}:{port}", rank=rank, world_size=world_size)
         from embrl.learner.policy import PolicyLearner
 
         self.learner = PolicyLearner(model_path, cfg, rank, world_size, total_steps, "cuda" if cfg.resources.use_gpu else "cpu")
+        return ray.util.get_node_ip_address()
 
     def ready(self) -> bool:
         return True
@@ -92,19 +128,48 @@ class LearnerRank:
 
 
 class LearnerGroup:
-    """Starts the ranks (in a placement group when given) and fans work out to them."""
+    """Starts the ranks (in a placement group when given) and fans work out to them. A rank that dies stops the
+    group with LearnerLost naming the rank and its node, instead of leaving the others waiting in a collective."""
 
     def __init__(self, cfg: Any, model_path: str, total_steps: int, options: List[Dict[str, Any]]):
         self.world_size = len(options)
-        port = _free_port()
-        self.ranks = [LearnerRank.options(**options[r]).remote(cfg, model_path, r, self.world_size, total_steps, port) for r in range(self.world_size)]
+        self.ranks = [LearnerRank.options(**options[r]).remote(cfg, model_path, r, self.world_size, total_steps) for r in range(self.world_size)]
+        master = self.ranks[0].node_address.remote()  # an ObjectRef: Ray hands its value to every setup call
+        self._setup = [r.setup.remote(master) for r in self.ranks]
 
     def ready_refs(self):
-        return [r.ready.remote() for r in self.ranks]
+        return list(self._setup)
+
+    def _get(self, refs: List[Any]) -> List[Any]:
+        """ray.get of one call per rank, failing as soon as any rank is lost (the others may wait on it forever)."""
+        pending = list(refs)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            try:
+                ray.get(done[0])
+            except ray.exceptions.RayActorError as e:
+                r = refs.index(done[0])
+                where = self.node_of(r)
+                reason = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+                raise LearnerLost(f"learner rank {r} (node {where}) died: {reason}. A rank cannot be replaced mid-run; "
+                                  f"bring the node back and rerun with checkpoint.resume=auto to continue from the last "
+                                  f"checkpoint") from e
+        return ray.get(refs)
+
+    def node_of(self, rank: int) -> str:
+        """The node IP rank `rank` reported when set up; the answer is small, so it stays with this process after
+        the rank's node is gone."""
+        try:
+            return ray.get(self._setup[rank], timeout=5)
+        except Exception:  # the rank died before it was set up
+            return "unknown"
+
+    def call_all(self, method: str, *args) -> List[Any]:
+        return self._get([getattr(r, method).remote(*args) for r in self.ranks])
 
     def collective(self, method: str, *args) -> Any:
         """Calls a method on every rank (ZeRO-3 gathers are collective) and returns rank 0's answer."""
-        return ray.get([getattr(r, method).remote(*args) for r in self.ranks])[0]
+        return self.call_all(method, *args)[0]
 
     def shard(self, items: List[Any]) -> List[List[int]]:
         """Round-robin indices per rank (every rank gets a share, possibly empty)."""
@@ -114,7 +179,7 @@ class LearnerGroup:
         shards = self.shard(samples)
         refs = [rank.logprobs.remote([samples[i] for i in idx], micro_batch_size) for rank, idx in zip(self.ranks, shards)]
         out: List[Optional[List[float]]] = [None] * len(samples)
-        for idx, res in zip(shards, ray.get(refs)):
+        for idx, res in zip(shards, self._get(refs)):
             for i, lp in zip(idx, res):
                 out[i] = lp
         return out  # type: ignore[return-value]
@@ -124,7 +189,7 @@ class LearnerGroup:
         num_tokens = sum(len(s.response_ids) for s in samples)
         refs = [rank.train_round.remote([samples[i] for i in idx], [old[i] for i in idx], [ref[i] for i in idx] if ref is not None else None,
                                         len(samples), num_tokens) for rank, idx in zip(self.ranks, shards)]
-        results = ray.get(refs)
+        results = self._get(refs)
         keys = set().union(*results)
         return {k: sum(r.get(k, 0.0) for r in results) / len(results) for k in keys}
 

@@ -28,6 +28,10 @@ class Layout:
     roles: List[RolePlan]
     groups: Dict[str, List[Dict[str, float]]] = field(default_factory=dict)  # placement group -> bundles
     strategy: str = "PACK"
+    strategies: Dict[str, str] = field(default_factory=dict)  # a group's own strategy, else `strategy`
+
+    def strategy_of(self, group: str) -> str:
+        return self.strategies.get(group, self.strategy)
 
     def need(self, resource: str) -> float:
         return sum(sum(b.get(resource, 0.0) for b in bundles) for bundles in self.groups.values())
@@ -46,7 +50,16 @@ def plan_layout(cfg: Any) -> Layout:
         roles = [RolePlan("engine", ro.num_engines, {"CPU": c}, "cpu"), RolePlan("actor", n_actor, {"CPU": c}, "cpu")]
         if need_ref:
             roles.append(RolePlan("reference", 1, {"CPU": c}, "cpu"))
-        return Layout(roles, {"cpu": [r.per_member for r in roles for _ in range(r.count)]})
+        if ln.num_nodes == 1:
+            return Layout(roles, {"cpu": [r.per_member for r in roles for _ in range(r.count)]})
+        # ranks over several nodes on CPU (the gloo stand-in of a GPU cluster): the learner ranks' group spreads
+        # them over the nodes, one node each when there is one rank per node; the engines spread as far as they can
+        for r, group in zip(roles, ("engines", "actor", "reference")):
+            r.group = group
+        roles[1].nodes = ln.num_nodes
+        strict = ln.num_gpus_per_node == 1
+        return Layout(roles, {r.group: [dict(r.per_member) for _ in range(r.count)] for r in roles},
+                      strategies={"engines": "SPREAD", "actor": "STRICT_SPREAD" if strict else "SPREAD"})
     if cfg.resources.colocate_all:
         bundles = [{"GPU": 1.0, "CPU": 1.0} for _ in range(n_actor)]
         roles = [RolePlan("engine", ro.num_engines, {"GPU": COLOCATED_SHARE * ro.tensor_parallel_size}, "shared"),
@@ -76,6 +89,10 @@ def check_fits(layout: Layout, nodes: List[Dict[str, float]]) -> None:
             parts = ", ".join(f"{r.role} {r.count} x {r.per_member.get(res, 0):g}" for r in layout.roles if r.per_member.get(res))
             raise PlacementError(f"the layout needs {need:g} {res}s ({parts}; placement groups: "
                                  f"{ {g: len(b) for g, b in layout.groups.items()} }) but the cluster has {have[res]:g}")
+    for g, bundles in layout.groups.items():
+        if layout.strategy_of(g) == "STRICT_SPREAD" and len(bundles) > len(nodes):
+            raise PlacementError(f"placement group '{g}' puts its {len(bundles)} members on {len(bundles)} different nodes "
+                                 f"('learner.num_nodes') but the cluster has {len(nodes)} node(s)")
     max_gpu_node = max((n.get("GPU", 0.0) for n in nodes), default=0.0)
     for r in layout.roles:
         if r.role in ("actor", "reference") and r.per_member.get("GPU"):
@@ -99,7 +116,7 @@ def create_groups(layout: Layout, timeout_s: float):
     check_fits(layout, cluster_nodes())
     pgs = {}
     for name, bundles in layout.groups.items():
-        pg = placement_group(bundles, strategy=layout.strategy)
+        pg = placement_group(bundles, strategy=layout.strategy_of(name))
         pgs[name] = pg
         ready, _ = ray.wait([pg.ready()], timeout=timeout_s)
         if not ready:

@@ -42,3 +42,15 @@ def test_cpu_layout_counts_cpus():
     cfg = load_config(os.path.join(CONFIGS, "test_cpu.yaml"), ["rollout.num_engines=6", "resources.actor_num_cpus=1"])
     with pytest.raises(PlacementError, match="CPUs"):
         check_fits(plan_layout(cfg), [{"CPU": 4.0}])
+
+
+def test_cpu_layout_over_two_learner_nodes_puts_one_rank_on_each():
+    cfg = load_config(os.path.join(CONFIGS, "test_cpu.yaml"), ["learner.num_nodes=2", "resources.actor_num_cpus=1"])
+    lay = plan_layout(cfg)
+    assert lay.groups == {"engines": [{"CPU": 1.0}] * 2, "actor": [{"CPU": 1.0}] * 2}
+    assert lay.strategy_of("actor") == "STRICT_SPREAD" and lay.strategy_of("engines") == "SPREAD"
+    check_fits(lay, [{"CPU": 2.0}] * 2)
+    with pytest.raises(PlacementError, match=r"'actor' puts its 2 members on 2 different nodes .*cluster has 1 node"):
+        check_fits(lay, [{"CPU": 8.0}])
+    single = plan_layout(load_config(os.path.join(CONFIGS, "test_cpu.yaml")))
+    assert list(single.groups) == ["cpu"] and single.strategy_of("cpu") == "PACK"
