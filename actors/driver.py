@@ -19,7 +19,7 @@ import ray
 
 from actors.cluster import init_ray
 from actors.learner_group import LearnerGroup, ReferenceModel
-from actors.placement import actor_options, create_groups, plan_layout, wait_ready
+from actors.placement import PlacementError, actor_options, create_groups, plan_layout, wait_ready
 from actors.reward_buffer import BufferActor, RewardWorker
 from actors.rollout_actor import RolloutEngine
 from embrl import checkpoint as ckpt
@@ -98,6 +98,9 @@ class RFTDriver:
             self.reference = ReferenceModel.options(**opts).remote(cfg, self.model_path)
             refs["reference model"] = self.reference.ready.remote()
         wait_ready(refs, cfg.rollout.start_timeout_s)
+        where = [f"rollout engine {i} on {ip}" for i, ip in enumerate(ray.get([e.node_ip.remote() for e in self.engines]))]
+        where += [f"learner rank {i} on {self.learner.node_of(i)}" for i in range(self.learner.world_size)]
+        print("placement: " + ", ".join(where), flush=True)
 
     def shutdown(self) -> None:
         from ray.util.placement_group import remove_placement_group
@@ -124,9 +127,21 @@ class RFTDriver:
     # ------------------------------------------------------------------ generation
     def _replace_engine(self, i: int) -> None:
         """An engine died: start a new one in its slot and give it the current weights."""
+        self.learner.check_alive()  # the node that took the engine may have taken a learner rank: that ends the run
         self.counters["engines_replaced"] += 1
-        e = RolloutEngine.options(**self.engine_opts[i]).remote(self.cfg, self.model_path, i)
-        wait_ready({f"replacement rollout engine {i}": e.ready.remote()}, self.cfg.rollout.start_timeout_s)
+        for attempt in (1, 2):
+            e = RolloutEngine.options(**self.engine_opts[i]).remote(self.cfg, self.model_path, i)
+            try:
+                wait_ready({f"replacement rollout engine {i}": e.ready.remote()}, self.cfg.rollout.start_timeout_s)
+                break
+            except PlacementError as err:
+                # Ray may schedule it on the dying node before marking that node dead (then cancels it); once the
+                # node is known dead the engine's bundle moves to a live node, if one has room
+                self.learner.check_alive()
+                if attempt == 2:
+                    dead = sorted({n["NodeManagerAddress"] for n in ray.nodes() if not n.get("Alive")})
+                    raise PlacementError(f"{err}; nodes Ray marked dead: {', '.join(dead) or 'none'}") from err
+        print(f"rollout engine {i} replaced on {ray.get(e.node_ip.remote())}", flush=True)
         if self.version > 0:
             state = ray.put(self.learner.collective("trainable_state"))
             ray.get(e.update_weights.remote(state, self.version))

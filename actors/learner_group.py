@@ -51,7 +51,7 @@ class LearnerRank:
         return ip, free_port(ip)
 
     def setup(self, master: Tuple[str, int]) -> str:
-        """Joins the process group at rank 0's `master` (address, port) and builds the learner; returns the node IP."""
+        """Joins the process group at rank 0's `master` (address, port) and builds the learner; returns its node."""
         cfg, model_path, rank, world_size, total_steps = self.args
         if world_size > 1 or cfg.learner.backend == "deepspeed":
             import torch.distributed as dist
@@ -69,7 +69,7 @@ class LearnerRank:
         from embrl.learner.policy import PolicyLearner
 
         self.learner = PolicyLearner(model_path, cfg, rank, world_size, total_steps, "cuda" if cfg.resources.use_gpu else "cpu")
-        return ray.util.get_node_ip_address()
+        return {"ip": ray.util.get_node_ip_address(), "node_id": ray.get_runtime_context().get_node_id()}
 
     def ready(self) -> bool:
         return True
@@ -156,13 +156,25 @@ class LearnerGroup:
                                   f"checkpoint") from e
         return ray.get(refs)
 
-    def node_of(self, rank: int) -> str:
-        """The node IP rank `rank` reported when set up; the answer is small, so it stays with this process after
-        the rank's node is gone."""
+    def _node(self, rank: int) -> Dict[str, str]:
+        """The node rank `rank` reported when set up; the answer is small, so it stays with this process after the
+        rank's node is gone."""
         try:
             return ray.get(self._setup[rank], timeout=5)
         except Exception:  # the rank died before it was set up
-            return "unknown"
+            return {"ip": "unknown", "node_id": ""}
+
+    def node_of(self, rank: int) -> str:
+        return self._node(rank)["ip"]
+
+    def check_alive(self) -> None:
+        """Raises LearnerLost when Ray has marked the node of any rank dead."""
+        alive = {n["NodeID"] for n in ray.nodes() if n.get("Alive")}
+        lost = [r for r in range(self.world_size) if self._node(r)["node_id"] not in alive]
+        if lost:
+            where = ", ".join(f"learner rank {r} (node {self.node_of(r)})" for r in lost)
+            raise LearnerLost(f"lost {where}: Ray marked the node dead. A rank cannot be replaced mid-run; bring the "
+                              f"node back and rerun with checkpoint.resume=auto to continue from the last checkpoint")
 
     def call_all(self, method: str, *args) -> List[Any]:
         return self._get([getattr(r, method).remote(*args) for r in self.ranks])

@@ -44,6 +44,9 @@ class RolloutEngine:
     def ready(self) -> int:
         return self.engine_id
 
+    def node_ip(self) -> str:
+        return ray.util.get_node_ip_address()
+
     def generate(self, requests: List[PromptRequest]) -> List[Group]:
         return self.backend.generate(requests, self.params, self.engine_id)
 
