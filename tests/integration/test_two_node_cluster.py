@@ -8,7 +8,6 @@ on a rejoined worker finishes with every step trained once. Needs root (ip netns
 
 import json
 import os
-import secrets
 import shutil
 import subprocess
 import sys
@@ -51,13 +50,14 @@ def _kill_namespace(ns):
 class Cluster:
     def __init__(self, head_ns, worker_ns, tmp):
         self.head_ns, self.worker_ns, self.tmp = head_ns, worker_ns, tmp
-        token = os.path.join(tmp, "ray_auth_token")  # Ray's token authentication: the same token on every node
-        with open(token, "w") as f:
-            f.write(secrets.token_hex(32))
-        os.chmod(token, 0o600)
+        # one HOME for both nodes and the submitting client: the token start_head.sh makes in ~/.ray/auth_token is
+        # then "copied" to the worker as the README says, without touching this machine's own ~/.ray
+        self.home = os.path.join(tmp, "home")
+        os.makedirs(self.home)
         bindir = os.path.dirname(sys.executable)
-        self.env = {k: v for k, v in os.environ.items() if k not in ("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "RAY_ADDRESS")}
-        self.env.update(PATH=f"{bindir}:{os.environ.get('PATH', '')}", RAY_AUTH_TOKEN_PATH=token, RAY_USAGE_STATS_ENABLED="0")
+        drop = ("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "RAY_ADDRESS", "RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH", "RAY_AUTH_MODE")
+        self.env = {k: v for k, v in os.environ.items() if k not in drop}
+        self.env.update(PATH=f"{bindir}:{os.environ.get('PATH', '')}", HOME=self.home, RAY_USAGE_STATS_ENABLED="0")
         self.workers = 0
         self.ray_tmp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # Ray's socket paths must stay under 108 bytes
 
@@ -69,6 +69,8 @@ class Cluster:
         p = self.run(self.head_ns, ["bash", "launch/start_head.sh"], NODE_IP=HEAD_IP, NUM_CPUS="3",
                      TEMP_DIR=os.path.join(self.ray_tmp, "h"))
         assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
+        token = os.path.join(self.home, ".ray", "auth_token")
+        assert "made a Ray auth token" in p.stdout and os.stat(token).st_mode & 0o077 == 0  # private to its owner
 
     def start_worker(self):
         self.workers += 1  # a rejoining worker gets fresh session files
