@@ -221,7 +221,7 @@ def main(argv: Optional[List[str]] = None) -> int:
         return EXIT_CONFIG
     except Exception as e:  # run-time failures that have a message for the user
         name = type(e).__name__
-        if name in ("FilterStarvation", "PlacementError", "FileNotFoundError"):
+        if name in ("FilterStarvation", "PlacementError", "FileNotFoundError", "LearnerLost"):
             print(f"{name}: {e}", file=sys.stderr)
             return EXIT_RUN
         raise

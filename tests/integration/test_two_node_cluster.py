@@ -214,9 +214,10 @@ def test_worker_node_lost_mid_run_stops_naming_it_and_resume_trains_each_step_on
     assert status == "FAILED", logs[-4000:]
     where = _placement(logs)
     lost_rank = next(r for r in (0, 1) if where[f"learner rank {r}"] == WORKER_IP)
-    assert "LearnerLost" in logs and f"learner rank {lost_rank} (node {WORKER_IP})" in logs, logs[-4000:]
-    assert "checkpoint.resume=auto" in logs
-    print(next(ln for ln in logs.splitlines() if "LearnerLost" in ln))
+    error = [ln for ln in logs.splitlines() if ln.startswith("LearnerLost: ")]  # the CLI's one-line error, no traceback
+    assert error and f"learner rank {lost_rank} (node {WORKER_IP})" in error[-1], logs[-4000:]
+    assert "checkpoint.resume=auto" in error[-1] and "Traceback" not in logs
+    print(error[-1])
     rows = _metrics(out)
     assert rows[3]["step"] == 4  # the second run went on from step 3's checkpoint, not from scratch
     done = [s for s, _ in ckpt.list_complete(root)]
