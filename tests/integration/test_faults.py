@@ -66,3 +66,21 @@ def test_sigterm_writes_a_final_checkpoint_and_exits_cleanly(shared_models, tmp_
     steps = [json.loads(x)["step"] for x in metrics.read_text().splitlines()]
     ck = out / "checkpoints" / f"step_{steps[-1]:06d}"
     assert steps[-1] < 200 and (ck / "COMPLETE").exists()
+
+
+@pytest.mark.slow
+def test_a_lost_learner_rank_stops_the_run_naming_it_instead_of_hanging(ray_cluster, shared_models, tmp_path):
+    from actors.learner_group import LearnerLost
+
+    d = RFTDriver(mock_cfg(tmp_path, shared_models, "rft.max_steps=3", "learner.num_gpus_per_node=2", "filter.enabled=false"))
+    d.start()
+    try:
+        assert [d.learner.node_of(r) for r in (0, 1)] == ["127.0.0.1", "127.0.0.1"]
+        ray.kill(d.learner.ranks[1])
+        t = time.time()
+        # rank 0 waits in the gradient all-reduce for a peer that is gone; the group fails on rank 1's error at once
+        with pytest.raises(LearnerLost, match=r"learner rank 1 \(node 127\.0\.0\.1\) died: .*checkpoint\.resume=auto"):
+            d.run()
+        assert time.time() - t < 60 and d.step == 0
+    finally:
+        d.shutdown()

@@ -139,6 +139,7 @@ def cluster(tmp_path_factory):
         for ns in made:
             _kill_namespace(ns)
             _ip("netns", "del", ns, check=False)
+        _ip("link", "del", f"ve{tag}a", check=False)  # only there if setup failed before moving it (deletes the pair)
         if c is not None:
             shutil.rmtree(c.ray_tmp, ignore_errors=True)
         assert not {head_ns, worker_ns} & set(_ip("netns", "list", check=False).stdout.split())
