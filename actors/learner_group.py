@@ -50,7 +50,7 @@ class LearnerRank:
         ip = ray.util.get_node_ip_address()
         return ip, free_port(ip)
 
-    def setup(self, master: Tuple[str, int]) -> str:
+    def setup(self, master: Tuple[str, int]) -> Dict[str, str]:
         """Joins the process group at rank 0's `master` (address, port) and builds the learner; returns its node."""
         cfg, model_path, rank, world_size, total_steps = self.args
         if world_size > 1 or cfg.learner.backend == "deepspeed":
@@ -70,9 +70,6 @@ class LearnerRank:
 
         self.learner = PolicyLearner(model_path, cfg, rank, world_size, total_steps, "cuda" if cfg.resources.use_gpu else "cpu")
         return {"ip": ray.util.get_node_ip_address(), "node_id": ray.get_runtime_context().get_node_id()}
-
-    def ready(self) -> bool:
-        return True
 
     def logprobs(self, samples: Sequence[Sample], micro_batch_size: int) -> List[List[float]]:
         return self.learner.logprobs(samples, micro_batch_size)
