@@ -4,6 +4,10 @@
 set -euo pipefail
 : "${HEAD:?set HEAD=<head ip>:6379}"
 NODE_IP=${NODE_IP:?set NODE_IP to this node\'s address}
+case "$NODE_IP" in 127.*|localhost)
+  echo "start_worker.sh: NODE_IP=$NODE_IP is loopback; a worker joins with its address on the cluster network (one machine needs no worker)" >&2
+  exit 2;;
+esac
 # with RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 in the environment `ray start --address` refuses to join
 unset RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER
 args=(--address "$HEAD" --node-ip-address "$NODE_IP" --disable-usage-stats)
