@@ -12,6 +12,7 @@ ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EXCLUDES = [".venv", ".git", "runs", "**/checkpoints", "**/__pycache__", ".pytest_cache", ".hypothesis", ".ruff_cache",
             "*.safetensors", "*.pt", "*.egg-info"]
 TERMINAL = {"SUCCEEDED", "FAILED", "STOPPED"}
+AGENT_WAIT_S = 60  # how long a submission waits for a just-started head's job agent
 
 
 def runtime_env(extra_env: Optional[Dict[str, str]] = None, use_gpu: bool = True) -> Dict:
@@ -31,7 +32,16 @@ def submit(address: str, config: str, overrides: List[str], wait: bool = True, t
     from ray.job_submission import JobSubmissionClient
 
     client = JobSubmissionClient(address)
-    jid = client.submit_job(entrypoint=entrypoint(config, overrides), runtime_env=runtime_env(use_gpu=use_gpu), submission_id=job_id)
+    deadline = time.time() + AGENT_WAIT_S
+    while True:
+        try:
+            jid = client.submit_job(entrypoint=entrypoint(config, overrides), runtime_env=runtime_env(use_gpu=use_gpu), submission_id=job_id)
+            break
+        except RuntimeError as e:
+            # right after `ray start` the head's job agent may not have registered yet (Ray says: try again later)
+            if "No available agent" not in str(e) or time.time() > deadline:
+                raise
+            time.sleep(2)
     print(f"submitted job {jid} to {address}: {entrypoint(config, overrides)}")
     if not wait:
         return {"job_id": jid, "status": "PENDING"}
