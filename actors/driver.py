@@ -19,7 +19,7 @@ import ray
 
 from actors.cluster import init_ray
 from actors.learner_group import LearnerGroup, ReferenceModel
-from actors.placement import actor_options, create_groups, plan_layout, wait_ready
+from actors.placement import PlacementError, actor_options, create_groups, plan_layout, wait_ready
 from actors.reward_buffer import BufferActor, RewardWorker
 from actors.rollout_actor import RolloutEngine
 from embrl import checkpoint as ckpt
@@ -102,6 +102,9 @@ class RFTDriver:
             self.reference = ReferenceModel.options(**opts).remote(cfg, self.model_path)
             refs["reference model"] = self.reference.ready.remote()
         wait_ready(refs, cfg.rollout.start_timeout_s)
+        where = [f"rollout engine {i} on {ip}" for i, ip in enumerate(ray.get([e.node_ip.remote() for e in self.engines]))]
+        where += [f"learner rank {i} on {self.learner.node_of(i)}" for i in range(self.learner.world_size)]
+        print("placement: " + ", ".join(where), flush=True)
 
     def shutdown(self) -> None:
         from ray.util.placement_group import remove_placement_group
@@ -130,9 +133,21 @@ class RFTDriver:
         """An engine died: start a new one in its slot with the weights of the version the others hold. Returns what
         it then holds, or None when it sits out until the next sync (async mode on a broadcast/IPC path, where the
         learner may already be past that version)."""
+        self.learner.check_alive()  # the node that took the engine may have taken a learner rank: that ends the run
         self.counters["engines_replaced"] += 1
-        e = RolloutEngine.options(**self.engine_opts[i]).remote(self.cfg, self.model_path, i)
-        wait_ready({f"replacement rollout engine {i}": e.ready.remote()}, self.cfg.rollout.start_timeout_s)
+        for attempt in (1, 2):
+            e = RolloutEngine.options(**self.engine_opts[i]).remote(self.cfg, self.model_path, i)
+            try:
+                wait_ready({f"replacement rollout engine {i}": e.ready.remote()}, self.cfg.rollout.start_timeout_s)
+                break
+            except PlacementError as err:
+                # Ray may schedule it on the dying node before marking that node dead (then cancels it); once the
+                # node is known dead the engine's bundle moves to a live node, if one has room
+                self.learner.check_alive()
+                if attempt == 2:
+                    dead = sorted({n["NodeManagerAddress"] for n in ray.nodes() if not n.get("Alive")})
+                    raise PlacementError(f"{err}; nodes Ray marked dead: {', '.join(dead) or 'none'}") from err
+        print(f"rollout engine {i} replaced on {ray.get(e.node_ip.remote())}", flush=True)
         self.engines[i] = e
         self._group_ready = False  # the dead engine's workers are in the broadcast group: every member joins a new one
         if self.version == 0:
@@ -288,6 +303,7 @@ class RFTDriver:
                   "step": time.time() - t_step}
         m = self._metrics(gen, results, groups, samples, old, train_stats, timing)
         m["buffer/stale_dropped"] = stale["groups"]
+        m.update(getattr(self, "_sync_check", {}))
         return m
 
     def _sync_path(self) -> str:
@@ -300,7 +316,7 @@ class RFTDriver:
         rendezvous on its own node (the address and port come from there, not from the driver's host)."""
         tp = self.cfg.rollout.tensor_parallel_size
         world = 1 + len(self.engines) * tp
-        addr, port = ray.get(self.learner.ranks[0].endpoint.remote())
+        addr, port = ray.get(self.learner.ranks[0].node_address.remote())  # rank 0 binds it: its node, its free port
         refs = [e.init_weight_group.remote(addr, port, 1 + i * tp, world) for i, e in enumerate(self.engines)]
         refs.append(self.learner.ranks[0].init_weight_group.remote(addr, port, world))
         ray.get(refs)
@@ -351,7 +367,21 @@ class RFTDriver:
             ray.get([e.wake_up.remote(["kv_cache"]) for e in self.engines])
         check_synced(held, self.version, want, path)
         self._unsynced.clear()
+        if path == "object_store":
+            self._sync_check = self._weights_agree()
         return held
+
+    def _weights_agree(self) -> Dict[str, float]:
+        """After an object-store sync (CPU, or the GPU fallback): do all learner ranks hold the same weights, and
+        every engine the learner's? Checksums only; vLLM's fused parameter layout has other tensors, so its
+        engines are left out of the second."""
+        full = self.learner.call_all("checksum", False)
+        out = {"sync/learner_ranks_agree": float(len(set(full)) == 1)}
+        if self.cfg.rollout.backend != "vllm":
+            trainable = self.learner.collective("checksum", True)
+            engines = ray.get([e.weights_checksum.remote() for e in self.engines])
+            out["sync/engines_match_learner"] = float(all(c in (trainable, full[0]) for c in engines))
+        return out
 
     def _metrics(self, gen, results, groups, samples, old, train_stats, timing) -> Dict[str, Any]:
         stats: Dict[str, List[float]] = {}
@@ -415,7 +445,7 @@ class RFTDriver:
     # ------------------------------------------------------------------ checkpoints
     def save_checkpoint(self) -> str:
         tmp = ckpt.tmp_dir(self.ckpt_root, self.step)
-        ray.get([r.save.remote(tmp, self.model_path) for r in self.learner.ranks])
+        self.learner.call_all("save", tmp, self.model_path)
         state = {
             "step": self.step, "version": self.version, "feeder": self.feeder.state_dict(), "counters": dict(self.counters),
             "buffer": ray.get(self.buffer.state_dict.remote()), "python_rng": list(random.getstate()[1]), "config": to_dict(self.cfg),
@@ -435,7 +465,7 @@ class RFTDriver:
         self.counters = Counter(st["counters"])
         self._prefetched = st.get("prefetched")
         ray.get(self.buffer.load_state_dict.remote(st["buffer"]))
-        ray.get([r.load_state.remote(path) for r in self.learner.ranks])
+        self.learner.call_all("load_state", path)
         self.sync_weights()
 
     # ------------------------------------------------------------------ the loop

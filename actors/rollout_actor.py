@@ -49,6 +49,9 @@ class RolloutEngine:
     def _log(self, event: str) -> None:
         self.events.append(event)  # the call order (sleep/wake/update/generate), which tests read back
 
+    def node_ip(self) -> str:
+        return ray.util.get_node_ip_address()
+
     def generate(self, requests: List[PromptRequest]) -> List[Group]:
         self._log("generate")
         return self.backend.generate(requests, self.params, self.engine_id)

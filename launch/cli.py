@@ -245,7 +245,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-RUN_ERRORS = ("FilterStarvation", "PlacementError")  # raised by actors/, named here so the CLI need not import ray
+RUN_ERRORS = ("FilterStarvation", "PlacementError", "LearnerLost")  # raised by actors/, named here so the CLI need not import ray
 
 
 def main(argv: Optional[List[str]] = None) -> int:

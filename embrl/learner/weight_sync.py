@@ -96,9 +96,11 @@ class BroadcastGroup:
         else:
             import torch.distributed as dist
 
+            from embrl.learner.process_group import bound_store
+
             timeout = datetime.timedelta(seconds=timeout_s)
             # rank 0 binds the store on the address it announced (learner rank 0's node), never on every interface
-            store = dist.TCPStore(host, port, world_size, is_master=rank == 0, timeout=timeout, wait_for_workers=False)
+            store = bound_store(host, port, world_size, rank == 0, timeout)
             self.comm = dist.ProcessGroupGloo(dist.PrefixStore("embrl-weights", store), rank, world_size, timeout)
             self._store = store  # the group's rendezvous lives as long as the group
 
