@@ -9,6 +9,8 @@ export VLLM_ENABLE_V1_MULTIPROCESSING = 0
 export VLLM_CPU_KVCACHE_SPACE = 1
 export RAY_USAGE_STATS_ENABLED = 0
 export TOKENIZERS_PARALLELISM = false
+# the venv's tools (ninja for DeepSpeed's JIT-built CPU Adam, ray) reach every subprocess and Ray actor
+export PATH := $(abspath $(BIN)):$(PATH)
 
 .PHONY: setup test test-fast dry-run lint bench repro-mini repro-fast clean
 
