@@ -322,6 +322,33 @@ class RFTDriver:
         ray.get(refs)
         self._group_ready = True
 
+    def _replace_dead_engines(self) -> None:
+        """Engines that died since they last answered are replaced before a collective transfer: a group member that
+        is gone would leave learner rank 0 waiting for it."""
+        for i, e in enumerate(list(self.engines)):
+            try:
+                ray.get(e.ready.remote(), timeout=self.cfg.rollout.start_timeout_s)
+            except (ray.exceptions.RayActorError, ray.exceptions.GetTimeoutError):
+                self._replace_engine(i)
+
+    def _broadcast(self) -> Tuple[str, List[Tuple[int, str]]]:
+        """The broadcast path; an engine that dies during it is replaced and the whole transfer redone once, in a new
+        group (the version is not yet in use, so nothing is trained or sampled twice)."""
+        for attempt in (1, 2):
+            self._replace_dead_engines()
+            try:
+                if not self._group_ready:
+                    self._init_broadcast_group()
+                meta = ray.get(self.learner.ranks[0].weight_meta.remote())
+                recv = [e.receive_broadcast.remote(meta, self.version) for e in self.engines]
+                want = self.learner.collective("broadcast_weights")
+                return want, ray.get(recv)
+            except (ray.exceptions.RayActorError, ray.exceptions.RayTaskError):
+                self._group_ready = False
+                if attempt == 2:
+                    raise
+        raise AssertionError("unreachable")
+
     def _sleep_engines(self) -> bool:
         """Colocated engines with sleep mode give their memory to the learner between generation and the update (not
         in async mode, where they generate while the learner trains)."""
@@ -339,12 +366,7 @@ class RFTDriver:
         if path != "object_store":
             self._synced_state = None  # it was a replacement's copy of the previous version
         if path == "nccl":
-            if not getattr(self, "_group_ready", False):
-                self._init_broadcast_group()
-            meta = ray.get(self.learner.ranks[0].weight_meta.remote())
-            recv = [e.receive_broadcast.remote(meta, self.version) for e in self.engines]
-            want = self.learner.collective("broadcast_weights")
-            held = ray.get(recv)
+            want, held = self._broadcast()
         elif path == "ipc":
             exports = ray.get([r.export_ipc.remote() for r in self.learner.ranks])  # collective: every rank gathers
             want = exports[0]["fingerprint"]

@@ -85,7 +85,7 @@ def gathered_params(model: torch.nn.Module, zero_stage: int) -> Iterator[Tuple[s
 class BroadcastGroup:
     """Learner rank 0 (rank 0 here) and every engine worker, apart from the learner's own process group."""
 
-    def __init__(self, host: str, port: int, rank: int, world_size: int, device: str, timeout_s: float = 600.0):
+    def __init__(self, host: str, port: int, rank: int, world_size: int, device: str, timeout_s: float = 120.0):
         self.device = device
         if device == "cuda":
             from vllm.distributed.device_communicators.pynccl import PyNcclCommunicator
