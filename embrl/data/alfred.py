@@ -217,12 +217,13 @@ def choose_annotations(traj: Trajectory, mode: str, seed: int) -> List[Tuple[int
     return [(0, anns[0])]
 
 
-def check_in_space(actions: List[str], space: ActionSpace, report: ConversionReport, traj: Trajectory) -> None:
+def count_unmapped(actions: List[str], space: ActionSpace, report: ConversionReport) -> List[str]:
+    """Records (and returns) the actions outside `space`. The trajectory is kept: the action map constrains what
+    the model may output, not the expert's labels, and the paper's 43,898 samples include such steps as text."""
     missing = [a for a in actions if a not in space]
-    if missing:
-        for a in missing:
-            report.unmapped[a] += 1
-        raise TrajectoryError("unmapped_action", f"{traj.source}: actions not in the {space.name} space: {missing}")
+    for a in missing:
+        report.unmapped[a] += 1
+    return missing
 
 
 def step_image(traj: Trajectory, step: int, images_root: Optional[str]) -> Optional[str]:

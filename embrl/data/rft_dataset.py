@@ -14,8 +14,8 @@ from embrl.actions import get_action_space
 from embrl.data.alfred import (
     ConversionReport,
     TrajectoryError,
-    check_in_space,
     choose_annotations,
+    count_unmapped,
     read_trajectories,
     rft_actions,
     step_image,
@@ -84,8 +84,14 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
         n_traj += 1
         try:
             actions = rft_actions(traj, report)
-            if d.action_space == "rft225":
-                check_in_space(actions, space, report, traj)
+            unmapped = count_unmapped(actions, space, report) if d.action_space == "rft225" else []
+            if unmapped and d.prompt_template != "rft":
+                # the evaluation templates number every past action, and these have no number in the map
+                raise TrajectoryError("unmapped_action", f"{traj.source}: the {d.prompt_template} prompt needs an id for "
+                                                         f"every action; not in the {space.name} space: {unmapped}")
+            if unmapped:
+                report.errors.append(f"{traj.source}: kept; its labels hold actions outside the {space.name} space "
+                                     f"as text: {unmapped}")
         except TrajectoryError as e:
             report.skipped[e.reason] += 1
             report.errors.append(str(e))

@@ -63,6 +63,27 @@ def test_malformed_input_is_reported_with_file_and_line_and_the_rest_converts(tm
     assert stats["trajectories_skipped"] == {"unknown_verb": 1, "empty_argument": 1}
 
 
+def test_a_step_outside_the_225_map_keeps_its_trajectory_as_text_labels(tmp_path):
+    """The map constrains the model's outputs, not the labels: the paper's count keeps such a trajectory."""
+    high = [_hp("GotoLocation", "diningtable"), _hp("PickupObject", "butterknife"), _hp("GotoLocation", "fridge"),
+            _hp("CoolObject", ""), _hp("GotoLocation", "cabinet"), _hp("PutObject", "butterknife", "cabinet"), _hp("NoOp")]
+    f = tmp_path / "knife.jsonl"
+    f.write_text(_traj(high, "pick_cool_then_place_in_recep") + "\n")
+    rows, stats = build_rft_samples(str(f), load_config(None, ["data.render_observations=false"]), progress=False)
+    acts = ["goto diningtable", "pickup butterknife", "goto fridge", "cool butterknife", "goto cabinet", "put butterknife"]
+    assert "cool butterknife" not in rft225() and all(a in rft225() for a in acts if a != "cool butterknife")
+    assert stats["trajectories_converted"] == 1 and stats["samples"] == 6 and stats["trajectories_skipped"] == {}
+    assert stats["unmapped_actions"] == {"cool butterknife": 1} and stats["inferred_arguments"] == 1
+    assert [r["label"] for r in rows] == [acts[n:] for n in range(6)] and rows[4]["history"] == acts[:4]
+    assert "cool butterknife" in json.loads(rows[4]["message"])[0]["content"][-1]["text"]
+    assert any("kept" in e and "cool butterknife" in e for e in stats["errors"])
+    # the evaluation templates number past actions, and this one has no number: that combination still skips it
+    _, ev = build_rft_samples(str(f), load_config(None, ["data.render_observations=false", "data.prompt_template=eb_alfred"]),
+                              progress=False)
+    assert ev["samples"] == 0 and ev["trajectories_skipped"] == {"unmapped_action": 1}
+    assert any("needs an id" in e for e in ev["errors"])
+
+
 def test_per_step_decomposition_spot_check_against_trajectories():
     cfg = load_config(None, ["data.render_observations=false"])
     rows, stats = build_rft_samples(SUBSET_TRAIN, cfg, progress=False)
@@ -103,8 +124,8 @@ def test_prompt_length_accounting_drop_truncate_error():
 def test_full_train_conversion_counts():
     cfg = load_config(None, ["data.render_observations=false"])
     rows, stats = build_rft_samples(shared_path("data", "alfred", "alfred_train.jsonl"), cfg, progress=False)
-    # the paper's 43,898 samples less the one trajectory (17 steps) whose 'cool butterknife' the 225-action map lacks
-    assert stats["samples"] == 43881 and stats["trajectories_converted"] == 6573
+    # the paper's 43,898, the 'cool butterknife' trajectory (17 steps) included: the map constrains outputs, not labels
+    assert stats["samples"] == 43898 and stats["trajectories_converted"] == 6574
     assert stats["unmapped_actions"] == {"cool butterknife": 1} and stats["inferred_arguments"] == 22
 
 
