@@ -10,7 +10,7 @@ export VLLM_CPU_KVCACHE_SPACE = 1
 export RAY_USAGE_STATS_ENABLED = 0
 export TOKENIZERS_PARALLELISM = false
 
-.PHONY: setup test test-fast dry-run lint bench repro-mini repro-fast clean
+.PHONY: setup test test-fast dry-run lint bench repro-mini repro-fast clean gpu-check
 
 setup: $(STAMP)
 
@@ -37,6 +37,11 @@ test-fast: setup
 
 dry-run: setup
 	$(BIN)/embrl dry-run
+
+# below Ray on one GPU (embrl/gpucheck.py); no setup: the GPU machine has torch and transformers, no venv.
+# ARGS="--device cpu" runs the CPU stand-ins.
+gpu-check:
+	$(if $(wildcard $(BIN)/python),$(BIN)/python,$(PY)) -m embrl.gpucheck $(ARGS)
 
 lint: setup
 	$(BIN)/ruff check embrl actors launch tests bench
