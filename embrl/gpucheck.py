@@ -180,7 +180,8 @@ def check_deepspeed_zero3(ctx: Dict[str, Any]) -> str:
 
 
 def check_hf_engine_logprobs(ctx: Dict[str, Any]) -> str:
-    from embrl.rollout.hf import HFBackend
+    from embrl.loss import token_logprobs
+    from embrl.rollout.hf import HFBackend, prompt_inputs
     from embrl.rollout.processed import processed_logprobs
     from embrl.rollout.types import PromptRequest, SamplingParams
 
@@ -191,10 +192,8 @@ def check_hf_engine_logprobs(ctx: Dict[str, Any]) -> str:
     req = PromptRequest((0, 0), "u0", vl_message(ctx["image"]), ["find a Mug"], 4, 3)
     (group,) = eng.generate([req], SamplingParams(T, P, -1, 24), 0)
     worst, tokens = 0.0, 0
+    inputs = {k: v.to(device) for k, v in prompt_inputs(eng.proc, req.message).items()}
     for s in group.samples:
-        from embrl.rollout.hf import prompt_inputs
-
-        inputs = {k: v.to(device) for k, v in prompt_inputs(eng.proc, req.message).items()}
         ids = torch.tensor([s.prompt_ids + s.response_ids], device=device)
         with torch.no_grad():
             logits = eng.model(input_ids=ids, attention_mask=torch.ones_like(ids), pixel_values=inputs["pixel_values"],
@@ -203,6 +202,9 @@ def check_hf_engine_logprobs(ctx: Dict[str, Any]) -> str:
         want = processed_logprobs(logits, torch.tensor(s.response_ids), T, P, -1)
         got = torch.tensor(s.engine_logprobs, dtype=torch.float64)
         assert torch.isfinite(want).all(), "a sampled token lies outside the nucleus the reference computes"
+        # the learner's policy log-probs are temperature-scaled only; renormalising over the nucleus can only raise them
+        policy = token_logprobs(logits.unsqueeze(0), torch.tensor([s.response_ids]), T)[0].double()
+        assert bool((got >= policy - 1e-4).all()), "an engine log-prob lies below the learner's untruncated one"
         worst = max(worst, float((got - want).abs().max()))
         tokens += len(s.response_ids)
     ctx["logprob_diff"] = worst
