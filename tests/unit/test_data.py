@@ -77,6 +77,14 @@ def test_a_step_outside_the_225_map_keeps_its_trajectory_as_text_labels(tmp_path
     assert [r["label"] for r in rows] == [acts[n:] for n in range(6)] and rows[4]["history"] == acts[:4]
     assert "cool butterknife" in json.loads(rows[4]["message"])[0]["content"][-1]["text"]
     assert any("kept" in e and "cool butterknife" in e for e in stats["errors"])
+    # the reward scores such a label by name: the mapped prefix counts, the unmapped step is never matched
+    from embrl.reward import load_action_map, score_response
+
+    amap = load_action_map()
+    plan = [{"action_id": rft225().id_of(a), "action_name": a} for a in ("goto fridge", "goto cabinet")]
+    resp = json.dumps({"reasoning_and_reflection": "", "visual_state_description": "", "language_plan": "", "executable_plan": plan})
+    sc = score_response(resp, rows[2]["label"], amap)
+    assert (sc.matched_prefix, sc.label_len) == (1, 4) and sc.accuracy_reward == pytest.approx(2 / 20)
     # the evaluation templates number past actions, and this one has no number: that combination still skips it
     _, ev = build_rft_samples(str(f), load_config(None, ["data.render_observations=false", "data.prompt_template=eb_alfred"]),
                               progress=False)
