@@ -12,7 +12,7 @@ export TOKENIZERS_PARALLELISM = false
 # the venv's tools (ninja for DeepSpeed's JIT-built CPU Adam, ray) reach every subprocess and Ray actor
 export PATH := $(abspath $(BIN)):$(PATH)
 
-.PHONY: setup test test-fast dry-run lint bench repro-mini repro-fast clean
+.PHONY: setup test test-fast dry-run lint bench repro-mini repro-fast clean gpu-check
 
 setup: $(STAMP)
 
@@ -39,6 +39,11 @@ test-fast: setup
 
 dry-run: setup
 	$(BIN)/embrl dry-run
+
+# below Ray on one GPU (embrl/gpucheck.py); no setup: the GPU machine has torch and transformers, no venv.
+# ARGS="--device cpu" runs the CPU stand-ins.
+gpu-check:
+	$(if $(wildcard $(BIN)/python),$(BIN)/python,$(PY)) -m embrl.gpucheck $(ARGS)
 
 lint: setup
 	$(BIN)/ruff check embrl actors launch tests bench
