@@ -3,7 +3,10 @@
 Sections: reward scoring throughput; orchestration overhead (mock engines, zero and realistic latency); engine
 scaling and balanced vs static dispatch under stragglers; generation wasted by the filter with and without
 `filter.skip_rounds`; learner padding with and without length grouping; weight-sync seconds against model size;
-the synchronous loop against the asynchronous (one-step off-policy) mode; TRL's GRPOTrainer against embrl.
+the synchronous loop against the asynchronous (one-step off-policy) mode; TRL's GRPOTrainer against embrl on long
+and short prompts (bench/trl_compare.py); framework overhead with engines that cost nothing (bench/zero_mock.py).
+
+`--smoke` runs every section at tiny sizes (the test suite's check that the benchmark still runs, not figures).
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ os.environ.setdefault("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "0")
 os.environ.setdefault("DS_ACCELERATOR", "cpu")
 
 ROWS: List[Dict[str, Any]] = []
+SMOKE = False  # --smoke: every section at tiny sizes
 
 
 def row(section: str, what: str, value: float, unit: str, note: str = "") -> None:
@@ -31,7 +35,8 @@ def row(section: str, what: str, value: float, unit: str, note: str = "") -> Non
 
 
 # ----------------------------------------------------------------------------------------- reward scoring
-def bench_scoring(n: int = 4000) -> None:
+def bench_scoring() -> None:
+    n = 200 if SMOKE else 4000
     from embrl.actions import rft225
     from embrl.reward import RewardRules, load_action_map, score_response
 
@@ -78,7 +83,7 @@ def _round_seconds(d, n_prompts: int) -> float:
 
 
 def bench_orchestration(shared: str) -> None:
-    n_prompts = 64
+    n_prompts = 16 if SMOKE else 64
     d = _driver(tempfile.mkdtemp(), shared, "rollout.num_engines=2", "rft.rollout_batch_size=64", "rollout.micro_rollout_batch_size=4",
                 "rollout.mock.latency_base_s=0.0")
     try:
@@ -88,7 +93,7 @@ def bench_orchestration(shared: str) -> None:
         row("orchestration", "driver+actors per sample, zero-latency mock", dt / samples * 1e6, "us/sample", f"{samples} samples, 2 engines")
     finally:
         d.shutdown()
-    lat = 0.25
+    lat = 0.05 if SMOKE else 0.25
     d = _driver(tempfile.mkdtemp(), shared, "rollout.num_engines=2", "rft.rollout_batch_size=64", "rollout.micro_rollout_batch_size=4",
                 f"rollout.mock.latency_base_s={lat}")
     try:
@@ -103,7 +108,7 @@ def bench_scaling(shared: str) -> None:
     """Mock engines with a per-token latency and stragglers (5x, p=0.2): throughput against ideal linear scaling,
     and balanced dispatch against a static split at the same engine count."""
     base = None
-    for n in (1, 4, 16):
+    for n in (1, 2) if SMOKE else (1, 4, 16):
         res = {}
         for mode in ("balanced", "static"):
             d = _driver(tempfile.mkdtemp(), shared, f"rollout.num_engines={n}", "resources.actor_num_cpus=0.01", "rollout.micro_rollout_batch_size=2",
@@ -126,16 +131,17 @@ def bench_filter_waste(shared: str) -> None:
     behaviour (every prompt every episode) against filter.skip_rounds=2, for the same number of steps."""
     out = {}
     for skip in (0, 2):
-        d = _driver(tempfile.mkdtemp(), shared, "data.max_samples=48", "rft.num_episodes=50", "rft.max_steps=24", "rollout.n_samples_per_prompt=4",
+        d = _driver(tempfile.mkdtemp(), shared, "data.max_samples=48", "rft.num_episodes=50", f"rft.max_steps={4 if SMOKE else 24}", "rollout.n_samples_per_prompt=4",
                     "rft.rollout_batch_size=8", "rft.train_batch_size=16", "rollout.mock.accuracy=0.5", "rollout.mock.per_prompt_spread=0.6",
                     "rollout.mock.learn_rate=0.01", "filter.lower=0.25", "filter.upper=0.75", f"filter.skip_rounds={skip}",
                     "rft.max_generation_rounds=20", "checkpoint.save_final=false")
         try:
             d.run()
             c = d.counters
-            gen = [h for h in d.history if h["filter/groups_scored"] > 0]  # steps served from the buffer alone generate nothing
+            # steps served from the buffer alone generated nothing and log no "original" means: skipped, never read as 0
+            gen = [h["train/accuracy_rewards_original"] for h in d.history if h.get("train/accuracy_rewards_original") is not None]
             late = gen[len(gen) // 2:]
-            out[skip] = (c["samples_generated"] / c["samples_trained"], sum(h["train/accuracy_rewards_original"] for h in late) / len(late))
+            out[skip] = (c["samples_generated"] / c["samples_trained"], sum(late) / len(late) if late else float("nan"))
         finally:
             d.shutdown()
     row("filter waste", "generated/trained samples, paper (skip off)", out[0][0], "ratio", f"acc, 2nd half {out[0][1]:.3f}")
@@ -152,7 +158,7 @@ def bench_learner(shared: str) -> None:
     rng = random.Random(0)
     samples = []
     for i in range(64):
-        p = [rng.randrange(20, 2000) for _ in range(rng.randint(40, 400))]
+        p = [rng.randrange(20, 2000) for _ in range(rng.randint(40, 100 if SMOKE else 400))]
         r = [rng.randrange(20, 2000) for _ in range(rng.randint(8, 200))]
         s = Sample((0, i), f"u{i // 4}", i % 4, p, r, "", [], 0, 0, [])
         s.advantage = rng.uniform(-1, 1)
@@ -181,7 +187,7 @@ def bench_prefix(shared: str) -> None:
     from embrl.rollout.types import Sample
 
     rng = random.Random(0)
-    system = [rng.randrange(20, 2000) for _ in range(1800)]
+    system = [rng.randrange(20, 2000) for _ in range(200 if SMOKE else 1800)]
     samples = []
     for g in range(8):
         prompt = system + [rng.randrange(20, 2000) for _ in range(rng.randint(60, 300))]
@@ -224,7 +230,7 @@ def bench_sync() -> None:
             self.b.load_weights(state, v)
             return v
 
-    for hidden, layers in ((128, 2), (256, 4), (512, 8)):
+    for hidden, layers in ((128, 2),) if SMOKE else ((128, 2), (256, 4), (512, 8)):
         d = tempfile.mkdtemp()
         size = load_config(None, [f"model.tiny.hidden_size={hidden}", f"model.tiny.num_hidden_layers={layers}", f"model.tiny.intermediate_size={hidden * 2}",
                                   f"model.tiny.num_attention_heads={hidden // 32}", f"model.tiny.num_key_value_heads={hidden // 64}"]).model.tiny
@@ -250,8 +256,9 @@ def bench_async(shared: str) -> None:
     up in the reward curve). With max_staleness=1 the leftovers of an over-full round are dropped; with 2 they train."""
     out = {}
     modes = (("sync", "false", 1), ("async", "true", 1), ("async, max_staleness=2", "true", 2))
+    steps, lat = (3, 0.05) if SMOKE else (8, 0.5)
     for name, flag, stale_bound in modes:
-        d = _driver(tempfile.mkdtemp(), shared, "rft.max_steps=8", "rollout.mock.latency_base_s=0.5", "rollout.mock.learn_rate=0.03",
+        d = _driver(tempfile.mkdtemp(), shared, f"rft.max_steps={steps}", f"rollout.mock.latency_base_s={lat}", "rollout.mock.learn_rate=0.03",
                     "rollout.mock.accuracy=0.35", f"rft.async_rollout={flag}", f"rft.max_staleness={stale_bound}", "rft.max_generation_rounds=8",
                     "checkpoint.save_final=false")
         try:
@@ -259,88 +266,67 @@ def bench_async(shared: str) -> None:
             d.run()
             wall = time.perf_counter() - t
             h = d.history
-            out[name] = (wall / len(h), [x["train/accuracy_rewards_original"] for x in h], d.counters["samples_stale_dropped"],
-                         d.counters["samples_generated"] / d.counters["samples_trained"])
+            # (step, accuracy) of the steps that generated: a step served from the buffer alone logs no "original" mean
+            acc = [(x["step"], x["train/accuracy_rewards_original"]) for x in h if x.get("train/accuracy_rewards_original") is not None]
+            out[name] = (wall / len(h), acc, d.counters["samples_stale_dropped"], d.counters["samples_generated"] / d.counters["samples_trained"])
         finally:
             d.shutdown()
     for name, _, _ in modes:
         step_s, acc, stale, ratio = out[name]
-        row("async", f"seconds per step, {name}", step_s, "s", f"acc by step {' '.join(f'{a:.2f}' for a in acc)}")
+        row("async", f"seconds per step, {name}", step_s, "s", f"acc by step {' '.join(f'{s}:{a:.2f}' for s, a in acc)}")
         row("async", f"generated/trained samples, {name}", ratio, "ratio", f"{stale} stale samples dropped")
-    late = lambda m: sum(out[m][1][4:]) / len(out[m][1][4:])  # noqa: E731
+    first = steps // 2 + 1
+
+    def late(m):
+        vals = [a for s, a in out[m][1] if s >= first]
+        return sum(vals) / len(vals) if vals else None
+
     for name, _, _ in modes[1:]:
-        row("async", f"speed-up over sync, {name}", out["sync"][0] / out[name][0], "x", "same 8 steps")
-        row("async", f"original accuracy, steps 5-8, {name} - sync", late(name) - late("sync"), "delta", "cost of staleness")
+        row("async", f"speed-up over sync, {name}", out["sync"][0] / out[name][0], "x", f"same {steps} steps")
+        if late(name) is None or late("sync") is None:
+            print(f"  async          {name}: no step from {first} on generated (all served from the buffer): no accuracy delta", flush=True)
+            continue
+        row("async", f"original accuracy, steps {first}-{steps}, {name} - sync", late(name) - late("sync"), "delta", "cost of staleness")
 
 
 # ----------------------------------------------------------------------------------------- TRL side by side
-def _reinit_ray(threads: int) -> None:
+def _init_ray(threads: int = 1, setup_hook: str = "") -> None:
+    """A fresh local cluster (fresh workers): `threads` per actor; `setup_hook` runs in every worker before any actor."""
     import ray
 
     ray.shutdown()
-    ray.init(num_cpus=4, include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False, configure_logging=False,
-             runtime_env={"env_vars": {"OMP_NUM_THREADS": str(threads), "DS_ACCELERATOR": "cpu", "TOKENIZERS_PARALLELISM": "false"}})
+    env = {"env_vars": {"OMP_NUM_THREADS": str(threads), "DS_ACCELERATOR": "cpu", "TOKENIZERS_PARALLELISM": "false"}}
+    if setup_hook:
+        env["worker_process_setup_hook"] = setup_hook
+    ray.init(num_cpus=4, include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False, configure_logging=False, runtime_env=env)
 
 
 def bench_trl(shared: str) -> None:
-    """TRL's GRPOTrainer and embrl on the same tiny model, prompts, reward, group size (4), batch (16 samples =
-    4 prompts x 4), completion length (32), learning rate and steps, on this CPU; embrl with 1 hf engine + 1 learner."""
+    from bench.trl_compare import bench_trl as run
+
+    run(shared, lambda tmp, *over: _driver(tmp, shared, *over), _init_ray, row, SMOKE)
+
+
+def bench_overhead(shared: str) -> None:
+    from bench.overhead import bench_overhead as run
+
+    _init_ray(1, "bench.zero_mock.install")
     try:
-        import trl
-        from trl import GRPOConfig, GRPOTrainer
-    except ImportError:
-        print("  trl            not installed (pip install -e '.[bench]'): TRL side by side skipped", flush=True)
-        return
-    import torch
-    from datasets import Dataset
-    from transformers import AutoModelForCausalLM, AutoTokenizer
+        run(lambda tmp, *over: _driver(tmp, shared, *over), row, SMOKE)
+    finally:
+        _init_ray(1)
 
-    from embrl.data.rft_dataset import load_rft_dataset
-    from embrl.reward import RewardRules, load_action_map, score_response
-    from embrl.rollout.mock import text_prompt
 
-    steps, lr, max_len = 4, 1e-5, 32
-    rows = load_rft_dataset(f"{shared}/rft-text").to_list()[:64]
-    amap, rules = load_action_map(), RewardRules()
-
-    def plan_reward(prompts, completions, label, **kw):
-        return [score_response(c if isinstance(c, str) else c[-1]["content"], lab, amap, rules).reward for c, lab in zip(completions, label)]
-
-    ds = Dataset.from_list([{"prompt": [{"role": "user", "content": text_prompt(r["message"])}], "label": list(r["label"])} for r in rows])
-    tok = AutoTokenizer.from_pretrained(f"{shared}/tiny-text")
-    model = AutoModelForCausalLM.from_pretrained(f"{shared}/tiny-text", dtype=torch.float32)
-    args = GRPOConfig(output_dir=tempfile.mkdtemp(), per_device_train_batch_size=16, num_generations=4, max_completion_length=max_len, max_steps=steps,
-                      learning_rate=lr, lr_scheduler_type="constant", warmup_steps=0, beta=0.0, loss_type="grpo", scale_rewards="group", temperature=1.0,
-                      use_cpu=True, bf16=False, report_to=[], logging_steps=1, save_strategy="no", seed=0, dataloader_num_workers=0, disable_tqdm=True)
-    torch.set_num_threads(2)
-    trainer = GRPOTrainer(model=model, reward_funcs=plan_reward, args=args, train_dataset=ds, processing_class=tok)
-    t = time.perf_counter()
-    trainer.train()
-    trl_sps = steps * 16 / (time.perf_counter() - t)
-    row("trl", f"TRL {trl.__version__} GRPOTrainer, samples/s", trl_sps, "samples/s", f"{steps} steps x 16, 2 threads")
-    for mode, threads in (("false", 2), ("true", 1)):
-        _reinit_ray(threads)  # sync: each phase has both cores; async: engine and learner run at once, one core each
-        d = _driver(tempfile.mkdtemp(), shared, "rollout.backend=hf", "rollout.num_engines=1", "rft.rollout_batch_size=4", "rft.train_batch_size=16",
-                    "rft.micro_train_batch_size=16", f"rollout.generate_max_len={max_len}", "rollout.temperature=1.0", "filter.enabled=false",
-                    f"rft.max_steps={steps}", f"learner.learning_rate={lr}", "data.max_samples=64", f"rft.async_rollout={mode}",
-                    "checkpoint.save_final=false")
-        try:
-            t = time.perf_counter()
-            d.run()
-            sps = d.counters["samples_trained"] / (time.perf_counter() - t)
-        finally:
-            d.shutdown()
-        name = "async" if mode == "true" else "sync"
-        row("trl", f"embrl ({name}), samples/s", sps, "samples/s", f"{threads} thread(s) per actor")
-        row("trl", f"embrl ({name}) / TRL", sps / trl_sps, "ratio", "same model, data, group, batch, steps")
-    _reinit_ray(1)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--only", nargs="*", default=None)
     ap.add_argument("--json", default=os.path.join(ROOT, "runs", "bench.json"))
+    ap.add_argument("--smoke", action="store_true", help="every section at tiny sizes: checks the benchmark runs, not figures")
     args = ap.parse_args()
+    global SMOKE
+    SMOKE = args.smoke
     import ray
 
     from actors.driver import prepare_inputs
@@ -349,10 +335,10 @@ def main() -> None:
     shared = tempfile.mkdtemp(prefix="embrl-bench-")
     prepare_inputs(load_config(os.path.join(ROOT, "configs", "test_cpu.yaml"), [f"model.path={shared}/tiny-text", f"data.dataset_dir={shared}/rft-text",
                                                                                   f"data.src={ROOT}/data/alfred/alfred_subset_train.jsonl"]))
-    ray.init(num_cpus=4, include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False, configure_logging=False,
-             runtime_env={"env_vars": {"OMP_NUM_THREADS": "1", "DS_ACCELERATOR": "cpu", "TOKENIZERS_PARALLELISM": "false"}})
+    _init_ray(1)
     print(f"  {'section':<14} {'what':<46} {'value':>12} {'unit':<12} note")
-    sections = {"scoring": bench_scoring, "orchestration": lambda: bench_orchestration(shared), "scaling": lambda: bench_scaling(shared),
+    sections = {"scoring": bench_scoring, "orchestration": lambda: bench_orchestration(shared),
+                "overhead": lambda: bench_overhead(shared), "scaling": lambda: bench_scaling(shared),
                 "filter": lambda: bench_filter_waste(shared), "learner": lambda: bench_learner(shared), "prefix": lambda: bench_prefix(shared), "sync": bench_sync,
                 "async": lambda: bench_async(shared), "trl": lambda: bench_trl(shared)}
     try:
