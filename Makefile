@@ -41,9 +41,10 @@ dry-run: setup
 lint: setup
 	$(BIN)/ruff check embrl actors launch tests bench
 
+# BENCH takes run_all.py's options: `make bench BENCH=--smoke` (every section, tiny sizes), `BENCH="--only trl"`
 bench: setup
 	$(BIN)/python -c "import trl" 2>/dev/null || $(BIN)/pip install -q -c constraints-cpu.txt -e ".[bench]"
-	$(BIN)/python bench/run_all.py
+	$(BIN)/python bench/run_all.py $(BENCH)
 
 clean:
 	rm -rf runs .pytest_cache

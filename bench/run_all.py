@@ -27,10 +27,12 @@ os.environ.setdefault("DS_ACCELERATOR", "cpu")
 
 ROWS: List[Dict[str, Any]] = []
 SMOKE = False  # --smoke: every section at tiny sizes
+SKIPPED: Dict[str, str] = {}  # section -> why it printed no rows
+SECTION = [""]  # the --only name of the section running now (its rows' table names may differ: "trl long")
 
 
 def row(section: str, what: str, value: float, unit: str, note: str = "") -> None:
-    ROWS.append({"section": section, "what": what, "value": value, "unit": unit, "note": note})
+    ROWS.append({"section": SECTION[0], "table": section, "what": what, "value": value, "unit": unit, "note": note})
     print(f"  {section:<14} {what:<46} {value:>12.3f} {unit:<12} {note}", flush=True)
 
 
@@ -157,7 +159,8 @@ def bench_learner(shared: str) -> None:
 
     rng = random.Random(0)
     samples = []
-    for i in range(64):
+    n = 16 if SMOKE else 64
+    for i in range(n):
         p = [rng.randrange(20, 2000) for _ in range(rng.randint(40, 100 if SMOKE else 400))]
         r = [rng.randrange(20, 2000) for _ in range(rng.randint(8, 200))]
         s = Sample((0, i), f"u{i // 4}", i % 4, p, r, "", [], 0, 0, [])
@@ -165,14 +168,14 @@ def bench_learner(shared: str) -> None:
         samples.append(s)
     total = sum(len(s.prompt_ids) + len(s.response_ids) for s in samples)
     for grouping in (False, True):
-        cfg = load_config(None, ["learner.backend=torch", "learner.num_gpus_per_node=1", "rft.train_batch_size=64", "rft.micro_train_batch_size=8",
+        cfg = load_config(None, ["learner.backend=torch", "learner.num_gpus_per_node=1", f"rft.train_batch_size={n}", "rft.micro_train_batch_size=8",
                                  "rollout.n_samples_per_prompt=4", f"rft.length_grouping={grouping}"])
         lr = PolicyLearner(f"{shared}/tiny-text", cfg)
-        idx = sorted(range(64), key=lambda i: len(samples[i].prompt_ids) + len(samples[i].response_ids)) if grouping else list(range(64))
+        idx = sorted(range(n), key=lambda i: len(samples[i].prompt_ids) + len(samples[i].response_ids)) if grouping else list(range(n))
         padded = sum(len(mb) * max(len(samples[i].prompt_ids) + len(samples[i].response_ids) for i in mb) for mb in micro_batches(idx, 8))
         old = lr.logprobs(samples, 8)
         t = time.perf_counter()
-        lr.train_round(samples, old, None, 64, sum(len(s.response_ids) for s in samples))
+        lr.train_round(samples, old, None, n, sum(len(s.response_ids) for s in samples))
         dt = time.perf_counter() - t
         name = "length-grouped" if grouping else "naive"
         row("learner", f"useful-token fraction, {name} micro-batches", total / padded, "fraction")
@@ -189,7 +192,8 @@ def bench_prefix(shared: str) -> None:
     rng = random.Random(0)
     system = [rng.randrange(20, 2000) for _ in range(200 if SMOKE else 1800)]
     samples = []
-    for g in range(8):
+    groups = 4 if SMOKE else 8
+    for g in range(groups):
         prompt = system + [rng.randrange(20, 2000) for _ in range(rng.randint(60, 300))]
         for k in range(4):
             s = Sample((0, g), f"u{g}", k, prompt, [rng.randrange(20, 2000) for _ in range(rng.randint(30, 150))], "", [], 0, 0, [])
@@ -198,14 +202,14 @@ def bench_prefix(shared: str) -> None:
     resp = sum(len(s.response_ids) for s in samples)
     base = {}
     for share in (False, True):
-        cfg = load_config(None, ["learner.backend=torch", "learner.num_gpus_per_node=1", "rft.train_batch_size=32", "rft.micro_train_batch_size=4",
+        cfg = load_config(None, ["learner.backend=torch", "learner.num_gpus_per_node=1", f"rft.train_batch_size={4 * groups}", "rft.micro_train_batch_size=4",
                                  "rollout.n_samples_per_prompt=4", f"learner.share_prefix={share}"])
         lr = PolicyLearner(f"{shared}/tiny-text", cfg)
         t = time.perf_counter()
         old = lr.logprobs(samples, 4)
         t_lp = time.perf_counter() - t
         t = time.perf_counter()
-        lr.train_round(samples, old, None, 32, resp)
+        lr.train_round(samples, old, None, len(samples), resp)
         t_tr = time.perf_counter() - t
         name = "shared prefix" if share else "plain"
         row("prefix", f"log-prob pass, {name}", len(samples) / t_lp, "samples/s", "" if not share else f"{base['lp'] / t_lp:.2f}x plain")
@@ -304,7 +308,9 @@ def _init_ray(threads: int = 1, setup_hook: str = "") -> None:
 def bench_trl(shared: str) -> None:
     from bench.trl_compare import bench_trl as run
 
-    run(shared, lambda tmp, *over: _driver(tmp, shared, *over), _init_ray, row, SMOKE)
+    why = run(shared, lambda tmp, *over: _driver(tmp, shared, *over), _init_ray, row, SMOKE)
+    if why:
+        SKIPPED["trl"] = why
 
 
 def bench_overhead(shared: str) -> None:
@@ -341,15 +347,23 @@ def main() -> None:
                 "overhead": lambda: bench_overhead(shared), "scaling": lambda: bench_scaling(shared),
                 "filter": lambda: bench_filter_waste(shared), "learner": lambda: bench_learner(shared), "prefix": lambda: bench_prefix(shared), "sync": bench_sync,
                 "async": lambda: bench_async(shared), "trl": lambda: bench_trl(shared)}
+    unknown = sorted(set(args.only or ()) - set(sections))
+    if unknown:
+        ray.shutdown()
+        ap.error(f"--only: no section named {', '.join(unknown)} (sections: {', '.join(sections)})")
+    ran = []
+    t0 = time.perf_counter()
     try:
         for name, fn in sections.items():
             if args.only is None or name in args.only:
+                SECTION[0] = name
                 fn()
+                ran.append(name)
     finally:
         ray.shutdown()
-    os.makedirs(os.path.dirname(args.json), exist_ok=True)
+    os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
     with open(args.json, "w") as f:
-        json.dump(ROWS, f, indent=2)
+        json.dump({"smoke": SMOKE, "sections": ran, "skipped": SKIPPED, "seconds": time.perf_counter() - t0, "rows": ROWS}, f, indent=2)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ import statistics
 import tempfile
 import time
 from dataclasses import dataclass
-from typing import Callable, Dict, List
+from typing import Callable, Dict, List, Optional
 
 SHORT_PROMPT = ("You are a household robot. Plan the given task.\nInstruction: {instruction}\nDone so far: {history}\n"
                 'Output the plan as JSON: {{"executable_plan": [{{"action_id": <id>, "action_name": "<action>"}}, ...]}}')
@@ -40,7 +40,8 @@ class TRLCase:
 
 def cases(smoke: bool) -> List[TRLCase]:
     if smoke:
-        return [TRLCase("long", False, 4, 2, 8, 1, 1, 8), TRLCase("short", True, 4, 4, 16, 1, 1, 8)]
+        # the short case takes 2 steps so the async mode overlaps something, and 2 micro-batches per step
+        return [TRLCase("long", False, 2, 2, 8, 1, 1, 4), TRLCase("short", True, 4, 2, 16, 2, 1, 4)]
     return [TRLCase("long", False, 4, 4, 32, 4, 2, 16), TRLCase("short", True, 8, 16, 64, 8, 2, 16)]
 
 
@@ -127,12 +128,14 @@ def _embrl_run(case: TRLCase, driver_fn: Callable, dataset_dir: str, async_mode:
     return trained / wall, phases
 
 
-def bench_trl(shared: str, driver_fn: Callable, reinit_ray: Callable, row: Callable, smoke: bool = False) -> None:
+def bench_trl(shared: str, driver_fn: Callable, reinit_ray: Callable, row: Callable, smoke: bool = False) -> Optional[str]:
+    """Returns why the section was skipped, or None."""
     try:
         import trl
     except ImportError:
-        print("  trl            not installed (pip install -e '.[bench]'): TRL side by side skipped", flush=True)
-        return
+        why = "trl not installed (pip install -e '.[bench]'): TRL side by side skipped"
+        print(f"  trl            {why}", flush=True)
+        return why
     from datasets import Dataset
     from transformers import AutoTokenizer
 
@@ -184,3 +187,4 @@ def bench_trl(shared: str, driver_fn: Callable, reinit_ray: Callable, row: Calla
             for k in names:
                 note = "inside generate" if (who == "sync" and k == "score") else ""
                 row(sec, f"{label} s/step: {k}", p[k], "s", note)
+    return None

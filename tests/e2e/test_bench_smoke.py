@@ -1,0 +1,75 @@
+"""`python bench/run_all.py --smoke`: every section of `make bench` at tiny sizes, so the benchmark cannot rot
+unnoticed (a KeyError after the sync section once made `make bench` exit 1). Checks what each section printed."""
+
+import json
+import math
+import os
+import subprocess
+import sys
+
+import pytest
+
+from tests.conftest import ROOT
+
+pytestmark = [pytest.mark.ray, pytest.mark.slow]
+
+SECTIONS = ["scoring", "orchestration", "overhead", "scaling", "filter", "learner", "prefix", "sync", "async"]
+
+
+def _smoke(tmp_path, *only):
+    out = tmp_path / "bench.json"
+    env = dict(os.environ, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", DS_ACCELERATOR="cpu", TOKENIZERS_PARALLELISM="false")
+    p = subprocess.run([sys.executable, "bench/run_all.py", "--smoke", "--json", str(out), "--only", *only], cwd=ROOT, env=env,
+                       capture_output=True, text=True, timeout=1200)
+    assert p.returncode == 0, (p.stdout[-3000:], p.stderr[-3000:])
+    res = json.loads(out.read_text())
+    assert res["smoke"] is True and res["sections"] == list(only)
+    for r in res["rows"]:  # every row is a number and was printed
+        assert isinstance(r["value"], (int, float)) and math.isfinite(r["value"]), r
+        assert r["what"] in p.stdout, r
+    return res, {s: [r for r in res["rows"] if r["section"] == s] for s in only}
+
+
+def _value(rows, what):
+    hits = [r["value"] for r in rows if r["what"] == what]
+    assert len(hits) == 1, (what, [r["what"] for r in rows])
+    return hits[0]
+
+
+def test_every_section_prints_finite_rows(tmp_path):
+    res, by = _smoke(tmp_path, *SECTIONS)
+    assert not res["skipped"]
+    for s in SECTIONS:
+        assert by[s], f"section {s} printed no rows"
+    assert _value(by["scoring"], "score_response, realistic plans (n=200)") > 100  # responses/s
+    # zero-cost engines: a sample costs the framework well under a second, and its parts are not larger than the whole
+    per = _value(by["overhead"], "round per sample, zero-cost engines")
+    assert 0 < per < 1e6
+    assert 0 <= _value(by["overhead"], "  of it: serialize + deserialize, one hop") < per
+    for what in ("round outside engine compute (0.1s/call)", "step outside model compute (0.1s/call)"):
+        assert 0 <= _value(by["overhead"], what) < 1
+    # scaling: one row pair per engine count; the 1-engine throughput is its own baseline
+    assert _value(by["scaling"], " 1 engines: throughput / (n x 1-engine)") == pytest.approx(1.0)
+    assert len(by["scaling"]) == 4
+    # the async section's step/accuracy rows survive steps that generated nothing
+    assert {r["what"] for r in by["async"]} >= {"seconds per step, sync", "seconds per step, async", "seconds per step, async, max_staleness=2"}
+    assert all(_value(by["filter"], w) >= 1 for w in ("generated/trained samples, paper (skip off)", "generated/trained samples, skip_rounds=2"))
+
+
+def test_trl_section(tmp_path):
+    pytest.importorskip("trl", reason="trl not installed (the `bench` extra): the TRL side by side cannot run")
+    res, by = _smoke(tmp_path, "trl")
+    assert not res["skipped"]
+    tables = {r["table"] for r in by["trl"]}
+    assert tables == {"trl long", "trl short"}
+    for t in tables:
+        rows = [r for r in by["trl"] if r["table"] == t]
+        ratio = _value(rows, "embrl (sync) / TRL, medians")
+        trl_sps = [r["value"] for r in rows if r["what"].startswith("TRL ") and r["what"].endswith("samples/s")]
+        assert len(trl_sps) == 1 and ratio == pytest.approx(_value(rows, "embrl (sync), samples/s") / trl_sps[0])
+        phases = {r["what"].split(": ")[1]: r["value"] for r in rows if r["what"].startswith("embrl sync s/step: ")}
+        assert set(phases) == {"generate", "score", "logprobs", "train", "sync", "driver"} and all(v >= 0 for v in phases.values())
+        assert phases["score"] <= phases["generate"]  # scoring is a part of the generation phase
+        trl_phases = {r["what"].split(": ")[1]: r["value"] for r in rows if r["what"].startswith("TRL s/step: ")}
+        assert set(trl_phases) == {"generate", "score", "prepare", "train", "other"}
+        assert trl_phases["generate"] > 0 and trl_phases["train"] > 0
