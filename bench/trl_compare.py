@@ -31,7 +31,8 @@ class TRLCase:
     max_len: int
     steps: int
     runs: int
-    micro: int  # TRL per_device_train_batch_size = embrl's micro-batches (rollout and train)
+    micro: int  # samples: TRL's per_device_train_batch_size, embrl's rft.micro_train_batch_size
+    rollout_micro: int  # prompts per embrl engine call (rollout.micro_rollout_batch_size)
 
     @property
     def batch(self) -> int:
@@ -41,8 +42,9 @@ class TRLCase:
 def cases(smoke: bool) -> List[TRLCase]:
     if smoke:
         # the short case takes 2 steps so the async mode overlaps something, and 2 micro-batches per step
-        return [TRLCase("long", False, 2, 2, 8, 1, 1, 4), TRLCase("short", True, 4, 2, 16, 2, 1, 4)]
-    return [TRLCase("long", False, 4, 4, 32, 4, 2, 16), TRLCase("short", True, 8, 16, 64, 8, 2, 16)]
+        return [TRLCase("long", False, 2, 2, 8, 1, 1, 4, 2), TRLCase("short", True, 4, 2, 16, 2, 1, 4, 2)]
+    # long: the configuration of the first measurement (2 prompts per engine call); short: issue 21's (all 16 in one)
+    return [TRLCase("long", False, 4, 4, 32, 4, 2, 16, 2), TRLCase("short", True, 8, 16, 64, 8, 2, 16, 16)]
 
 
 def short_rows(rows: List[dict]) -> List[dict]:
@@ -110,7 +112,7 @@ def _trl_run(case: TRLCase, model_dir: str, ds, reward: Callable) -> tuple:
 
 def _embrl_run(case: TRLCase, driver_fn: Callable, dataset_dir: str, async_mode: bool) -> tuple:
     d = driver_fn(tempfile.mkdtemp(), "rollout.backend=hf", "rollout.num_engines=1", f"rft.rollout_batch_size={case.prompts}",
-                  f"rft.train_batch_size={case.batch}", f"rollout.n_samples_per_prompt={case.group}", f"rollout.micro_rollout_batch_size={case.micro}",
+                  f"rft.train_batch_size={case.batch}", f"rollout.n_samples_per_prompt={case.group}", f"rollout.micro_rollout_batch_size={case.rollout_micro}",
                   f"rft.micro_train_batch_size={case.micro}", f"rollout.generate_max_len={case.max_len}", "rollout.temperature=1.0",
                   "filter.enabled=false", f"rft.max_steps={case.steps}", "learner.learning_rate=1e-5", f"data.max_samples={case.prompts * case.steps}",
                   f"data.dataset_dir={dataset_dir}", f"rft.async_rollout={'true' if async_mode else 'false'}", "checkpoint.save_final=false")

@@ -1,17 +1,17 @@
 """`python bench/run_all.py --smoke`: every section of `make bench` at tiny sizes, so the benchmark cannot rot
-unnoticed (a KeyError after the sync section once made `make bench` exit 1). Checks what each section printed."""
+unnoticed (a KeyError after the sync section once made `make bench` exit 1). Checks what each section printed,
+and (fast) the bench's own helpers: the zero-cost engine and the TRL cases."""
 
 import json
 import math
 import os
 import subprocess
 import sys
+import time
 
 import pytest
 
 from tests.conftest import ROOT
-
-pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
 SECTIONS = ["scoring", "orchestration", "overhead", "scaling", "filter", "learner", "prefix", "sync", "async"]
 
@@ -36,6 +36,8 @@ def _value(rows, what):
     return hits[0]
 
 
+@pytest.mark.ray
+@pytest.mark.slow
 def test_every_section_prints_finite_rows(tmp_path):
     res, by = _smoke(tmp_path, *SECTIONS)
     assert not res["skipped"]
@@ -56,6 +58,8 @@ def test_every_section_prints_finite_rows(tmp_path):
     assert all(_value(by["filter"], w) >= 1 for w in ("generated/trained samples, paper (skip off)", "generated/trained samples, skip_rounds=2"))
 
 
+@pytest.mark.ray
+@pytest.mark.slow
 def test_trl_section(tmp_path):
     pytest.importorskip("trl", reason="trl not installed (the `bench` extra): the TRL side by side cannot run")
     res, by = _smoke(tmp_path, "trl")
@@ -73,3 +77,41 @@ def test_trl_section(tmp_path):
         trl_phases = {r["what"].split(": ")[1]: r["value"] for r in rows if r["what"].startswith("TRL s/step: ")}
         assert set(trl_phases) == {"generate", "score", "prepare", "train", "other"}
         assert trl_phases["generate"] > 0 and trl_phases["train"] > 0
+
+
+def test_zero_cost_mock_answers_without_tokenizer_and_keeps_the_latency_model():
+    from bench.zero_mock import ZeroCostMock
+    from embrl.config import load_config
+    from embrl.reward import RewardRules, load_action_map, score_response
+    from embrl.rollout.types import PromptRequest, SamplingParams
+
+    mock = load_config(None, ["rollout.mock.latency_base_s=0.05", "rollout.mock.latency_per_token_s=0.0"]).rollout.mock
+    eng = ZeroCostMock(mock, tokenizer=object())  # a tokenizer given is not used
+    assert eng.tokenizer is None
+    reqs = [PromptRequest((0, i), f"u{i}", "[]", ["find a apple"], 8, 100 + i) for i in range(2)]
+    t = time.perf_counter()
+    groups = eng.generate(reqs, SamplingParams(1.0, 1.0, -1, 40), engine_id=3)
+    assert time.perf_counter() - t >= 0.05
+    assert [len(g.samples) for g in groups] == [8, 8] and [g.uid for g in groups] == ["u0", "u1"]
+    s = groups[0].samples
+    assert all(len(x.response_ids) <= 40 and len(x.engine_logprobs) == len(x.response_ids) and x.engine_id == 3 for x in s)
+    assert s[0].response_ids is not s[1].response_ids  # each sample carries its own ids, as a real answer would
+    rewards = {score_response(x.response_text, x.label, load_action_map(), RewardRules()).reward for x in s}
+    assert len(rewards) == 2  # the full plan and the cut one: groups have a spread for the filter and advantages
+
+
+def test_trl_cases_and_short_prompt():
+    from bench.trl_compare import cases, short_rows
+
+    for smoke in (False, True):
+        for c in cases(smoke):
+            assert c.batch % c.micro == 0  # TRL's gradient accumulation = batch / micro must be whole
+    full = {c.name: c for c in cases(False)}
+    assert (full["short"].group, full["short"].prompts, full["short"].max_len, full["short"].steps, full["short"].runs) == (8, 16, 64, 8, 2)
+    row = {"instruction": " Put a washed apple in the fridge. ", "history": ["find a apple", "pick up the apple"], "message": "x", "label": ["x"]}
+    (out,) = short_rows([row])
+    text = json.loads(out["message"])[0]["content"][-1]["text"]
+    assert "Instruction: Put a washed apple in the fridge.\n" in text and "Done so far: find a apple, pick up the apple\n" in text
+    assert len(text) < 400 and out["label"] == ["x"]
+    (empty,) = short_rows([{**row, "history": []}])
+    assert "Done so far: nothing yet" in json.loads(empty["message"])[0]["content"][-1]["text"]
