@@ -9,13 +9,14 @@ from __future__ import annotations
 import copy
 import re
 from dataclasses import dataclass
-from typing import Any, Dict, List, Optional, Tuple, Union
+from typing import Any, Dict, List, Optional, Tuple
 
 from embrl.actions import ActionSpace, eb_alfred, eb_alfred_objects
 from embrl.envs.alfred_goals import alfred_goal_conditions
 from embrl.envs.limits import MAX_ENV_STEPS, MAX_INVALID_ACTIONS
 from embrl.envs.render import render_world
 from embrl.envs.scene import CUTTERS, RECEPTACLE_TYPES, SLICEABLE, Entity, Scene
+from embrl.envs.stepping import LimitedEpisode
 
 OK = "Last action executed successfully."
 _INSTANCE = re.compile(r"^\w+_\d+$")
@@ -354,8 +355,8 @@ def embodiedbench_space(scene: Scene) -> ActionSpace:
     return ActionSpace("eb_alfred", acts)
 
 
-class AlfredEnv:
-    """One episode of the symbolic EB-ALFRED."""
+class AlfredEnv(LimitedEpisode):
+    """One episode of the symbolic EB-ALFRED (the step loop, limits and info dict: envs/stepping.py)."""
 
     def __init__(self, scene: Scene, goal: Goal, instruction: str, max_steps: int = MAX_ENV_STEPS, max_invalid: int = MAX_INVALID_ACTIONS,
                  render: bool = True, protocol: str = "embrl_v0"):
@@ -371,10 +372,7 @@ class AlfredEnv:
 
     def reset(self) -> Dict[str, Any]:
         self.world = SymbolicWorld(copy.deepcopy(self._template), self.protocol)
-        self.env_step = 0
-        self.num_invalid = 0
-        self.done = False
-        self.progress = self._progress()
+        self._start()
         return self.observation()
 
     def _conditions(self) -> Tuple[int, int]:
@@ -398,42 +396,8 @@ class AlfredEnv:
             obs["image"] = render_world(self.world)
         return obs
 
-    def step(self, action: Union[int, str]) -> Tuple[Dict[str, Any], float, bool, Dict[str, Any]]:
-        if self.done:
-            raise RuntimeError("step() called on a finished episode; call reset()")
-        if isinstance(action, bool) or not isinstance(action, (int, str)):
-            name, action_id = str(action), -1
-        elif isinstance(action, int):
-            action_id = action
-            name = self.action_space.name_of(action) if 0 <= action < len(self.action_space) else None
-        else:
-            name = action
-            action_id = self.action_space.id_of(action) if action in self.action_space else -1
-        self.env_step += 1
-        if name is None:
-            ok, feedback = False, f"Last action is invalid. Action id {action_id} is not in the action space (0 ~ {len(self.action_space) - 1})."
-        elif action_id < 0:
-            ok, feedback = False, f"Last action is invalid. '{name}' is not in the action space."
-        else:
-            try:
-                feedback = self.world.act(name)
-                ok = True
-            except InvalidAction as e:
-                ok, feedback = False, f"Last action is invalid. {e}"
-        if not ok:
-            self.num_invalid += 1
-        before = self.progress
-        self.progress = self._progress()
-        success = self.success
-        self.done = success or self.env_step >= self.max_steps or self.num_invalid >= self.max_invalid
-        info = {
-            "task_success": float(success),
-            "task_progress": self.progress,
-            "env_step": self.env_step,
-            "env_feedback": feedback,
-            "last_action_success": float(ok),
-            "action_id": action_id,
-            "action_description": name if name is not None else "",
-            "num_invalid_actions": self.num_invalid,
-        }
-        return self.observation(), self.progress - before, self.done, info
+    def _apply(self, name: str) -> Tuple[bool, str]:
+        try:
+            return True, self.world.act(name)
+        except InvalidAction as e:
+            return False, f"Last action is invalid. {e}"
