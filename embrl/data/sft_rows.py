@@ -8,7 +8,7 @@ import os
 from dataclasses import dataclass
 from typing import Any, List, Optional, Tuple
 
-from embrl.models.processor import VLProcessor, tokenizer_of
+from embrl.models.processor import VLProcessor, chat_text, tokenizer_of
 
 IMAGE_MARKER = "<image>"
 IGNORE = -100
@@ -79,14 +79,14 @@ def to_chat(messages: List[dict]) -> List[dict]:
     return out
 
 
-def _segments(tok, chat: List[dict]) -> List[Tuple[str, bool]]:
+def _segments(proc, chat: List[dict]) -> List[Tuple[str, bool]]:
     """The conversation's text cut into (piece, is_assistant_output) in order."""
     segs, done = [], ""
     for k, m in enumerate(chat):
         if m["role"] != "assistant":
             continue
-        prefix = tok.apply_chat_template(chat[:k], tokenize=False, add_generation_prompt=True)
-        full = tok.apply_chat_template(chat[: k + 1], tokenize=False)
+        prefix = chat_text(proc, chat[:k], add_generation_prompt=True)
+        full = chat_text(proc, chat[: k + 1], add_generation_prompt=False)
         if not (prefix.startswith(done) and full.startswith(prefix)):
             raise ValueError("the chat template does not render turns incrementally")
         segs += [(prefix[len(done):], False), (full[len(prefix):], True)]
@@ -103,7 +103,9 @@ def encode_row(row: dict, proc: Any, cutoff_len: int, overlong: str) -> Optional
     ids: List[int] = []
     labels: List[int] = []
     used = 0
-    for text, is_output in _segments(tok, to_chat(row["messages"])):
+    if row["images"] and not isinstance(proc, VLProcessor):
+        raise ValueError(f"{row['source']}: images need a VL model's processor")
+    for text, is_output in _segments(proc, to_chat(row["messages"])):
         n_img = text.count(IMAGE_PAD)
         if n_img:
             if grid is None:

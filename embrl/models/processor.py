@@ -93,5 +93,30 @@ def tokenizer_of(proc) -> Any:
     return proc.tokenizer if isinstance(proc, VLProcessor) else proc
 
 
-def chat_text(tokenizer, messages: List[dict], add_generation_prompt: bool = True) -> str:
-    return tokenizer.apply_chat_template(messages, tokenize=False, add_generation_prompt=add_generation_prompt)
+def text_only_messages(messages: List[dict]) -> List[dict]:
+    """Each turn's list of content parts joined into one string: most text models' chat templates (ChatML in
+    SmolLM2, Llama's) concatenate `content` as a string and fail on the MM-Eureka list layout."""
+    out = []
+    for i, m in enumerate(messages):
+        content = m.get("content")
+        if isinstance(content, list):
+            parts = []
+            for part in content:
+                kind = part.get("type") if isinstance(part, dict) else None
+                if kind == "image" or (isinstance(part, dict) and "image" in part):
+                    raise ValueError(f"message {i} ({m.get('role')}) holds an image but the model is text-only; use a VL model or drop the images")
+                if kind != "text":
+                    raise ValueError(f"message {i} ({m.get('role')}): content part of type {kind!r}; a text-only model takes 'text' parts")
+                parts.append(part.get("text", ""))
+            m = {**m, "content": "".join(parts)}
+        out.append(m)
+    return out
+
+
+def chat_text(proc, messages: List[dict], add_generation_prompt: bool = True, vl: Optional[bool] = None) -> str:
+    """The one place a chat template is applied: VL models (Qwen-VL) keep the list of content parts their template
+    renders images from; text models get plain-string content. `vl` defaults to the processor's kind."""
+    if vl is None:
+        vl = isinstance(proc, VLProcessor)
+    msgs = messages if vl else text_only_messages(messages)
+    return tokenizer_of(proc).apply_chat_template(msgs, tokenize=False, add_generation_prompt=add_generation_prompt)

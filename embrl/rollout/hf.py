@@ -7,7 +7,7 @@ from typing import Any, Dict, List
 
 import torch
 
-from embrl.models.processor import VLProcessor, load_processor, tokenizer_of
+from embrl.models.processor import VLProcessor, chat_text, load_processor, tokenizer_of
 from embrl.models.tiny import load_model
 from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams, tensor_checksum
 
@@ -16,12 +16,12 @@ def prompt_inputs(proc, message: str) -> Dict[str, Any]:
     """Chat template + (VL) image processing for one prompt: input_ids [1, L], and pixel_values/grid for VL."""
     msgs = json.loads(message)
     tok = tokenizer_of(proc)
-    text = tok.apply_chat_template(msgs, tokenize=False, add_generation_prompt=True)
     images = [c["image"] for m in msgs if isinstance(m.get("content"), list) for c in m["content"] if isinstance(c, dict) and c.get("type") == "image"]
+    if images and not isinstance(proc, VLProcessor):
+        raise ValueError("a text-only model was given a prompt with images; use a VL model or drop the images")
+    text = chat_text(proc, msgs)
     if isinstance(proc, VLProcessor):
         return proc(text, images or None)
-    if images:
-        raise ValueError("a text-only model was given a prompt with images; use a VL model or drop the images")
     ids = tok(text, add_special_tokens=False, return_tensors="pt")
     return {"input_ids": ids["input_ids"], "attention_mask": ids["attention_mask"]}
 

@@ -14,6 +14,8 @@ from __future__ import annotations
 import json
 from typing import Any, Dict, List
 
+from embrl.models.processor import chat_text
+from embrl.models.tiny import model_kind
 from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams, tensor_checksum
 
 WORKER_EXTENSION = "embrl.rollout.vllm_worker.WeightSyncExtension"
@@ -58,6 +60,7 @@ class VLLMBackend:
         self.tok = self.llm.get_tokenizer()
         with open(f"{model_path}/config.json") as f:
             conf = json.load(f)
+        self.vl = model_kind(model_path) != "qwen2"
         self.tied = bool(conf.get("tie_word_embeddings", conf.get("text_config", {}).get("tie_word_embeddings", False)))
         self.version = 0
         self.asleep = False
@@ -69,7 +72,7 @@ class VLLMBackend:
 
         msgs = json.loads(message)
         images = [c["image"] for m in msgs if isinstance(m.get("content"), list) for c in m["content"] if isinstance(c, dict) and c.get("type") == "image"]
-        text = self.tok.apply_chat_template(msgs, tokenize=False, add_generation_prompt=True)
+        text = chat_text(self.tok, msgs, vl=self.vl)
         if images:
             from PIL import Image
 

@@ -27,7 +27,7 @@ def test_tiny_vl_loads_and_runs_a_forward_pass_with_an_image(built):
     model = Qwen2_5_VLForConditionalGeneration.from_pretrained(built["qwen2_5_vl"])
     proc = load_processor(built["qwen2_5_vl"])
     msgs = [{"role": "user", "content": [{"type": "image", "image": "x.png"}, {"type": "text", "text": "find a Apple"}]}]
-    text = chat_text(proc.tokenizer, msgs)
+    text = chat_text(proc, msgs)  # a VL processor keeps the content parts its template renders images from
     assert "<|vision_start|><|image_pad|><|vision_end|>" in text and text.endswith("<|im_start|>assistant\n")
     batch = proc(text, [Image.new("RGB", (224, 224), (10, 200, 30))])
     n_pad = int((batch["input_ids"] == model.config.image_token_id).sum())
@@ -84,3 +84,104 @@ def test_hf_engine_prefills_a_groups_prompt_once_with_the_same_samples(built):
     assert [s.response_ids for s in shared.samples] == [s.response_ids for s in plain.samples]
     for a, b in zip(plain.samples, shared.samples):
         assert a.prompt_ids == b.prompt_ids and a.engine_logprobs == pytest.approx(b.engine_logprobs, abs=1e-4)
+
+
+# SmolLM2-135M-Instruct's template in substance: ChatML that concatenates `content` as a string
+SMOL_CHATML = (
+    "{% for message in messages %}{% if loop.first and messages[0]['role'] != 'system' %}"
+    "{{ '<|im_start|>system\\nYou are a helpful AI assistant<|im_end|>\\n' }}{% endif %}"
+    "{{ '<|im_start|>' + message['role'] + '\\n' + message['content'] + '<|im_end|>' + '\\n' }}{% endfor %}"
+    "{% if add_generation_prompt %}{{ '<|im_start|>assistant\\n' }}{% endif %}"
+)
+
+
+@pytest.fixture(scope="module")
+def chatml_model(built, tmp_path_factory):
+    """The tiny text model with a chat template that rejects lists of content parts, as most text models' do."""
+    import shutil
+
+    from transformers import AutoTokenizer
+
+    d = str(tmp_path_factory.mktemp("chatml"))
+    shutil.copytree(built["qwen2"], d, dirs_exist_ok=True)
+    tok = AutoTokenizer.from_pretrained(d)
+    tok.chat_template = SMOL_CHATML
+    tok.save_pretrained(d)
+    return d
+
+
+def _eval_message(text="## Now the human instruction is: put an apple on the table"):
+    import json
+
+    from embrl.prompts import user_message
+
+    return json.dumps(user_message(text, None))
+
+
+def test_chatml_template_rejects_content_parts_and_chat_text_gives_it_strings(chatml_model):
+    import json
+
+    from transformers import AutoTokenizer
+
+    tok = AutoTokenizer.from_pretrained(chatml_model)
+    msgs = json.loads(_eval_message())
+    assert isinstance(msgs[0]["content"], list)
+    with pytest.raises(TypeError, match="can only concatenate str"):
+        tok.apply_chat_template(msgs, tokenize=False, add_generation_prompt=True)
+    text = chat_text(tok, msgs)
+    assert text == ("<|im_start|>system\nYou are a helpful AI assistant<|im_end|>\n<|im_start|>user\n"
+                    "## Now the human instruction is: put an apple on the table<|im_end|>\n<|im_start|>assistant\n")
+    parts = [{"role": "user", "content": [{"type": "text", "text": "a "}, {"type": "text", "text": "b"}]}]
+    assert chat_text(tok, parts) == chat_text(tok, [{"role": "user", "content": "a b"}])
+    with pytest.raises(ValueError, match="message 0 .*image.*text-only"):
+        chat_text(tok, [{"role": "user", "content": [{"type": "image", "image": "x.png"}, {"type": "text", "text": "t"}]}])
+
+
+def test_vl_processor_keeps_content_parts_and_a_text_model_gets_the_same_text_flattened(built):
+    import json
+
+    msgs = json.loads(_eval_message())
+    vl = load_processor(built["qwen2_5_vl"])
+    # Qwen-VL's template renders the list itself (images go there); the text tiny model's renders the same string
+    assert chat_text(vl, msgs) == vl.tokenizer.apply_chat_template(msgs, tokenize=False, add_generation_prompt=True)
+    txt = load_processor(built["qwen2"])
+    assert chat_text(txt, msgs) == txt.apply_chat_template(msgs, tokenize=False, add_generation_prompt=True)
+
+
+def test_hf_engine_plans_with_a_chatml_text_model(chatml_model):
+    from embrl.config import load_config
+    from embrl.rollout.hf import HFBackend, prompt_inputs
+    from embrl.rollout.types import PromptRequest, SamplingParams
+
+    eng = HFBackend(chatml_model, load_config(None).model)
+    ids = prompt_inputs(eng.proc, _eval_message())["input_ids"][0].tolist()
+    assert eng.tok.decode(ids).endswith("put an apple on the table<|im_end|>\n<|im_start|>assistant\n")
+    reqs = [PromptRequest((i,), f"u{i}", _eval_message(f"instruction {i}"), [], 1, i) for i in range(2)]
+    groups = eng.generate(reqs, SamplingParams(temperature=0.0, max_new_tokens=4), 0)  # the evaluation's greedy batch
+    assert [len(g.samples) for g in groups] == [1, 1]
+    assert groups[0].samples[0].prompt_ids != groups[1].samples[0].prompt_ids
+    assert all(1 <= len(g.samples[0].response_ids) <= 4 for g in groups)
+
+
+def test_sft_rows_encode_with_a_chatml_text_model(chatml_model):
+    from embrl.data.sft_rows import IGNORE, encode_row
+
+    tok = load_processor(chatml_model)
+    row = {"messages": [{"role": "user", "content": "put an apple on the table"}, {"role": "assistant", "content": '{"executable_plan": []}'}],
+           "images": [], "source": "row:1"}
+    ex = encode_row(row, tok, 512, "truncate")
+    assert tok.decode([t for t, lab in zip(ex.input_ids, ex.labels) if lab != IGNORE]) == '{"executable_plan": []}<|im_end|>\n'
+    with pytest.raises(ValueError, match="row:2: images need a VL model"):
+        encode_row({**row, "images": ["x.png"], "source": "row:2"}, tok, 512, "truncate")
+
+
+def test_vllm_engine_prompt_gives_a_text_model_string_content(chatml_model):
+    pytest.importorskip("vllm")
+    from transformers import AutoTokenizer
+
+    from embrl.rollout.vllm_backend import VLLMBackend
+
+    eng = VLLMBackend.__new__(VLLMBackend)  # _prompt needs only the tokenizer and the model kind, not an engine
+    eng.tok, eng.vl = AutoTokenizer.from_pretrained(chatml_model), False
+    ids = eng._prompt(_eval_message())["prompt_token_ids"]
+    assert eng.tok.decode(ids).startswith("<|im_start|>system\nYou are a helpful AI assistant")
