@@ -187,6 +187,10 @@ def build_rft_dataset(src: str, out: str, cfg: Any, images_root: Optional[str] =
     os.makedirs(out, exist_ok=True)
     rows, stats = build_rft_samples(src, cfg, images_root or cfg.data.images_root, tokenizer_path, image_dir=os.path.join(out, "images"), progress=progress)
     if not rows:
+        dropped = stats["overlong"]["dropped"]
+        if dropped:  # e.g. SmolLM2's tokenizer makes the paper's RFT prompt ~3,060 tokens, over the default 3000
+            raise ValueError(f"{src}: no sample could be built: all {dropped} prompts are longer than 'data.prompt_max_len'={stats['prompt_max_len']} "
+                             f"tokens of this model's tokenizer and 'data.overlong'=drop; raise data.prompt_max_len or set data.overlong=truncate")
         raise ValueError(f"{src}: no sample could be built; first errors: {stats['errors'][:5]}")
     ds = Dataset.from_list(rows)
     ds.save_to_disk(os.path.join(out, "hf"))

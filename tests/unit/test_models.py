@@ -203,3 +203,13 @@ def test_import_gguf_names_a_missing_file_and_the_pip_command_for_a_missing_pack
     (tmp_path / "x.gguf").write_bytes(b"GGUF")
     with pytest.raises(ModuleNotFoundError, match=r"needs the package 'gguf'.*pip install"):
         gguf_import.load_gguf(str(tmp_path / "x.gguf"))
+
+
+def test_a_dataset_whose_prompts_all_exceed_prompt_max_len_says_so(built, tmp_path):
+    from embrl.config import load_config
+    from embrl.data.rft_dataset import build_rft_dataset
+    from tests.conftest import SUBSET_TRAIN
+
+    cfg = load_config(None, ["data.render_observations=false", "data.prompt_max_len=100"])
+    with pytest.raises(ValueError, match=r"all \d+ prompts are longer than 'data.prompt_max_len'=100 tokens .*data.overlong=truncate"):
+        build_rft_dataset(SUBSET_TRAIN, str(tmp_path / "rft"), cfg, tokenizer_path=built["qwen2"], progress=False)
