@@ -157,7 +157,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_config_args(p)
     p.set_defaults(func=cmd_score)
 
-    p_model = sub.add_parser("model", help="build local models")
+    p_model = sub.add_parser("model", help="build or import local models")
     model_sub = p_model.add_subparsers(dest="model_command", required=True)
     p = model_sub.add_parser("tiny", help="train a tokenizer and build a random-weight Qwen2 / Qwen2.5-VL")
     p.add_argument("--kind", choices=["qwen2", "qwen2_5_vl"], required=True)
