@@ -54,11 +54,13 @@ def test_imported_model_has_the_gguf_models_logits(smol):
 def test_greedy_plan_through_embrl_eval(smol, tmp_path):
     out = tmp_path / "eval"
     p = subprocess.run([sys.executable, "-m", "launch.cli", "eval", "eval.policy=model", f"model.path={smol}", "model.kind=qwen2", "resources.use_gpu=false",
-                        f"eval.src={SUBSET_VALID}", "eval.max_episodes=2", "eval.max_new_tokens=24", f"eval.out={out}"],
+                        f"eval.src={SUBSET_VALID}", "eval.max_episodes=1", "eval.max_new_tokens=24", f"eval.out={out}"],
                        cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     records = [json.load(open(f)) for f in sorted(glob.glob(str(out / "episodes" / "base" / "*.json")))]
-    assert len(records) == 2 and json.load(open(out / "summary.json"))["episodes"] == 2
+    # one episode: a greedy batch of two ~2,900-token prompts is left-padded, and SDPA with a padding mask takes its
+    # unfused path on CPU (measured: 2 episodes 68 s, 1 episode 19 s)
+    assert len(records) == 1 and json.load(open(out / "summary.json"))["episodes"] == 1
     for r in records:
         # zero-shot it answers in the JSON schema the EB-ALFRED prompt asks for; 24 tokens cut it before a plan, so the
         # output is unreadable, the format reward 0 and the episode ends after one planning round
