@@ -32,9 +32,10 @@ def test_torch_ddp_and_zero3_match_single_rank(ray_cluster, shared_models, tmp_p
 
 
 def test_zero3_ranks_with_unequal_shards_run_equal_forwards(ray_cluster, shared_models, tmp_path):
-    """3 samples on 2 ranks with micro-batch 1: rank 0 has 2 micro-batches and rank 1 one. ZeRO-3's forwards gather
-    collectively, so rank 1 repeats its micro-batch with weight 0; before, the round hung in the all-gather. The update
-    equals one torch rank's on the same round."""
+    """A partial round (one generation round of one 3-sample group, the cap reached before the round of 6 filled) on 2
+    ranks with micro-batch 1: rank 0 has 2 micro-batches and rank 1 one. ZeRO-3's forwards gather collectively, so
+    rank 1 repeats its micro-batch with weight 0; before, the round hung in the all-gather. The update equals one torch
+    rank's on the same round."""
     import threading
 
     out = {}
@@ -48,10 +49,11 @@ def test_zero3_ranks_with_unequal_shards_run_equal_forwards(ray_cluster, shared_
     t.join(timeout=600)
     assert not t.is_alive(), "ZeRO-3 ranks with unequal shards hung"
     ref, _ = _history(tmp_path / "ref", shared_models, *UNEQUAL)
+    assert len(ref) == 2 and all(h["buffer/groups_trained"] == 1 for h in ref)  # 3 samples a round, not 6
     for a, b in zip(ref, out["z3"][0]):
         assert a["train/grad_norm"] == pytest.approx(b["train/grad_norm"], rel=1e-4)
         assert a["train/policy_loss"] == pytest.approx(b["train/policy_loss"], rel=1e-4, abs=1e-7)
 
 
-UNEQUAL = ["rollout.n_samples_per_prompt=3", "rft.rollout_batch_size=1", "rft.train_batch_size=3", "rft.micro_train_batch_size=1",
-           "rollout.micro_rollout_batch_size=1"]
+UNEQUAL = ["rollout.n_samples_per_prompt=3", "rft.rollout_batch_size=1", "rft.train_batch_size=6", "rft.micro_train_batch_size=1",
+           "rollout.micro_rollout_batch_size=1", "rft.max_generation_rounds=1"]

@@ -23,14 +23,13 @@ class RecordingDriver(RFTDriver):
 
 def assert_sleep_order(calls, steps):
     """Per step: sleep, wake the weights, take the update, wake the KV cache; generation only while fully awake (a step
-    served from the buffer generates nothing, so generate may be absent between two steps)."""
+    served from the buffer, or an engine that got no micro-batch, generates nothing in between)."""
     assert [c for c in calls if c != "generate"] == ["sleep", "wake:weights", "update", "wake:kv_cache"] * steps, calls
     awake = True
     for c in calls:
         if c == "generate":
             assert awake, calls
         awake = {"sleep": False, "wake:kv_cache": True}.get(c, awake)
-    assert calls[0] == "generate"
 
 
 def _run(tmp, shared, *extra):
