@@ -79,6 +79,7 @@ class RFTDriver:
         self._pending = None
         self._prefetched: Optional[Dict[str, Any]] = None
         self._synced_state = None  # object-store path: the weights of `version` (a replacement engine gets exactly these)
+        self._synced_fp = ""
         self._unsynced: set = set()  # replaced engines that wait for the next sync
         self._group_ready = False
 
@@ -156,8 +157,11 @@ class RFTDriver:
             if self.cfg.rft.async_rollout:
                 self._unsynced.add(i)
                 return None
-            self._synced_state = ray.put(self.learner.collective("trainable_state"))  # sync mode: the learner is at self.version
-        return ray.get(e.update_weights.remote(self._synced_state, self.version))
+            state = self.learner.collective("trainable_state")  # sync mode: the learner is at self.version
+            self._synced_state, self._synced_fp = ray.put(state), fingerprint(state.items())
+        held = ray.get(e.update_weights.remote(self._synced_state, self.version))
+        check_synced([held], self.version, self._synced_fp, "replacement")
+        return held
 
     def generate_round(self, prompts: List[PromptRequest]) -> List[Dict[str, Any]]:
         """Micro-batches of prompts go to whichever engine is free; finished groups go to the reward worker."""
@@ -349,6 +353,23 @@ class RFTDriver:
                     raise
         raise AssertionError("unreachable")
 
+    def _ipc(self) -> Tuple[str, List[Tuple[int, str]]]:
+        """The IPC path: every rank exports (collective under ZeRO-3), engine i opens its own GPU's rank's handles; the
+        copies are released whatever happens, and an engine that dies is replaced and the transfer redone once."""
+        for attempt in (1, 2):
+            self._replace_dead_engines()
+            try:
+                exports = ray.get([r.export_ipc.remote() for r in self.learner.ranks])
+                held = ray.get([e.receive_ipc.remote(exports[ipc_owner(i, len(exports))]["handles"], self.version)
+                                for i, e in enumerate(self.engines)])
+                return exports[0]["fingerprint"], held
+            except (ray.exceptions.RayActorError, ray.exceptions.RayTaskError):
+                if attempt == 2:
+                    raise
+            finally:
+                ray.get([r.release_ipc.remote() for r in self.learner.ranks])
+        raise AssertionError("unreachable")
+
     def _sleep_engines(self) -> bool:
         """Colocated engines with sleep mode give their memory to the learner between generation and the update (not
         in async mode, where they generate while the learner trains)."""
@@ -362,20 +383,15 @@ class RFTDriver:
         path = self._sync_path()
         if self._sleep_engines():
             ray.get([e.wake_up.remote(["weights"]) for e in self.engines])  # weights back first: the update lands there
-        release = []
         if path != "object_store":
             self._synced_state = None  # it was a replacement's copy of the previous version
         if path == "nccl":
             want, held = self._broadcast()
         elif path == "ipc":
-            exports = ray.get([r.export_ipc.remote() for r in self.learner.ranks])  # collective: every rank gathers
-            want = exports[0]["fingerprint"]
-            held = ray.get([e.receive_ipc.remote(exports[ipc_owner(i, len(exports))]["handles"], self.version)
-                            for i, e in enumerate(self.engines)])
-            release = [r.release_ipc.remote() for r in self.learner.ranks]
+            want, held = self._ipc()
         else:
             state = self.learner.collective("trainable_state")
-            want = fingerprint(state.items())
+            want = self._synced_fp = fingerprint(state.items())
             self._synced_state = ray.put(state)
             refs = [e.update_weights.remote(self._synced_state, self.version) for e in self.engines]
             held = []
@@ -384,7 +400,6 @@ class RFTDriver:
                     held.append(ray.get(ref))
                 except ray.exceptions.RayActorError:  # died since the last round: its replacement gets the new weights
                     held.append(self._replace_engine(i))
-        ray.get(release)
         if self._sleep_engines():
             ray.get([e.wake_up.remote(["kv_cache"]) for e in self.engines])
         check_synced(held, self.version, want, path)

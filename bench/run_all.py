@@ -300,7 +300,9 @@ def _init_ray(threads: int = 1, setup_hook: str = "") -> None:
 
     ray.shutdown()
     env = {"env_vars": {"OMP_NUM_THREADS": str(threads), "DS_ACCELERATOR": "cpu", "TOKENIZERS_PARALLELISM": "false"}}
-    if setup_hook:
+    if setup_hook:  # the hook is imported in the workers: the repository root must be on their path
+        root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+        env["env_vars"]["PYTHONPATH"] = os.pathsep.join(p for p in (root, os.environ.get("PYTHONPATH", "")) if p)
         env["worker_process_setup_hook"] = setup_hook
     ray.init(num_cpus=4, include_dashboard=False, _node_ip_address="127.0.0.1", log_to_driver=False, configure_logging=False, runtime_env=env)
 

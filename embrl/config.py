@@ -704,6 +704,9 @@ def validate(cfg: EmbrlConfig) -> None:
     if ro.sync_backend == "nccl" and cfg.resources.colocate_all and cfg.resources.use_gpu:
         raise ConfigError("'rollout.sync_backend=nccl' with 'resources.colocate_all=true' puts an engine and the learner on one "
                           "GPU, which NCCL refuses; use 'rollout.sync_backend=ipc' (CUDA IPC) for colocated engines")
+    if ro.sync_backend == "ipc" and ro.tensor_parallel_size > 1:
+        raise ConfigError("'rollout.sync_backend=ipc' hands each engine the handles of the learner rank on its GPU; with "
+                          "'rollout.tensor_parallel_size' > 1 an engine spans several GPUs: use 'rollout.sync_backend=nccl'")
     if ro.sync_backend == "ipc" and not cfg.resources.colocate_all:
         raise ConfigError("'rollout.sync_backend=ipc' needs the engines colocated: set 'resources.colocate_all=true'")
     if cfg.resources.colocate_all:

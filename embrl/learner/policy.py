@@ -204,7 +204,9 @@ class PolicyLearner(LogProbModel):
                 if not pad:
                     add_stats(acc, stats)
             grad_norm = self._optimizer_step()
-        acc["grad_norm"] = grad_norm
+        if "policy_loss" in acc:
+            acc["policy_loss"] /= r.max_epochs  # each epoch's shares add up to the loss once: report its mean over epochs
+        acc["grad_norm"] = grad_norm  # the last epoch's
         acc["actor_lr"] = self.scheduler.get_last_lr()[0] if hasattr(self.scheduler, "get_last_lr") else self.cfg.learner.learning_rate
         acc["train_seconds"] = time.time() - t0
         self.step += 1

@@ -36,8 +36,10 @@ class Fingerprint:
 
     def update(self, name: str, t: torch.Tensor) -> None:
         flat = t.detach().reshape(-1)
-        if flat.numel() > self.samples:
-            idx = torch.linspace(0, flat.numel() - 1, self.samples, device=flat.device).long()
+        n = flat.numel()
+        if n > self.samples:
+            # integer positions: a float32 linspace rounds numel - 1 up to numel above 2^25 elements (an embedding)
+            idx = torch.arange(self.samples, device=flat.device, dtype=torch.int64) * (n - 1) // (self.samples - 1)
             flat = flat[idx]
         self.h.update(f"{name}|{str(t.dtype)}|{tuple(t.shape)}|".encode())
         self.h.update(flat.to(torch.float64).cpu().numpy().tobytes())

@@ -28,13 +28,25 @@ class WeightSyncExtension:
         self._weight_group = BroadcastGroup(master_address, master_port, rank, world_size, _device())
 
     def _load(self, named: List[tuple]) -> None:
+        """One tensor at a time, so a name vLLM does not know (it would skip it silently) is an error naming it."""
         model = _model(self)
-        weights = list(named)
-        if getattr(model.config, "tie_word_embeddings", False):
-            weights += [("lm_head.weight", t) for n, t in named if n.endswith("embed_tokens.weight")]  # see vllm_backend.with_tied_head
-        loaded = model.load_weights(weights=weights)
-        if loaded is not None and weights and not loaded:
-            raise KeyError(f"vLLM loaded none of the weights it was sent (names such as {weights[0][0]} unknown to it)")
+        tied = getattr(model.config, "tie_word_embeddings", False)
+        for name, t in named:
+            weights = [(name, t)]
+            if tied and name.endswith("embed_tokens.weight"):
+                # a reload of the embedding alone leaves vLLM's output head at the old weights (measured: greedy
+                # outputs then differ from transformers'), so the head is sent under its own name
+                weights.append(("lm_head.weight", t))
+            loaded = model.load_weights(weights=weights)
+            if loaded is not None and not loaded:
+                raise KeyError(f"vLLM loaded nothing for weight '{name}': the name is unknown to its model")
+
+    def load_state(self, named: List[tuple]) -> str:
+        """The object-store path through the same loader; returns the fingerprint of what arrived."""
+        from embrl.learner.weight_sync import fingerprint
+
+        self._load(named)
+        return fingerprint(named)
 
     def receive_weights(self, names_dtypes_shapes: List[tuple]) -> str:
         from embrl.learner.weight_sync import receive_params

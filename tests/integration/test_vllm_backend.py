@@ -72,12 +72,16 @@ def test_weight_update_matches_transformers_greedy_and_moves_the_version(setup):
 
 
 @pytest.mark.ray
-def test_short_rft_loop_with_vllm_engines(ray_cluster, tmp_path):
+@pytest.mark.parametrize("sync", ["object_store", "nccl"])
+def test_short_rft_loop_with_vllm_engines(ray_cluster, tmp_path, sync):
+    """Both weight paths through vLLM's worker extension (the broadcast one over gloo here, NCCL on GPUs); every sync
+    checks the engine's fingerprint against the learner's."""
     from actors.driver import RFTDriver
     from tests.integration.conftest import mock_cfg
 
     cfg = mock_cfg(tmp_path, str(tmp_path), "rollout.backend=vllm", "rollout.num_engines=1", "rollout.max_model_len=4096", "rollout.generate_max_len=24",
-                   "rft.max_steps=2", "filter.enabled=false", f"reward.reward_file={os.path.dirname(__file__)}/../fixtures/length_reward.py")
+                   "rft.max_steps=2", "filter.enabled=false", f"reward.reward_file={os.path.dirname(__file__)}/../fixtures/length_reward.py",
+                   f"rollout.sync_backend={sync}")
     d = RFTDriver(cfg)
     d.start()
     try:

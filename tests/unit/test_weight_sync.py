@@ -32,6 +32,12 @@ def test_fingerprint_sees_an_update_an_empty_tensor_and_a_changed_dtype():
     assert fp.hexdigest() == fingerprint([("w", a)])
 
 
+def test_fingerprint_of_an_embedding_sized_tensor_stays_in_bounds():
+    # Qwen2.5-VL-7B's embedding (an expanded view, no memory): a float32 linspace to numel - 1 ended at numel
+    big = torch.zeros(1).expand(152064 * 3584)
+    assert fingerprint([("embed", big)]).startswith("1:")
+
+
 def test_hf_engine_reports_what_it_holds_so_a_skipped_copy_is_caught(tmp_path):
     from embrl.rollout.hf import HFBackend
 
