@@ -299,6 +299,10 @@ class ReproConfig:
     # rerun into the same out_dir and keep the stages that finished (SFT->SFT model, final RFT checkpoint at
     # rft.max_steps, evaluation summaries); delete a stage's directory to redo it
     reuse: bool = False
+    # EmbodiedBench's habitat configs: every model is also evaluated on the six generated EB-Habitat sets, the
+    # paper's out-of-domain (unseen) half; nothing under it may feed SFT or RFT. null: EB-ALFRED only
+    habitat_src: Optional[str] = None
+    habitat_episodes_per_subset: Optional[int] = None  # null: repro.eval_episodes_per_subset
 
 
 @dataclass
@@ -391,6 +395,7 @@ RANGES: Dict[str, Range] = {
     "eval.temperature": NONNEG, "eval.seed": SEED, "eval.habitat_seed": SEED, "eval.n_shot": NONNEG,
     "repro.seeds": SEED, "repro.sft_trajectories": POS, "repro.extra_trajectories": POS,
     "repro.eval_episodes_per_subset": POS, "repro.warmup_epochs": NONNEG, "repro.warmup_learning_rate": LR,
+    "repro.habitat_episodes_per_subset": POS,
 }
 
 
@@ -584,6 +589,34 @@ def _check_habitat(e: EvalConfig) -> None:
             raise ConfigError(f"'eval.subsets' names '{name}', not an EB-Habitat set ({', '.join(EVAL_SUBSETS + (TRAIN,))})")
 
 
+def under(path: str, root: str) -> bool:
+    """Whether path is root or inside it, links resolved."""
+    p, r = os.path.realpath(path), os.path.realpath(root)
+    return p == r or p.startswith(r.rstrip(os.sep) + os.sep)
+
+
+def _check_repro_habitat(cfg: EmbrlConfig) -> None:
+    R = cfg.repro
+    if R.habitat_src is None:
+        if R.habitat_episodes_per_subset is not None:
+            raise ConfigError("'repro.habitat_episodes_per_subset' is only used with 'repro.habitat_src' (the EB-Habitat configs)")
+        return
+    from embrl.envs.habitat_tasks import HabitatDataError, load_habitat
+
+    if not os.path.isdir(R.habitat_src):
+        raise ConfigError("'repro.habitat_src' must be the directory of EmbodiedBench's habitat configs (instructions.yaml, "
+                          f"dataset.yaml, habitat_examples.json); not a directory: {R.habitat_src}")
+    try:
+        load_habitat(R.habitat_src)
+    except HabitatDataError as e:
+        raise ConfigError(f"'repro.habitat_src': {e}") from e
+    # EB-Habitat is the out-of-domain half: SFT and RFT must never read from it
+    for key, path in (("data.src", cfg.data.src), ("repro.extra_src", R.extra_src), ("repro.out_dir", R.out_dir)):
+        if path is not None and under(path, R.habitat_src):
+            raise ConfigError(f"'{key}' ({path}) is under 'repro.habitat_src' ({R.habitat_src}): no EB-Habitat data may "
+                              "enter SFT or RFT")
+
+
 def validate(cfg: EmbrlConfig) -> None:
     """Ranges, then cross-field rules; each error names the keys involved."""
     check_ranges(cfg)
@@ -660,6 +693,7 @@ def validate(cfg: EmbrlConfig) -> None:
         raise ConfigError("'repro.base_model' is only used with 'repro.sft_model' (the SFT trained from that base)")
     if cfg.repro.warmup_epochs < 0:
         raise ConfigError(f"'repro.warmup_epochs' must be >= 0 (got {cfg.repro.warmup_epochs}; 0 = no warm-up)")
+    _check_repro_habitat(cfg)
     if r.init_kl_coef < 0:
         raise ConfigError(f"'rft.init_kl_coef' must be >= 0 (got {r.init_kl_coef})")
     if ro.temperature < 0 or not 0 < ro.top_p <= 1:

@@ -1,6 +1,7 @@
 """`embrl repro mini`: the paper's comparison in miniature, on CPU. Per seed: a small model from scratch (base),
 SFT on expert-rendered EB-ALFRED rows (SFT), more SFT on extra data (SFT->SFT), GRPO with the accuracy filter on
-the same extra data as per-step RFT samples (SFT->RFT); each evaluated interactively in the symbolic EB-ALFRED."""
+the same extra data as per-step RFT samples (SFT->RFT); each evaluated interactively in the symbolic EB-ALFRED (in-domain, seen) and, with repro.habitat_src, in
+the generated EB-Habitat sets (out-of-domain, unseen: no EB-Habitat data enters SFT or RFT)."""
 
 from __future__ import annotations
 
@@ -11,7 +12,9 @@ import statistics
 import time
 from typing import Any, Dict
 
-from embrl.config import EmbrlConfig
+from embrl.config import ConfigError, EmbrlConfig, under
+
+DOMAINS = {"eb_alfred": "EB-ALFRED = in-domain (seen)", "eb_habitat": "EB-Habitat = out-of-domain (unseen)"}
 
 
 def _split_source(src: str, out_dir: str, n_sft: int, n_extra: int) -> Dict[str, str]:
@@ -25,6 +28,14 @@ def _split_source(src: str, out_dir: str, n_sft: int, n_extra: int) -> Dict[str,
         with open(paths[key], "w") as f:
             f.writelines(part)
     return paths
+
+
+def _no_habitat_in_training(paths: Dict[str, str], habitat_src) -> None:
+    """The paths SFT and RFT read; EB-Habitat must stay unseen for the comparison to be out-of-domain."""
+    for what, path in paths.items():
+        if habitat_src and path and under(path, habitat_src):
+            raise ConfigError(f"the repro's {what} ({path}) is under 'repro.habitat_src' ({habitat_src}): no EB-Habitat data "
+                              "may enter SFT or RFT")
 
 
 def _with(cfg: EmbrlConfig, **kv) -> EmbrlConfig:
@@ -90,7 +101,6 @@ def _base_and_sft(cfg: EmbrlConfig, R: Any, data: str, sd: str, seed: int):
 def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
     from actors.driver import FilterStarvation, run_training
     from embrl.data.sft_expert import build_sft_expert
-    from embrl.evaluation.runner import evaluate
     from embrl.plot import plot
     from embrl.sft import run_sft
 
@@ -99,16 +109,28 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
         from embrl.evaluation.runner import prompt_files
 
         prompt_files(_with(cfg, eval__splits=R.eval_splits))
+    n_habitat = R.habitat_episodes_per_subset or R.eval_episodes_per_subset
+    if R.habitat_src:  # its episodes are generated before anything trains
+        from embrl.evaluation.tasks import load_habitat_tasks
+
+        load_habitat_tasks(R.habitat_src, [], n_habitat, cfg.eval.habitat_seed)
     root = R.out_dir
     t0 = time.time()
     data = os.path.join(root, "data")
     srcs = _split_source(cfg.data.src, data, R.sft_trajectories, R.extra_trajectories)
     if R.extra_src:
         srcs["extra"] = _take(R.extra_src, os.path.join(data, "extra_trajectories.jsonl"), R.extra_trajectories)
+    _no_habitat_in_training({"data.src": cfg.data.src, "SFT trajectories": srcs["sft"], "extra trajectories": srcs["extra"],
+                             "SFT/RFT data directory": data}, R.habitat_src)
     if R.sft_model is None:
         build_sft_expert(srcs["sft"], os.path.join(data, "sft_rows"), cfg, progress=False)
     build_sft_expert(srcs["extra"], os.path.join(data, "extra_rows"), cfg, progress=False)
     results: Dict[str, Dict[int, Any]] = {}
+    habitat: Dict[str, Dict[int, Any]] = {}
+    evals = [("eval", results, dict(eval__domain="eb_alfred", eval__src=R.eval_src, eval__splits=R.eval_splits, eval__max_episodes=R.eval_episodes_per_subset))]
+    if R.habitat_src:  # the same policy settings; the six generated sets, the same episodes for every seed and model
+        evals.append(("eval_habitat", habitat, dict(eval__domain="eb_habitat", eval__habitat_src=R.habitat_src, eval__subsets=[],
+                                                   eval__max_episodes=n_habitat)))
     timings: Dict[str, float] = {}
     rft_logs, rft_labels, starved = [], [], {}
     shared = None
@@ -146,29 +168,23 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
             rft_logs.append(os.path.join(sd, "rft"))
             rft_labels.append(f"seed {seed}" + (" (starved)" if rft is None else ""))
         timings["rft"] = timings.get("rft", 0) + time.time() - t
-        t = time.time()
         for name, path in (("base", base), ("sft", sft), ("sft_sft", sft_sft), ("sft_rft", rft)):
             if path is None:
                 continue
-            # greedy decoding of one shared model on the same episodes gives the same records for every seed
-            if name in ("base", "sft") and seed != R.seeds[0] and cfg.eval.temperature == 0 and one_sft:
-                results[name][seed] = results[name][R.seeds[0]]
-                continue
-            ecfg = _with(cfg, model__path=path, eval__policy="model", eval__src=R.eval_src, eval__splits=R.eval_splits,
-                         eval__max_episodes=R.eval_episodes_per_subset, eval__out=os.path.join(sd, "eval", name), eval__seed=seed)
-            prior = os.path.join(ecfg.eval.out, "summary.json")
-            if R.reuse and os.path.isfile(prior):
-                with open(prior) as f:
-                    results.setdefault(name, {})[seed] = json.load(f)["summary"]
-                continue
-            results.setdefault(name, {})[seed] = evaluate(ecfg)["summary"]
-        timings["eval"] = timings.get("eval", 0) + time.time() - t
+            for sub, res, kv in evals:
+                t = time.time()
+                _evaluate_once(cfg, res, name, path, seed, one_sft, os.path.join(sd, sub, name), kv)
+                timings[sub] = timings.get(sub, 0) + time.time() - t
     table = aggregate(results)
     out = {"models": table, "seeds": list(R.seeds), "per_seed": results, "timings_s": timings, "wall_s": time.time() - t0,
            "rft_action_space": R.rft_action_space, "eval_src": R.eval_src, "eval_splits": R.eval_splits,
            "shared_sft": one_sft, "warmup_epochs": R.warmup_epochs,
            "sft_model": R.sft_model, "base_model": R.base_model, "extra_src": R.extra_src,
            "extra_trajectories": _count_rows(srcs["extra"]), "starved": starved}
+    if R.habitat_src:
+        out["domains"] = dict(DOMAINS)
+        out["habitat"] = {"models": aggregate(habitat), "per_seed": habitat, "src": R.habitat_src, "episodes_per_subset": n_habitat,
+                          "generator_seed": cfg.eval.habitat_seed}
     with open(os.path.join(root, "results.json"), "w") as f:
         json.dump(out, f, indent=2)
     with open(os.path.join(root, "results.md"), "w") as f:
@@ -177,6 +193,24 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
         plot(rft_logs, os.path.join(root, "rft_curves.png"), labels=rft_labels)
     print(markdown(table, out))
     return out
+
+
+def _evaluate_once(cfg: EmbrlConfig, res: Dict[str, Dict[int, Any]], name: str, path: str, seed: int, one_sft: bool, out: str,
+                   kv: Dict[str, Any]) -> None:
+    from embrl.evaluation.runner import evaluate
+
+    R = cfg.repro
+    # greedy decoding of one shared model on the same episodes gives the same records for every seed
+    if name in ("base", "sft") and seed != R.seeds[0] and cfg.eval.temperature == 0 and one_sft:
+        res[name][seed] = res[name][R.seeds[0]]
+        return
+    prior = os.path.join(out, "summary.json")
+    if R.reuse and os.path.isfile(prior):
+        with open(prior) as f:
+            res.setdefault(name, {})[seed] = json.load(f)["summary"]
+        return
+    ecfg = _with(cfg, model__path=path, eval__policy="model", eval__out=out, eval__seed=seed, **kv)
+    res.setdefault(name, {})[seed] = evaluate(ecfg)["summary"]
 
 
 def aggregate(results: Dict[str, Dict[int, Any]]) -> Dict[str, Dict[str, Dict[str, float]]]:
@@ -197,16 +231,53 @@ def aggregate(results: Dict[str, Dict[int, Any]]) -> Dict[str, Dict[str, Dict[st
     return table
 
 
-def markdown(table, out) -> str:
-    sft = "one SFT model for all seeds" if out.get("shared_sft") else "SFT per seed"
-    lines = [f"seeds: {out['seeds']} ({sft}); RFT action space: {out['rft_action_space']}; eval: {out['eval_splits'] or out['eval_src']}",
-             *(["SFT->RFT starved (FilterStarvation, no model; its row averages the other seeds) in "
-                + ", ".join(f"seed {s} at step {v['step']}" for s, v in out["starved"].items())] if out.get("starved") else []),
-             "", "| model | subset | episodes/seed | success rate | progress rate | env steps | output errors | invalid-action ratio | format reward |",
+def _subsets(table) -> list:
+    subs = list(dict.fromkeys(s for subs in table.values() for s in subs))
+    return sorted(subs, key=lambda s: s != "all")  # the pooled column first, as the paper's Avg
+
+
+def side_by_side(tables: Dict[str, Any]) -> list:
+    """Table 1's layout: a row per model; per domain the pooled column, then each subset. A cell: success ± spread /
+    progress ± spread over seeds (episodes per seed)."""
+    cols = [(d, sub) for d, t in tables.items() for sub in _subsets(t)]
+    models = list(dict.fromkeys(m for t in tables.values() for m in t))
+    firsts = {d: next(i for i, c in enumerate(cols) if c[0] == d) for d in tables}
+    lines = ["| | " + " | ".join(DOMAINS[d] if firsts[d] == i else "" for i, (d, _) in enumerate(cols)) + " |",
+             "|---|" + "---|" * len(cols),
+             "| model | " + " | ".join(sub for _, sub in cols) + " |"]
+    for m in models:
+        cells = []
+        for d, sub in cols:
+            r = tables[d].get(m, {}).get(sub)
+            cells.append("-" if r is None else f"{r['success_rate']:.3f} ± {r['success_rate_std']:.3f} / "
+                                               f"{r['progress_rate']:.3f} ± {r['progress_rate_std']:.3f} ({r['episodes']})")
+        lines.append(f"| {m} | " + " | ".join(cells) + " |")
+    return lines
+
+
+def _detail(table) -> list:
+    lines = ["| model | subset | episodes/seed | success rate | progress rate | env steps | output errors | invalid-action ratio | format reward |",
              "|---|---|---|---|---|---|---|---|---|"]
     for model, subs in table.items():
         for sub, r in subs.items():
             extra = " | ".join(f"{r[k]:.3f}" if k in r else "-" for k in ("invalid_action_ratio", "format_reward_mean"))
             lines.append(f"| {model} | {sub} | {r['episodes']} | {r['success_rate']:.3f} ± {r['success_rate_std']:.3f} | "
                          f"{r['progress_rate']:.3f} ± {r['progress_rate_std']:.3f} | {r['env_steps']:.1f} | {r['planner_output_errors']:.1f} | {extra} |")
+    return lines
+
+
+def markdown(table, out) -> str:
+    sft = "one SFT model for all seeds" if out.get("shared_sft") else "SFT per seed"
+    lines = [f"seeds: {out['seeds']} ({sft}); RFT action space: {out['rft_action_space']}; eval: {out['eval_splits'] or out['eval_src']}",
+             *(["SFT->RFT starved (FilterStarvation, no model; its row averages the other seeds) in "
+                + ", ".join(f"seed {s} at step {v['step']}" for s, v in out["starved"].items())] if out.get("starved") else []), ""]
+    hab = out.get("habitat")
+    if not hab:
+        return "\n".join(lines + _detail(table))
+    lines += [f"EB-Habitat: {hab['episodes_per_subset']} episodes per set generated from {hab['src']} (generator seed "
+              f"{hab['generator_seed']}); no EB-Habitat data in SFT or RFT. Cells: success ± spread / progress ± spread "
+              "over seeds (episodes per seed).", "",
+              *side_by_side({"eb_alfred": table, "eb_habitat": hab["models"]}),
+              "", f"{DOMAINS['eb_alfred']}, per subset:", "", *_detail(table),
+              "", f"{DOMAINS['eb_habitat']}, per subset:", "", *_detail(hab["models"])]
     return "\n".join(lines)
