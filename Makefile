@@ -60,10 +60,15 @@ clean:
 EB_SPLITS    ?= ../shared/data/embodiedbench/eb_alfred_splits.json
 ALFRED_VALID ?= ../shared/data/alfred/alfred_valid_seen.jsonl
 REPRO_EVAL   := $(if $(and $(wildcard $(EB_SPLITS)),$(wildcard $(ALFRED_VALID))),repro.eval_splits=$(EB_SPLITS) repro.eval_src=$(ALFRED_VALID))
+# and EB-Habitat's six generated sets (the out-of-domain half) from EmbodiedBench's habitat configs, when there
+HABITAT_SRC  ?= ../shared/data/embodiedbench/habitat
+REPRO_HAB    := $(if $(wildcard $(HABITAT_SRC)/instructions.yaml),repro.habitat_src=$(HABITAT_SRC))
 repro-mini: setup
 	@echo "repro-mini: evaluating on $(if $(REPRO_EVAL),EB-ALFRED's six subsets ($(EB_SPLITS)),the shipped valid_seen subset ($(EB_SPLITS) not found))"
-	$(BIN)/embrl repro mini $(REPRO_EVAL) $(ARGS)
+	@echo "repro-mini: $(if $(REPRO_HAB),and on EB-Habitat's six sets ($(HABITAT_SRC)),no EB-Habitat columns ($(HABITAT_SRC) not found))"
+	$(BIN)/embrl repro mini $(REPRO_EVAL) $(REPRO_HAB) $(ARGS)
 
-# the same pipeline in about 3 minutes (configs/repro_fast.yaml; the e2e test runs it)
+# the same pipeline in about 3 minutes (configs/repro_fast.yaml; the e2e test runs it); its EB-Habitat columns come
+# from the shipped hand-written families in tests/fixtures/habitat
 repro-fast: setup
 	$(BIN)/embrl repro mini --config configs/repro_fast.yaml

@@ -1,7 +1,8 @@
 # The fast variant of `make repro-mini` (about 3 minutes on 2 cores; tests/e2e/test_repro_fast.py runs it): the
 # same model and stages, one seed, on 60 SFT trajectories and 8 recurring RFT prompts, 20 GRPO steps without the
 # filter, and short evaluations. 20 steps raise the training reward (format, mostly) from 0.12-0.20 to 0.24-0.45
-# (seeds 0-2; README).
+# (seeds 0-2; README). EB-Habitat's columns: 2 episodes of each of the six sets generated from the shipped
+# hand-written families (EmbodiedBench's are not shipped; `make repro-mini` uses them from ../shared).
 base: repro_mini.yaml
 data:
   max_samples: 8  # RFT prompts: the first extra trajectories' steps, visited 10 times in 20 steps
@@ -19,3 +20,5 @@ repro:
   seeds: [0]
   sft_trajectories: 60
   eval_episodes_per_subset: 2
+  habitat_src: tests/fixtures/habitat
+  habitat_episodes_per_subset: 2

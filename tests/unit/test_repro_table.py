@@ -1,6 +1,7 @@
 """The miniature reproduction's results table: means and spreads over seeds per subset (the evaluation's own
 pooled "all" row included)."""
 
+import json
 import os
 
 import pytest
@@ -69,3 +70,100 @@ def test_reuse_keeps_a_seeds_finished_base_and_sft(tmp_path, monkeypatch):
     os.remove(os.path.join(sd, "sft", "model", "config.json"))
     repro._base_and_sft(cfg, cfg.repro, str(tmp_path / "data"), sd, 0)
     assert [c[0] for c in calls] == ["base", "sft", "base", "sft"]
+
+
+def _both_domains():
+    alfred = {"sft": {0: {"base": _summ(0.25, 0.5), "long": _summ(0.0, 0.1, episodes=2), "all": _summ(1 / 6, 0.37, episodes=6)},
+                      1: {"base": _summ(0.75, 0.7), "long": _summ(0.5, 0.3, episodes=2), "all": _summ(2 / 3, 0.57, episodes=6)}},
+              "base": {0: {"base": _summ(0.0, 0.0), "long": _summ(0.0, 0.0, episodes=2), "all": _summ(0.0, 0.0, episodes=6)}}}
+    habitat = {"sft": {0: {"base": _summ(0.0, 0.2, episodes=2), "long_horizon": _summ(0.5, 0.5, episodes=2), "all": _summ(0.25, 0.35)},
+                       1: {"base": _summ(0.5, 0.4, episodes=2), "long_horizon": _summ(0.0, 0.1, episodes=2), "all": _summ(0.25, 0.25)}}}
+    return aggregate(alfred), aggregate(habitat)
+
+
+def test_both_domains_side_by_side_with_the_seen_unseen_header():
+    """Table 1's layout: a row per model, EB-ALFRED's columns (pooled first) then EB-Habitat's, each cell success ±
+    spread / progress ± spread (episodes per seed); a model with no EB-Habitat summary shows '-' there."""
+    from launch.repro import side_by_side
+
+    alfred, habitat = _both_domains()
+    lines = side_by_side({"eb_alfred": alfred, "eb_habitat": habitat})
+    assert lines[0] == "| | EB-ALFRED = in-domain (seen) |  |  | EB-Habitat = out-of-domain (unseen) |  |  |"
+    assert lines[2] == "| model | all | base | long | all | base | long_horizon |"
+    sft = next(x for x in lines if x.startswith("| sft |"))
+    assert sft == ("| sft | 0.417 ± 0.250 / 0.470 ± 0.100 (6) | 0.500 ± 0.250 / 0.600 ± 0.100 (4) | 0.250 ± 0.250 / 0.200 ± 0.100 (2) | "
+                   "0.250 ± 0.000 / 0.300 ± 0.050 (4) | 0.250 ± 0.250 / 0.300 ± 0.100 (2) | 0.250 ± 0.250 / 0.300 ± 0.200 (2) |")
+    assert next(x for x in lines if x.startswith("| base |")).endswith("(2) | - | - | - |")
+    out = {"seeds": [0, 1], "shared_sft": False, "rft_action_space": "eb_alfred", "eval_splits": "splits.json",
+           "habitat": {"models": habitat, "src": "hab", "episodes_per_subset": 2, "generator_seed": 0}}
+    md = markdown(alfred, out)
+    assert "2 episodes per set generated from hab (generator seed 0); no EB-Habitat data in SFT or RFT" in md
+    # the detailed per-domain tables follow: EB-ALFRED's rows as before, then EB-Habitat's
+    alfred_part, habitat_part = md.split("EB-Habitat = out-of-domain (unseen), per subset:")
+    assert "| sft | base | 4 | 0.500 ± 0.250 | 0.600 ± 0.100 | 5.0 | 1.0 | 0.500 | 0.400 |" in alfred_part.split("in-domain (seen), per subset:")[1]
+    assert "| sft | long_horizon | 2 | 0.250 ± 0.250 | 0.300 ± 0.200 |" in habitat_part and "| sft | long |" not in habitat_part
+    assert "EB-Habitat" not in markdown(alfred, {k: v for k, v in out.items() if k != "habitat"})  # without it: EB-ALFRED only
+
+
+def test_habitat_config_keys_and_training_paths_kept_out(tmp_path):
+    """repro.habitat_src must be habitat configs and may not hold what SFT or RFT read; the per-set count needs it."""
+    import launch.repro as repro
+    from embrl.config import ConfigError, load_config
+
+    fixture = os.path.join(os.path.dirname(__file__), "..", "fixtures", "habitat")
+    cfg = load_config(None, [f"repro.habitat_src={fixture}", "repro.habitat_episodes_per_subset=3"])
+    assert cfg.repro.habitat_episodes_per_subset == 3
+    with pytest.raises(ConfigError, match="'repro.habitat_episodes_per_subset' is only used with 'repro.habitat_src'"):
+        load_config(None, ["repro.habitat_episodes_per_subset=3"])
+    with pytest.raises(ConfigError, match="repro.habitat_episodes_per_subset"):
+        load_config(None, [f"repro.habitat_src={fixture}", "repro.habitat_episodes_per_subset=0"])
+    with pytest.raises(ConfigError, match="'repro.habitat_src' must be the directory.*not a directory: .*nowhere"):
+        load_config(None, [f"repro.habitat_src={tmp_path / 'nowhere'}"])
+    (tmp_path / "empty").mkdir()
+    with pytest.raises(ConfigError, match="'repro.habitat_src'.*instructions.yaml"):
+        load_config(None, [f"repro.habitat_src={tmp_path / 'empty'}"])
+    inside = os.path.join(fixture, "instructions.yaml")
+    with pytest.raises(ConfigError, match="'data.src' .*instructions.yaml.* is under 'repro.habitat_src'"):
+        load_config(None, [f"repro.habitat_src={fixture}", f"data.src={inside}"])
+    with pytest.raises(ConfigError, match="'repro.out_dir' .* is under 'repro.habitat_src'"):
+        load_config(None, [f"repro.habitat_src={fixture}", f"repro.out_dir={fixture}/run"])
+    # a link into the configs is the same place
+    os.symlink(os.path.abspath(fixture), tmp_path / "link")
+    with pytest.raises(ConfigError, match="'repro.extra_src'"):
+        load_config(None, [f"repro.habitat_src={fixture}", f"repro.extra_src={tmp_path / 'link' / 'dataset.yaml'}"])
+    # the run's own check of the paths it trains on
+    with pytest.raises(ConfigError, match="the repro's extra trajectories .* is under 'repro.habitat_src'"):
+        repro._no_habitat_in_training({"SFT trajectories": "data/alfred/x.jsonl", "extra trajectories": inside}, fixture)
+    repro._no_habitat_in_training({"SFT trajectories": "data/alfred/x.jsonl", "beside": fixture + "_other/x"}, fixture)
+
+
+def test_reuse_keeps_a_finished_habitat_evaluation(tmp_path, monkeypatch):
+    """repro.reuse reads an EB-Habitat summary back like an EB-ALFRED one; without reuse it evaluates with the
+    EB-Habitat settings; a shared greedy model's later seeds copy the first seed's."""
+    import embrl.evaluation.runner as runner
+    import launch.repro as repro
+    from embrl.config import load_config
+
+    cfg = load_config(None, ["repro.seeds=[0,1]"])
+    seen = []
+
+    def fake_eval(ecfg):
+        seen.append((ecfg.eval.domain, ecfg.eval.habitat_src, ecfg.eval.max_episodes, ecfg.eval.out, ecfg.model.path))
+        os.makedirs(ecfg.eval.out, exist_ok=True)
+        summ = {"summary": {"base": _summ(0.5, 0.5, episodes=ecfg.eval.max_episodes)}}
+        with open(os.path.join(ecfg.eval.out, "summary.json"), "w") as f:
+            json.dump(summ, f)
+        return summ
+
+    monkeypatch.setattr(runner, "evaluate", fake_eval)
+    kv = dict(eval__domain="eb_habitat", eval__habitat_src="hab", eval__subsets=[], eval__max_episodes=3)
+    out = str(tmp_path / "seed0" / "eval_habitat" / "sft")
+    res = {}
+    repro._evaluate_once(cfg, res, "sft", "m", 0, False, out, kv)
+    assert seen == [("eb_habitat", "hab", 3, out, "m")] and res["sft"][0]["base"]["episodes"] == 3
+    cfg.repro.reuse = True
+    again = {}
+    repro._evaluate_once(cfg, again, "sft", "m", 0, False, out, kv)
+    assert len(seen) == 1 and again == res
+    repro._evaluate_once(cfg, again, "sft", "m", 1, True, str(tmp_path / "seed1" / "eval_habitat" / "sft"), kv)
+    assert len(seen) == 1 and again["sft"][1] is again["sft"][0]
