@@ -14,7 +14,8 @@ pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
 
 def test_repro_mini_fast_variant(tmp_path):
-    """configs/repro_fast.yaml end to end; its RFT stage must raise the training reward above where it started."""
+    """configs/repro_fast.yaml end to end; its RFT stage must raise the training reward above where it started, and
+    every model is evaluated on EB-ALFRED and on the shipped EB-Habitat fixture's six sets."""
     out = tmp_path / "repro"
     env = dict(os.environ, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", DS_ACCELERATOR="cpu")
     p = subprocess.run([sys.executable, "-m", "launch.cli", "repro", "mini", "--config", "configs/repro_fast.yaml", f"repro.out_dir={out}"],
@@ -32,6 +33,23 @@ def test_repro_mini_fast_variant(tmp_path):
         recs = os.listdir(out / "seed0" / "eval" / model / "episodes" / "base")
         assert subsets["base"]["episodes"] == len(recs) == 2
     assert (out / "rft_curves.png").stat().st_size > 10_000 and "| sft_rft | base |" in (out / "results.md").read_text()
+    # EB-Habitat, the out-of-domain half: every model on the six sets generated from the shipped fixture, 2 each
+    from embrl.envs.habitat_tasks import EVAL_SUBSETS
+
+    hab = res["habitat"]
+    assert res["domains"]["eb_habitat"] == "EB-Habitat = out-of-domain (unseen)" and hab["episodes_per_subset"] == 2
+    assert set(hab["models"]) == set(res["models"])
+    for model, subsets in hab["models"].items():
+        assert {s: subsets[s]["episodes"] for s in EVAL_SUBSETS} == {s: 2 for s in EVAL_SUBSETS} and subsets["all"]["episodes"] == 12
+        assert 0 <= subsets["all"]["progress_rate"] <= 1
+        recs = [json.loads(p.read_text()) for p in (out / "seed0" / "eval_habitat" / model / "episodes").glob("*/*.json")]
+        assert len(recs) == 12 and all(r["planner_steps"] >= 1 for r in recs)
+        assert sum(r["task_success"] for r in recs) / 12 == pytest.approx(subsets["all"]["success_rate"])
+    md = (out / "results.md").read_text()
+    assert "| | EB-ALFRED = in-domain (seen) |" in md and "EB-Habitat = out-of-domain (unseen) |" in md
+    for model in res["models"]:  # its side-by-side row: EB-ALFRED's one subset (2), then EB-Habitat's pooled (12) and six sets (2)
+        row = [x for x in md.splitlines() if x.startswith(f"| {model} | ") and "(12)" in x]
+        assert len(row) == 1 and [c.rsplit(" ", 1)[-1] for c in row[0].strip("| ").split(" | ")[1:]] == ["(2)", "(12)"] + ["(2)"] * 6
     rft = [json.loads(x) for x in (out / "seed0" / "rft" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rft] == list(range(1, 21)) and all("train/accuracy_rewards_original" in r for r in rft)
     # GRPO with the real reward learns: the last 5 steps' mean reward is above the first 5 steps' (measured on 2 cores
