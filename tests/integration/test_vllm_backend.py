@@ -103,7 +103,10 @@ def test_vllm_logprobs_are_the_sampling_distributions_like_the_hf_engines(setup)
 
     from tests.unit.test_engine_logprobs import processed_logprobs
 
+    from safetensors.torch import load_file
+
     path, _, b = setup
+    b.load_weights(load_file(os.path.join(path, "model.safetensors")), b.version)  # the checkpoint's weights (others updated them)
     (g,) = b.generate([_req("Put a clean mug in the coffee machine.", 4, seed=5)], SamplingParams(0.7, 0.9, -1, 16), 0)
     m = AutoModelForCausalLM.from_pretrained(path, dtype=torch.float32)
     for s in g.samples:
