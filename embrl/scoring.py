@@ -122,12 +122,19 @@ def _user_reward(path: str):
         raise InputError(f"'reward.reward_file' {path} cannot be loaded: {type(e).__name__}: {e}") from e
 
 
+# line breaks other than "\n" that str.splitlines() (and many JSONL readers) split on: escaped, so a row stays one line
+_LINE_BREAKS = {"\x0b": "\\u000b", "\x0c": "\\u000c", "\x1c": "\\u001c", "\x1d": "\\u001d", "\x1e": "\\u001e",
+                "\x85": "\\u0085", "\u2028": "\\u2028", "\u2029": "\\u2029"}
+
+
 def _json_line(row: dict) -> str:
     text = json.dumps(row, ensure_ascii=False)
     try:
         text.encode("utf-8")
     except UnicodeEncodeError:  # a lone surrogate (e.g. "\ud800") is not UTF-8 text: keep it as a JSON escape
         text = json.dumps(row, ensure_ascii=True)
+    for ch, esc in _LINE_BREAKS.items():
+        text = text.replace(ch, esc)  # only inside JSON strings can they occur, where the escape means the same
     return text + "\n"
 
 

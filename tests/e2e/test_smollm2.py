@@ -54,7 +54,10 @@ def test_imported_model_has_the_gguf_models_logits(smol):
 def test_greedy_plan_through_embrl_eval(smol, tmp_path):
     out = tmp_path / "eval"
     p = subprocess.run([sys.executable, "-m", "launch.cli", "eval", "eval.policy=model", f"model.path={smol}", "model.kind=qwen2", "resources.use_gpu=false",
-                        f"eval.src={SUBSET_VALID}", "eval.max_episodes=1", "eval.max_new_tokens=24", f"eval.out={out}"],
+                        f"eval.src={SUBSET_VALID}", "eval.max_episodes=1", "eval.max_new_tokens=24", f"eval.out={out}",
+                        # embrl's own prompt: EmbodiedBench's (the default protocol) needs its files from ../shared and
+                        # is ~5x longer with its 10 examples; the protocol's rules are tested in tests/unit/test_parity.py
+                        "eval.protocol=embrl_v0"],
                        cwd=ROOT, capture_output=True, text=True, timeout=600)
     assert p.returncode == 0, p.stderr[-3000:]
     records = [json.load(open(f)) for f in sorted(glob.glob(str(out / "episodes" / "base" / "*.json")))]

@@ -57,7 +57,11 @@ class Cluster:
         bindir = os.path.dirname(sys.executable)
         drop = ("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "RAY_ADDRESS", "RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH", "RAY_AUTH_MODE")
         self.env = {k: v for k, v in os.environ.items() if k not in drop}
-        self.env.update(PATH=f"{bindir}:{os.environ.get('PATH', '')}", HOME=self.home, RAY_USAGE_STATS_ENABLED="0")
+        self.env.update(PATH=f"{bindir}:{os.environ.get('PATH', '')}", HOME=self.home, RAY_USAGE_STATS_ENABLED="0",
+                        # two nodes and their actors on 2 cores can starve a raylet's health checks past Ray's default
+                        # 15 s (seen once in a full-suite run: the live worker marked dead); 60 s, and a killed node is
+                        # still declared dead well inside the test's waits
+                        RAY_health_check_failure_threshold="20")
         self.workers = 0
         self.ray_tmp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # Ray's socket paths must stay under 108 bytes
 

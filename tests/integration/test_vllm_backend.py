@@ -99,11 +99,10 @@ def test_short_rft_loop_with_vllm_engines(ray_cluster, tmp_path, sync):
 def test_vllm_logprobs_are_the_sampling_distributions_like_the_hf_engines(setup):
     """T = 0.7, top-p = 0.9: vLLM reports processed log-probs (logprobs_mode), equal to the reference the hf engine
     is held to (tests/unit/test_engine_logprobs.py)."""
+    from safetensors.torch import load_file
     from transformers import AutoModelForCausalLM
 
     from tests.unit.test_engine_logprobs import processed_logprobs
-
-    from safetensors.torch import load_file
 
     path, _, b = setup
     b.load_weights(load_file(os.path.join(path, "model.safetensors")), b.version)  # the checkpoint's weights (others updated them)

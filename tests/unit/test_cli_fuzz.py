@@ -157,6 +157,14 @@ def test_score_fuzz(tmp_path, generated):
         assert {"reward", "format_reward", "accuracy_reward", "reason"} <= set(r)
 
 
+def test_score_output_rows_stay_one_line_whatever_line_breaks_a_field_holds(tmp_path):
+    # found by test_score_fuzz: a label '\x85' (NEL) was written raw, and str.splitlines() split the row in two
+    row = {"response": '{"executable_plan": [{"action_id": 26, "action_name": "goto dresser"}]}', "label": "\x85"}
+    rc, err, rows = _score(tmp_path, json.dumps(row, ensure_ascii=False).encode("utf-8") + b"\n")
+    assert_clean(rc, err, {0, 2}) and rows is not None
+    assert len((tmp_path / "out.jsonl").read_text(encoding="utf-8").splitlines()) == 1
+
+
 # ------------------------------------------------------------------------------------------- data alfred
 
 def _alfred(tmp_path, content, *extra, render=False):
