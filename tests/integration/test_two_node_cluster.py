@@ -221,7 +221,7 @@ def test_worker_node_lost_mid_run_stops_naming_it_and_resume_trains_each_step_on
     assert status == "FAILED", logs[-4000:]
     where = _placement(logs)
     lost_rank = next(r for r in (0, 1) if where[f"learner rank {r}"] == WORKER_IP)
-    error = [ln for ln in logs.splitlines() if ln.startswith("LearnerLost: ")]  # the CLI's one-line error, no traceback
+    error = [ln for ln in logs.splitlines() if ln.startswith("error: LearnerLost: ")]  # the CLI's one-line error, no traceback
     assert error and f"learner rank {lost_rank} (node {WORKER_IP})" in error[-1], logs[-4000:]
     assert "checkpoint.resume=auto" in error[-1] and "raise LearnerLost" not in logs
     print(error[-1])
