@@ -12,8 +12,6 @@ this class wherever it asks embrl.rollout.mock for MockBackend, and embrl itself
 from __future__ import annotations
 
 import json
-import random
-import time
 from typing import List
 
 from embrl.rollout.mock import MockBackend
@@ -44,11 +42,7 @@ class ZeroCostMock(MockBackend):
                 tokens += len(ids)
                 samples.append(Sample(req.key, req.uid, i, prompt_ids, list(ids), text, [-1.0] * len(ids), self.version, engine_id, list(req.label), []))
             groups.append(Group(req.key, req.uid, samples))
-        delay = self.cfg.latency_base_s + self.cfg.latency_per_token_s * tokens
-        if self.cfg.straggler_prob > 0 and random.Random(hash((engine_id, self.calls))).random() < self.cfg.straggler_prob:
-            delay *= self.cfg.straggler_factor
-        if delay > 0:
-            time.sleep(delay)
+        self._wait_latency(engine_id, tokens)  # the mock's latency model, unchanged
         return groups
 
 

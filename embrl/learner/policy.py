@@ -212,9 +212,6 @@ class PolicyLearner(LogProbModel):
         self.step += 1
         return acc
 
-    def num_micro_batches(self, n_samples: int) -> int:
-        return -(-n_samples // self.cfg.rft.micro_train_batch_size)
-
     def _backward(self, loss: torch.Tensor, last: bool) -> None:
         """One micro-batch's gradient. DeepSpeed counts accumulation itself and would step the optimizer only every
         `gradient_accumulation_steps` calls of step(); the round's last micro-batch is marked as the boundary

@@ -84,12 +84,16 @@ class MockBackend(WeightReceiver, SleepState):
                 tokens += len(ids)
                 samples.append(Sample(req.key, req.uid, i, prompt_ids, ids, text, [-1.0] * len(ids), self.version, engine_id, list(req.label), []))
             groups.append(Group(req.key, req.uid, samples))
+        self._wait_latency(engine_id, tokens)
+        return groups
+
+    def _wait_latency(self, engine_id: int, tokens: int) -> None:
+        """The latency model: a base plus a per-token cost, times the straggler factor on a seeded share of calls."""
         delay = self.cfg.latency_base_s + self.cfg.latency_per_token_s * tokens
         if self.cfg.straggler_prob > 0 and random.Random(hash((engine_id, self.calls))).random() < self.cfg.straggler_prob:
             delay *= self.cfg.straggler_factor
         if delay > 0:
             time.sleep(delay)
-        return groups
 
     def _load_named(self, named: List[tuple]) -> None:
         # a test double of the model: it keeps what it received, so the checksum proves which weights arrived
