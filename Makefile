@@ -63,12 +63,14 @@ clean:
 # else the shipped valid_seen subset; ARGS takes more key=value overrides
 EB_SPLITS    ?= ../shared/data/embodiedbench/eb_alfred_splits.json
 ALFRED_VALID ?= ../shared/data/alfred/alfred_valid_seen.jsonl
-REPRO_EVAL   := $(if $(and $(wildcard $(EB_SPLITS)),$(wildcard $(ALFRED_VALID))),repro.eval_splits=$(EB_SPLITS) repro.eval_src=$(ALFRED_VALID))
+EB_PROMPT    := $(dir $(EB_SPLITS))eb_alfred_system_prompt.txt
+# without EmbodiedBench's splits and prompt files, the repro trains and evaluates under embrl_v0 (embrl's prompt and ids)
+REPRO_EVAL   := $(if $(and $(wildcard $(EB_SPLITS)),$(wildcard $(ALFRED_VALID)),$(wildcard $(EB_PROMPT))),repro.eval_splits=$(EB_SPLITS) repro.eval_src=$(ALFRED_VALID),eval.protocol=embrl_v0 data.protocol=embrl_v0)
 # and EB-Habitat's six generated sets (the out-of-domain half) from EmbodiedBench's habitat configs, when there
 HABITAT_SRC  ?= ../shared/data/embodiedbench/habitat
 REPRO_HAB    := $(if $(wildcard $(HABITAT_SRC)/instructions.yaml),repro.habitat_src=$(HABITAT_SRC))
 repro-mini: setup
-	@echo "repro-mini: evaluating on $(if $(REPRO_EVAL),EB-ALFRED's six subsets ($(EB_SPLITS)),the shipped valid_seen subset ($(EB_SPLITS) not found))"
+	@echo "repro-mini: evaluating on $(if $(findstring eval_splits,$(REPRO_EVAL)),EB-ALFRED's six subsets ($(EB_SPLITS)) under EmbodiedBench's protocol,the shipped valid_seen subset under embrl_v0 ($(EB_SPLITS) or its prompt files not found))"
 	@echo "repro-mini: $(if $(REPRO_HAB),and on EB-Habitat's six sets ($(HABITAT_SRC)),no EB-Habitat columns ($(HABITAT_SRC) not found))"
 	$(BIN)/embrl repro mini $(REPRO_EVAL) $(REPRO_HAB) $(ARGS)
 

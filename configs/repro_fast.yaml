@@ -5,6 +5,7 @@
 # hand-written families (EmbodiedBench's are not shipped; `make repro-mini` uses them from ../shared).
 base: repro_mini.yaml
 data:
+  protocol: embrl_v0  # EmbodiedBench's prompt files are not shipped: the fast variant (CI) trains and evaluates on embrl's
   max_samples: 8  # RFT prompts: the first extra trajectories' steps, visited 10 times in 20 steps
 rft:
   max_steps: 20
@@ -12,7 +13,6 @@ rft:
 filter:
   enabled: false  # a few steps at accuracy ~0 would starve the filter; 20 steps of format learning test the loop
 eval:
-  # the miniature models learn embrl's SFT prompt and action ids; EmbodiedBench's needs its prompt files
   protocol: embrl_v0
   max_new_tokens: 24
 repro:

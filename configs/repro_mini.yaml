@@ -19,6 +19,9 @@ data:
   src: data/alfred/alfred_subset_train.jsonl
   render_observations: false
   sft_target: compact
+  protocol: embodiedbench
+  n_shot: 0
+  prompt_max_len: 3600  # EmbodiedBench's action list (", \naction id i: ...") is ~3,100 tokens of the tiny tokenizer (embrl's ~2,600)
   max_samples: 16  # RFT prompts: the extra trajectories' first steps, each visited about 7 times in 30 steps
 rollout:
   backend: hf
@@ -68,9 +71,15 @@ sft:
   eval_fraction: 0.0
   group_by_prompt: true
 eval:
-  # the miniature models learn embrl's SFT prompt and action ids; EmbodiedBench's needs its prompt files
-  protocol: embrl_v0
+  # EmbodiedBench's protocol, and the models train on it (data.protocol): its per-scene ids and numbering, and its
+  # prompt from the files beside repro.eval_splits (not shipped; the Makefile falls back to embrl_v0 without them).
+  # No in-context examples (EB-ALFRED uses 10): they would make every SFT and RFT prompt about 2.5x longer on 2 cores
+  protocol: embodiedbench
+  n_shot: 0
   max_new_tokens: 256
+  # a subset's 10 episodes in one batch: under EmbodiedBench's protocol an unreadable plan is asked again (up to the
+  # 10-invalid limit), so a weak model makes up to 10 planner calls per episode
+  batch_size: 60
 logging:
   progress_bar: false
 checkpoint:

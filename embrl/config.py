@@ -80,6 +80,14 @@ class DataConfig:
     # `embrl data sft-expert`: extra rows per trajectory that replan mid-task (history of expert steps, then a failed
     # action and its feedback, as the evaluation shows them); 0 = first planning step only
     sft_replan_rows: int = 0
+    # the episodes rows are rendered from, as `embrl eval` builds them under eval.protocol: embrl_v0 | embodiedbench
+    # (EmbodiedBench's per-scene action ids and instance numbering); a model is evaluated under the protocol it
+    # trained on
+    protocol: str = "embrl_v0"
+    # with protocol=embodiedbench: the folder of EmbodiedBench's prompt files (not shipped); SFT rows and eb_alfred
+    # RFT prompts are then EmbodiedBench's prompt as `embrl eval` shows it. null: embrl's eb_alfred template
+    prompt_dir: Optional[str] = None
+    n_shot: int = 0  # in-context examples in those prompts (eval.n_shot must match for the evaluation to be the same)
 
 
 @dataclass
@@ -267,6 +275,9 @@ class EvalConfig:
     prompt_dir: Optional[str] = None
     n_shot: int = 10  # in-context examples in the prompt (long_horizon takes its own file's)
     guided_json: bool = False  # decode under EmbodiedBench's plan JSON schema (hf engine, xgrammar)
+    # episodes planned together: one batched generate per round (the episodes of a batch run in lockstep; a CPU
+    # model's per-token cost hardly grows with the batch)
+    batch_size: int = 16
 
 
 @dataclass
@@ -392,7 +403,7 @@ RANGES: Dict[str, Range] = {
     "sft.warmup_ratio": RATIO, "sft.per_device_batch_size": POS, "sft.grad_accum_steps": POS, "sft.zero_stage": Range(0, 3),
     "sft.image_max_pixels": POS, "sft.eval_fraction": RATIO, "sft.seed": SEED, "sft.save_steps": POS, "sft.max_keep": NONNEG,
     "eval.max_episodes": POS, "eval.max_env_steps": POS, "eval.max_invalid_actions": NONNEG, "eval.max_new_tokens": POS,
-    "eval.temperature": NONNEG, "eval.seed": SEED, "eval.habitat_seed": SEED, "eval.n_shot": NONNEG,
+    "eval.temperature": NONNEG, "eval.seed": SEED, "eval.habitat_seed": SEED, "eval.n_shot": NONNEG, "eval.batch_size": POS, "data.n_shot": NONNEG,
     "repro.seeds": SEED, "repro.sft_trajectories": POS, "repro.extra_trajectories": POS,
     "repro.eval_episodes_per_subset": POS, "repro.warmup_epochs": NONNEG, "repro.warmup_learning_rate": LR,
     "repro.habitat_episodes_per_subset": POS,
@@ -447,6 +458,7 @@ _CHOICES = {
     "data.prompt_template": ("rft", "eb_alfred", "eb_habitat"),
     "data.overlong": ("drop", "truncate", "error"),
     "data.sft_target": ("annotated", "compact"),
+    "data.protocol": ("embrl_v0", "embodiedbench"),
     "rollout.backend": ("mock", "hf", "vllm"),
     "rollout.sync_backend": ("nccl", "ipc", "object_store"),
     "rollout.dispatch": ("balanced", "static"),
@@ -595,6 +607,17 @@ def under(path: str, root: str) -> bool:
     return p == r or p.startswith(r.rstrip(os.sep) + os.sep)
 
 
+def _check_data_protocol(d: DataConfig) -> None:
+    if d.prompt_dir is None:
+        return
+    if d.protocol != "embodiedbench":
+        raise ConfigError(f"'data.prompt_dir' ({d.prompt_dir}) renders EmbodiedBench's prompt: it needs 'data.protocol'=embodiedbench "
+                          f"(got {d.protocol})")
+    from embrl.evaluation.eb_prompts import load_prompt_files
+
+    load_prompt_files(d.prompt_dir, "data.prompt_dir")
+
+
 def _check_repro_habitat(cfg: EmbrlConfig) -> None:
     R = cfg.repro
     if R.habitat_src is None:
@@ -655,6 +678,7 @@ def validate(cfg: EmbrlConfig) -> None:
             raise ConfigError(f"config key '{key}' must be > 0 (got {value})")
     if cfg.eval.domain == "eb_habitat":
         _check_habitat(cfg.eval)
+    _check_data_protocol(cfg.data)
     if cfg.eval.n_shot < 0:
         raise ConfigError(f"config key 'eval.n_shot' must be >= 0 (got {cfg.eval.n_shot})")
     if r.max_steps is not None and r.max_steps <= 0:

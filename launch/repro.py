@@ -18,10 +18,13 @@ DOMAINS = {"eb_alfred": "EB-ALFRED = in-domain (seen)", "eb_habitat": "EB-Habita
 
 
 def _split_source(src: str, out_dir: str, n_sft: int, n_extra: int) -> Dict[str, str]:
-    """Alternate rows, so both parts hold every task type (the shipped subset is ordered by type)."""
+    """Alternate rows, so both parts hold every task type (the shipped subset is ordered by type); the extra part
+    is spread evenly over its half, so a few extra trajectories are not all of the first type."""
     with open(src) as f:
         rows = [line for line in f if line.strip()]
-    sft, extra = rows[0::2][:n_sft], rows[1::2][:n_extra]
+    sft, rest = rows[0::2][:n_sft], rows[1::2]
+    n = min(n_extra, len(rest))
+    extra = [rest[i * len(rest) // n] for i in range(n)] if n else []
     os.makedirs(out_dir, exist_ok=True)
     paths = {"sft": os.path.join(out_dir, "sft_trajectories.jsonl"), "extra": os.path.join(out_dir, "extra_trajectories.jsonl")}
     for key, part in (("sft", sft), ("extra", extra)):
@@ -36,6 +39,25 @@ def _no_habitat_in_training(paths: Dict[str, str], habitat_src) -> None:
         if habitat_src and path and under(path, habitat_src):
             raise ConfigError(f"the repro's {what} ({path}) is under 'repro.habitat_src' ({habitat_src}): no EB-Habitat data "
                               "may enter SFT or RFT")
+
+
+def _training_protocol(cfg: EmbrlConfig) -> EmbrlConfig:
+    """Every model is evaluated under the protocol it trained on: EmbodiedBench's ids and numbering and, with its
+    prompt files (the evaluation's), its prompt in the SFT rows and RFT prompts."""
+    d, e, R = cfg.data, cfg.eval, cfg.repro
+    if d.protocol != e.protocol:
+        raise ConfigError(f"'data.protocol' ({d.protocol}) and 'eval.protocol' ({e.protocol}) differ: the repro's models would be "
+                          "evaluated on other action ids and prompts than they trained on")
+    if e.protocol != "embodiedbench":
+        return cfg
+    if d.n_shot != e.n_shot:
+        raise ConfigError(f"'data.n_shot' ({d.n_shot}) and 'eval.n_shot' ({e.n_shot}) differ: the evaluation prompt would not be "
+                          "the one the models trained on")
+    if R.rft_action_space != "eb_alfred":
+        raise ConfigError("'eval.protocol'=embodiedbench trains RFT on the evaluation's per-scene ids: it needs "
+                          f"'repro.rft_action_space'=eb_alfred (got {R.rft_action_space})")
+    folder = d.prompt_dir or e.prompt_dir or os.path.dirname(os.path.abspath(R.eval_splits))
+    return _with(cfg, data__prompt_dir=folder)
 
 
 def _with(cfg: EmbrlConfig, **kv) -> EmbrlConfig:
@@ -109,6 +131,7 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
         from embrl.evaluation.runner import prompt_files
 
         prompt_files(_with(cfg, eval__splits=R.eval_splits))
+    cfg = _training_protocol(cfg)
     n_habitat = R.habitat_episodes_per_subset or R.eval_episodes_per_subset
     if R.habitat_src:  # its episodes are generated before anything trains
         from embrl.evaluation.tasks import load_habitat_tasks

@@ -21,11 +21,12 @@ from embrl.data.alfred import (
     step_image,
 )
 from embrl.errors import InputError
+from embrl.evaluation.eb_prompts import eb_prompt, training_prompt_files
 from embrl.filenames import safe_filename
 from embrl.prompts import check_length, eval_prompt, rft_prompt, user_message
 
 
-def _eb_alfred_steps(traj):
+def _eb_alfred_steps(traj, protocol: str = "embrl_v0"):
     """(expert EB-ALFRED actions, ALFRED step -> action span, the scene's action space), or None when the
     translated plan does not reach the goal."""
     from embrl.envs.episode import ExpertError, build_episode
@@ -33,7 +34,7 @@ def _eb_alfred_steps(traj):
     rec = {"task_dir": traj.task_dir, "trial": traj.trial, "task_type": traj.task_type, "pddl_params": traj.pddl_params,
            "scene": traj.scene, "anns": traj.anns, "high_pddl": traj.high_pddl}
     try:
-        ep = build_episode(rec)
+        ep = build_episode(rec, protocol=protocol)
     except (ExpertError, KeyError, ValueError, TypeError, AttributeError):  # the row's fields, not our code
         return None
     env = ep.make_env(max_steps=10_000, render=False)
@@ -66,6 +67,12 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
     d = cfg.data
     space = get_action_space(d.action_space, cfg.reward.action_map if d.action_space == "rft225" else None)
     count_tokens = _token_counter(tokenizer_path)
+    files = training_prompt_files(d)
+    if files is not None and (d.prompt_template != "eb_alfred" or d.action_space != "eb_alfred"):
+        from embrl.config import ConfigError
+
+        raise ConfigError("'data.prompt_dir' renders EB-ALFRED's prompt with its per-scene ids: RFT needs 'data.prompt_template'="
+                          f"eb_alfred and 'data.action_space'=eb_alfred (got {d.prompt_template}, {d.action_space})")
     report = ConversionReport()
     rows: List[dict] = []
     n_traj = 0
@@ -98,7 +105,7 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
             continue
         eb_steps = None
         if d.action_space == "eb_alfred":  # labels in the evaluation's vocabulary: the expert's EB-ALFRED actions
-            eb_steps = _eb_alfred_steps(traj)
+            eb_steps = _eb_alfred_steps(traj, d.protocol)
             if eb_steps is None:
                 report.skipped["expert_incomplete"] += 1
                 report.errors.append(f"{traj.source}: no EB-ALFRED expert plan reaches the goal")
@@ -142,7 +149,10 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
                     text = rft_prompt(instruction, history, space)
                 else:
                     done = [{"action_id": (eb_space or space).id_of(a), "action_name": a, "env_feedback": "Last action executed successfully."} for a in history]
-                    text = eval_prompt(d.prompt_template, instruction, eb_space or space, done)
+                    if files is not None:  # as `embrl eval` shows it under eval.protocol=embodiedbench
+                        text = eb_prompt(files.system_prompt, eb_space.actions, files.examples, instruction, done, image is not None, d.n_shot)
+                    else:
+                        text = eval_prompt(d.prompt_template, instruction, eb_space or space, done)
                 text, chk = check_length(text, count_tokens, d.prompt_max_len, d.overlong)
                 if not chk.kept:
                     length["dropped"] += 1

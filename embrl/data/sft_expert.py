@@ -19,6 +19,7 @@ from embrl.data.alfred import ConversionReport, read_trajectories
 from embrl.envs.episode import Episode, ExpertError, build_episode
 from embrl.envs.render import render_world
 from embrl.errors import InputError
+from embrl.evaluation.eb_prompts import eb_prompt, training_prompt_files
 from embrl.filenames import safe_filename
 from embrl.prompts import eval_prompt
 
@@ -94,13 +95,23 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
     os.makedirs(os.path.join(out_dir, "images"), exist_ok=True)
     rows, errors, counts = [], [], Counter()
     report = ConversionReport()  # unreadable rows, named by file and line
+    files = training_prompt_files(cfg.data)
+    if files is not None and examples:
+        raise InputError("the SFT rows take EmbodiedBench's in-context examples from 'data.prompt_dir' ('data.n_shot'); "
+                         "drop --examples")
+
+    def prompt_for(ep: Episode, space: ActionSpace, history=(), vision: bool = False) -> str:
+        if files is not None:  # what `embrl eval` shows under eval.protocol=embodiedbench, eval.n_shot=data.n_shot
+            return eb_prompt(files.system_prompt, space.actions, files.examples, ep.instruction, history, vision, cfg.data.n_shot)
+        return eval_prompt("eb_alfred", ep.instruction, space, history, examples=examples or ())
+
     for traj in tqdm(read_trajectories(src, report), desc="trajectories", disable=not progress, unit="traj"):
         rec = {"task_dir": traj.task_dir, "trial": traj.trial, "task_type": traj.task_type, "pddl_params": traj.pddl_params,
                "scene": traj.scene, "anns": traj.anns, "high_pddl": traj.high_pddl}
         anns = list(enumerate(traj.anns)) if cfg.data.annotation == "all" else list(enumerate(traj.anns))[:1]
         for ann_idx, ann in anns:
             try:
-                ep = build_episode(rec, annotation=ann_idx)
+                ep = build_episode(rec, annotation=ann_idx, protocol=cfg.data.protocol)
             except (ExpertError, KeyError, ValueError, TypeError, AttributeError) as e:  # the row's fields, not our code
                 errors.append(f"{traj.source}: cannot build its episode: {type(e).__name__}: {e}")
                 counts["skipped"] += 1
@@ -118,7 +129,7 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
                 if not os.path.exists(os.path.join(out_dir, image)):
                     render_world(env.world).save(os.path.join(out_dir, image))
                 images = [image]
-            prompt = eval_prompt("eb_alfred", ep.instruction, space, examples=examples or ())
+            prompt = prompt_for(ep, space, vision=bool(images))
             rows.append({
                 "messages": [{"role": "user", "content": "<image>" * len(images) + prompt},
                              {"role": "assistant", "content": expert_target(ep, space, ann.get("high_descs", []), env, style=cfg.data.sft_target)}],
@@ -136,7 +147,7 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
                 if images:  # the observation where the replanning happens
                     r_images = [os.path.join("images", f"{safe_filename(traj.trial)}_{ann_idx}_replan{k}.png")]
                     render_world(renv.world).save(os.path.join(out_dir, r_images[0]))
-                prompt = eval_prompt("eb_alfred", ep.instruction, space, history, examples=examples or ())
+                prompt = prompt_for(ep, space, history, vision=bool(r_images))
                 rows.append({
                     "messages": [{"role": "user", "content": "<image>" * len(r_images) + prompt},
                                  {"role": "assistant", "content": expert_target(ep, space, descs, renv, start=k, style=cfg.data.sft_target)}],

@@ -66,6 +66,7 @@ class SymbolicWorld:
         self.place: Optional[str] = None  # the fixed entity the robot stands at
         self.focus: Optional[str] = None  # the entity it found last (the receptacle `put down` targets)
         self.holding: Optional[str] = None
+        self.put_counts: Dict[str, int] = {}  # EmbodiedBench's put_count_dict: put attempts per receptacle this episode
 
     # ------------------------------------------------------------------ queries
     def ent(self, name: str) -> Entity:
@@ -197,11 +198,16 @@ class SymbolicWorld:
         if self.focus is None:  # nothing found since the last other action: EmbodiedBench drops the object
             return self._do_drop()
         target = self.ent(self.focus)
+        self.put_counts[target.name] = self.put_counts.get(target.name, 0) + 1
         fails = (not target.is_receptacle or self._in_held(target) or not self.is_close(target.name)
                  or (target.openable and not target.is_open))
         if fails:
-            raise InvalidAction(f"Putting the object on {target.name} failed. First check whether the receptacle is open or not. "
-                                "Also try other instances of the receptacle")
+            msg = (f"Putting the object on {target.name} failed. First check whether the receptacle is open or not. "
+                   "Also try other instances of the receptacle")
+            if self.put_counts[target.name] >= 3:  # the third attempt on one receptacle drops the object (still invalid)
+                self._do_drop()
+                msg += ". The robot dropped the object instead."
+            raise InvalidAction(msg)
         self.ent(self.holding).parent = target.name
         self.holding = None
         return OK

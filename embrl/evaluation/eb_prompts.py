@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import os
 from dataclasses import dataclass
-from typing import List, Sequence
+from typing import List, Optional, Sequence
 
 SYSTEM_PROMPT = "eb_alfred_system_prompt.txt"
 EXAMPLES = "eb_alfred_examples.json"
@@ -63,6 +63,13 @@ def load_prompt_files(folder: str, key: str = "eval.prompt_dir") -> PromptFiles:
             raise ConfigError(f"{need(name)}: expected a JSON list of example strings")
         lists.append(data)
     return PromptFiles(system, lists[0], lists[1])
+
+
+def training_prompt_files(d) -> Optional[PromptFiles]:
+    """The prompt files SFT and RFT rows are rendered with (`data.prompt_dir`, under data.protocol=embodiedbench)."""
+    if d.protocol != "embodiedbench" or not d.prompt_dir:
+        return None
+    return load_prompt_files(d.prompt_dir, "data.prompt_dir")
 
 
 def action_list(actions: Sequence[str]) -> str:

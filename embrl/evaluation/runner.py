@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 import os
 from collections import Counter
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Optional
 
 from embrl.envs.episode import ExpertError, build_episode
 from embrl.evaluation.eb_prompts import PLAN_SCHEMA, PromptFiles, eb_prompt, load_prompt_files
@@ -69,7 +69,7 @@ def _eb_prompt_fn(files: PromptFiles, n_shot: int):
     return build
 
 
-def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: int = 16) -> Dict[str, Any]:
+def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: Optional[int] = None) -> Dict[str, Any]:
     e = cfg.eval
     habitat = e.domain == "eb_habitat"
     tasks = [] if habitat else load_tasks(e.src, e.splits, list(e.subsets), e.max_episodes)
@@ -104,6 +104,7 @@ def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: int = 
             env = ep.make_env(e.max_env_steps, e.max_invalid_actions, render=with_image)
             states.append(EpisodeState(f"{name}/{i}", name, ep, env, image_dir, examples, with_image, template="eb_habitat",
                                        protocol=e.protocol))
+    batch_size = batch_size or e.batch_size
     for i in range(0, len(states), batch_size):
         run_protocol(states[i: i + batch_size], policy)
     records += [episode_record(s) for s in states]

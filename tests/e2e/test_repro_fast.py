@@ -59,6 +59,10 @@ def test_repro_mini_fast_variant(tmp_path):
     assert sum(r["train/format_rewards"] for r in rft[-5:]) > sum(r["train/format_rewards"] for r in rft[:5])
 
 
+# EmbodiedBench's prompt files are not shipped: these runs train and evaluate under embrl_v0
+V0 = ["eval.protocol=embrl_v0", "data.protocol=embrl_v0"]
+
+
 def test_repro_from_a_pretrained_sft_shares_it_across_seeds(tmp_path):
     """repro.sft_model: no base/SFT is trained; the shared models are evaluated once (greedy, same episodes), the
     per-seed stages twice, and SFT->SFT / SFT->RFT use the trajectories in repro.extra_src."""
@@ -71,7 +75,7 @@ def test_repro_from_a_pretrained_sft_shares_it_across_seeds(tmp_path):
     base = build_tiny_model("qwen2", str(tmp_path / "base"), cfg.model.tiny, corpus_src=os.path.join(ROOT, cfg.data.src))
     out = tmp_path / "repro"
     env = dict(os.environ, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", DS_ACCELERATOR="cpu")
-    p = subprocess.run([sys.executable, "-m", "launch.cli", "repro", "mini", f"repro.out_dir={out}", "repro.seeds=[0,1]", f"repro.base_model={base}",
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "repro", "mini", f"repro.out_dir={out}", *V0, "repro.seeds=[0,1]", f"repro.base_model={base}",
                         f"repro.sft_model={base}", "repro.extra_src=data/alfred/alfred_subset_train.jsonl", "repro.extra_trajectories=3",
                         "sft.num_train_epochs=1", "sft.per_device_batch_size=2", "rft.max_steps=1", "rft.rollout_batch_size=2",
                         "rft.train_batch_size=8", "rollout.generate_max_len=16", "repro.eval_episodes_per_subset=1", "eval.max_new_tokens=16",
@@ -114,7 +118,7 @@ def test_a_seed_whose_filter_starves_is_reported_and_the_others_go_on(tmp_path):
     base = build_tiny_model("qwen2", str(tmp_path / "base"), cfg.model.tiny, corpus_src=os.path.join(ROOT, cfg.data.src))
     out = tmp_path / "repro"
     env = dict(os.environ, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", DS_ACCELERATOR="cpu")
-    p = subprocess.run([sys.executable, "-m", "launch.cli", "repro", "mini", f"repro.out_dir={out}", "repro.seeds=[0]", f"repro.base_model={base}",
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "repro", "mini", f"repro.out_dir={out}", *V0, "repro.seeds=[0]", f"repro.base_model={base}",
                         f"repro.sft_model={base}", "repro.extra_trajectories=2", "sft.num_train_epochs=1", "rft.max_steps=2",
                         "rft.max_generation_rounds=2", "rollout.generate_max_len=16", "repro.eval_episodes_per_subset=1", "eval.max_new_tokens=16"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)

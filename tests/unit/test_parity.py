@@ -269,6 +269,30 @@ def test_parity_put_down_goes_to_the_last_find_or_drops():
     assert world.ent("Apple").parent == "Fridge"
 
 
+def test_parity_third_failed_put_on_one_receptacle_drops_the_object():
+    """thor_connector.py's put_count_dict: every put down on a receptacle counts; from the third, a failed one drops
+    the object (the action still fails)."""
+    world = _world("embodiedbench")
+    world.act("find a Apple")
+    world.act("pick up the Apple")
+    world.act("find a Fridge")  # closed: every put fails
+    for attempt in (1, 2):
+        with pytest.raises(InvalidAction) as e:
+            world.act("put down the object in hand")
+        assert "dropped" not in str(e.value) and world.holding == "Apple", attempt
+    with pytest.raises(InvalidAction) as e:
+        world.act("put down the object in hand")
+    assert str(e.value).endswith("Also try other instances of the receptacle. The robot dropped the object instead.")
+    assert world.holding is None and world.ent("Apple").parent == "Floor"
+    # the count is per receptacle and per episode: after opening, a put on the Fridge is a fourth attempt that succeeds
+    world.act("find a Apple")
+    world.act("pick up the Apple")
+    world.act("find a Fridge")
+    world.act("open the Fridge")
+    assert world.act("put down the object in hand") == "Last action executed successfully."
+    assert world.ent("Apple").parent == "Fridge" and world.put_counts["Fridge"] == 4
+
+
 @pytest.mark.parametrize("actions, v0, eb", [
     (["find a Sofa"], "Cannot find Sofa: there is no Sofa", "Cannot find Sofa. This object may not exist in this scene. Try to explore other instances instead."),
     (["pick up the Knife"], "not near", "Cannot find Knife to pick up. Find the object before picking up it"),
@@ -329,3 +353,79 @@ def test_parity_first_id_out_of_range_is_an_invalid_action_without_a_step(tmp_pa
         assert o["trajectory"][0]["success"] is False  # v0: the name was tried as an action: one step spent
         assert r["num_invalid_actions"] == 1 and r["planner_output_error"] == 0 and r["task_success"] == 1.0
         assert r["num_steps"] == o["num_steps"] - 1 and r["trajectory"][0]["success"]
+
+
+# ---------------------------------------------------------------------------------------------- training on the protocol
+
+
+class _Capture:
+    """A model policy that records the prompt of each first call and ends the episode (empty plan)."""
+
+    name = "model"
+
+    def __init__(self):
+        self.prompts = {}
+
+    def plan(self, states):
+        for st in states:
+            msg = json.loads(st.message())
+            self.prompts.setdefault(st.episode.uid, msg[0]["content"][-1]["text"])
+        return [json.dumps({"executable_plan": []}) for _ in states]
+
+
+def test_parity_training_rows_are_what_the_evaluation_shows_under_embodiedbench(tmp_path):
+    """data.protocol=embodiedbench + data.prompt_dir: SFT rows and eb_alfred RFT prompts are EmbodiedBench's prompt with
+    its per-scene ids, character for character the first prompt `embrl eval` sends a text-only model."""
+    from embrl.data.rft_dataset import build_rft_samples
+    from embrl.data.sft_expert import build_sft_rows
+    from tests.unit.test_eval import write_prompt_files
+
+    p = write_prompt_files(tmp_path / "p", examples=[f"Human instruction: ex{i}.\nOutput: {{}}" for i in range(4)])
+    with open(SUBSET_VALID) as f:
+        lines = [line for line in f if line.strip()][:6]
+    src = tmp_path / "six.jsonl"
+    src.write_text("".join(lines))
+    over = ["data.protocol=embodiedbench", f"data.prompt_dir={p}", "data.n_shot=2", "data.render_observations=false"]
+    cfg = load_config(None, over + ["data.sft_replan_rows=1"])
+    rows, stats = build_sft_rows(str(src), str(tmp_path / "sft"), cfg, progress=False)
+    firsts = {r["task_id"]: r for r in rows if "replan_from" not in r}
+    assert len(firsts) >= 5 and stats["replan_rows"] >= 4
+    cap = _Capture()
+    evaluate(load_config(None, [f"eval.src={src}", f"eval.out={tmp_path}/eval", f"eval.prompt_dir={p}", "eval.n_shot=2"]), policy=cap)
+    from embrl.evaluation.tasks import _records
+
+    recs, moved = _records(str(src)), 0
+    for uid, row in firsts.items():
+        assert row["messages"][0]["content"] == cap.prompts[uid]
+        assert row["messages"][0]["content"].count("## Task Execution Example ") == 2
+        # the target's ids are EmbodiedBench's for this scene: the eval's env reads them as the expert's actions
+        space = build_episode(recs[uid], protocol="embodiedbench").make_env(render=False).action_space
+        plan = json.loads(row["messages"][1]["content"])["executable_plan"]
+        assert [space.name_of(it["action_id"]) for it in plan] == [it["action_name"] for it in plan], uid
+        old = [r for r in build_sft_rows(str(src), str(tmp_path / "v0"), load_config(None, ["data.render_observations=false"]),
+                                         progress=False)[0] if r["task_id"] == uid][0]
+        moved += json.loads(old["messages"][1]["content"])["executable_plan"] != plan
+    assert moved >= 1  # embrl_v0's ids differ from EmbodiedBench's in some of these scenes
+    replans = [r for r in rows if "replan_from" in r]
+    assert all("\n\n The action history:\nStep 0, action id " in r["messages"][0]["content"] for r in replans)
+    rcfg = load_config(None, over + ["data.action_space=eb_alfred", "data.prompt_template=eb_alfred"])
+    samples, _ = build_rft_samples(str(src), rcfg, progress=False)
+    first_steps = [s for s in samples if s["step"] == 0]
+    assert first_steps and all(json.loads(s["message"])[0]["content"][-1]["text"] == cap.prompts[s["task_id"]] for s in first_steps)
+
+
+def test_training_protocol_config_errors_name_the_key(tmp_path):
+    from embrl.config import ConfigError
+    from embrl.data.rft_dataset import build_rft_samples
+    from tests.unit.test_eval import write_prompt_files
+
+    p = write_prompt_files(tmp_path / "p")
+    with pytest.raises(ConfigError, match="'data.prompt_dir'.*'data.protocol'=embodiedbench"):
+        load_config(None, [f"data.prompt_dir={p}"])
+    with pytest.raises(ConfigError, match="'data.prompt_dir'.*no eb_alfred_system_prompt.txt"):
+        load_config(None, ["data.protocol=embodiedbench", f"data.prompt_dir={tmp_path}"])
+    with pytest.raises(ConfigError, match="data.protocol"):
+        load_config(None, ["data.protocol=ebench"])
+    cfg = load_config(None, ["data.protocol=embodiedbench", f"data.prompt_dir={p}"])  # prompt_template rft
+    with pytest.raises(ConfigError, match="'data.prompt_template'=eb_alfred"):
+        build_rft_samples(SUBSET_VALID, cfg, progress=False)

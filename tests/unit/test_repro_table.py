@@ -8,6 +8,8 @@ import pytest
 
 from launch.repro import aggregate, markdown
 
+CONFIG = os.path.join(os.path.dirname(__file__), "..", "..", "configs", "repro_mini.yaml")
+
 
 def _summ(success, progress, episodes=4, errors=1, fmt=0.4):
     return {"episodes": episodes, "success_rate": success, "progress_rate": progress, "env_steps": 5.0, "planner_output_errors": errors,
@@ -167,3 +169,35 @@ def test_reuse_keeps_a_finished_habitat_evaluation(tmp_path, monkeypatch):
     assert len(seen) == 1 and again == res
     repro._evaluate_once(cfg, again, "sft", "m", 1, True, str(tmp_path / "seed1" / "eval_habitat" / "sft"), kv)
     assert len(seen) == 1 and again["sft"][1] is again["sft"][0]
+
+
+def test_extra_trajectories_spread_over_the_task_types(tmp_path):
+    """The shipped subset is ordered by task type: the first 6 of the alternate half were all look_at_obj_in_light,
+    so SFT->RFT learned one task; spread evenly, the extra part holds several types."""
+    import launch.repro as repro
+
+    src = os.path.join(os.path.dirname(__file__), "..", "..", "data", "alfred", "alfred_subset_train.jsonl")
+    paths = repro._split_source(src, str(tmp_path), 140, 6)
+    types = [json.loads(x)["task_type"] for x in open(paths["extra"])]
+    sft = {json.loads(x)["task_id"] for x in open(paths["sft"])}
+    assert len(types) == 6 and len(set(types)) >= 5, types
+    assert not sft & {json.loads(x)["task_id"] for x in open(paths["extra"])}
+
+
+def test_the_repro_trains_on_the_protocol_it_evaluates(tmp_path):
+    import launch.repro as repro
+    from embrl.config import ConfigError, load_config
+    from tests.unit.test_eval import write_prompt_files
+
+    folder = write_prompt_files(tmp_path / "eb")
+    splits = os.path.join(folder, "eb_alfred_splits.json")
+    cfg = repro._training_protocol(load_config(CONFIG, [f"repro.eval_splits={splits}"]))
+    assert cfg.data.protocol == cfg.eval.protocol == "embodiedbench" and cfg.data.prompt_dir == folder
+    assert cfg.data.n_shot == cfg.eval.n_shot == 0
+    for over, match in ((["data.protocol=embrl_v0"], "'data.protocol' \\(embrl_v0\\) and 'eval.protocol' \\(embodiedbench\\) differ"),
+                        (["data.n_shot=2"], "'data.n_shot' \\(2\\) and 'eval.n_shot' \\(0\\) differ"),
+                        (["repro.rft_action_space=rft225"], "'repro.rft_action_space'=eb_alfred")):
+        with pytest.raises(ConfigError, match=match):
+            repro._training_protocol(load_config(CONFIG, [f"repro.eval_splits={splits}", *over]))
+    v0 = load_config(CONFIG, ["eval.protocol=embrl_v0", "data.protocol=embrl_v0"])
+    assert repro._training_protocol(v0).data.prompt_dir is None
