@@ -8,6 +8,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import ray
 
+from embrl.learner.batching import trained_tokens
 from embrl.rollout.types import Sample
 
 
@@ -224,7 +225,7 @@ class LearnerGroup:
         shards = self.shard(samples)
         lent = [r >= len(samples) for r in range(self.world_size)]
         n_mb = self._num_micro(shards, micro_batch_size)
-        num_tokens = sum(len(s.response_ids) for s in samples)
+        num_tokens = sum(trained_tokens(s) for s in samples)  # token-mean's global denominator
         refs = [rank.train_round.remote([samples[i] for i in idx], [old[i] for i in idx], [ref[i] for i in idx] if ref is not None else None,
                                         len(samples), num_tokens, n_mb, lent[r]) for r, (rank, idx) in enumerate(zip(self.ranks, shards))]
         return combine_ranks(self._get(refs))

@@ -185,6 +185,12 @@ class RewardConfig:
     accuracy_curve: str = "progressive"  # progressive | linear
     action_map: Optional[str] = None  # path; None = the packaged 225-action map
     reward_file: Optional[str] = None  # a Python file with reward_func(queries, prompts, labels)
+    # offline (the paper's: each per-step prompt scored against the expert's remaining actions) | online (whole
+    # episodes in the environment, "Online multi-turn RFT" in the README): reward = task success
+    # + progress_weight x goal-condition progress + turn_format_weight x the mean per-turn format reward
+    mode: str = "offline"
+    progress_weight: float = 0.0
+    turn_format_weight: float = 0.0
 
 
 @dataclass
@@ -194,6 +200,21 @@ class FilterConfig:
     lower: float = 0.1
     upper: float = 0.9
     skip_rounds: int = 0  # >0: a prompt whose group was dropped is not re-sent for this many episodes (0 = the paper)
+
+
+@dataclass
+class OnlineConfig:
+    """reward.mode=online: environment workers (Ray actors) that hold symbolic EB-ALFRED episodes and run whole
+    episodes against the engines: plan, execute until an action fails, feedback, replan, up to the limits."""
+
+    num_env_workers: int = 2  # episode groups in flight at once
+    env_num_cpus: float = 0.25  # CPU per environment worker actor
+    src: Optional[str] = None  # ALFRED trajectories the episodes come from; null: data.src
+    max_tasks: Optional[int] = None  # the first N buildable trajectories (null: all)
+    protocol: str = "embodiedbench"  # embodiedbench | embrl_v0 (the evaluation's readings, embrl/evaluation/protocol.py)
+    max_env_steps: int = 30  # EmbodiedBench's limits
+    max_invalid_actions: int = 10
+    max_planner_steps: int = 30  # embrl_v0 only: EmbodiedBench's protocol ends on the step and invalid-action limits
 
 
 @dataclass
@@ -316,6 +337,7 @@ class EmbrlConfig:
     rft: RFTConfig = field(default_factory=RFTConfig)
     reward: RewardConfig = field(default_factory=RewardConfig)
     filter: FilterConfig = field(default_factory=FilterConfig)
+    online: OnlineConfig = field(default_factory=OnlineConfig)
     logging: LoggingConfig = field(default_factory=LoggingConfig)
     checkpoint: CheckpointConfig = field(default_factory=CheckpointConfig)
     sft: SFTConfig = field(default_factory=SFTConfig)
@@ -385,6 +407,9 @@ RANGES: Dict[str, Range] = {
     "rft.init_kl_coef": NONNEG, "rft.max_generation_rounds": POS, "rft.max_staleness": NONNEG,
     "rft.tis_cap": Range(0, lo_open=True), "rft.seed": SEED,
     "reward.format_weights": Range(0, 0.5), "reward.single_step_penalty": Range(0, 1),
+    "reward.progress_weight": Range(0, 1), "reward.turn_format_weight": Range(0, 2),
+    "online.num_env_workers": POS, "online.env_num_cpus": Range(0, lo_open=True), "online.max_tasks": POS,
+    "online.max_env_steps": POS, "online.max_invalid_actions": POS, "online.max_planner_steps": POS,
     "filter.lower": FRACTION, "filter.upper": FRACTION, "filter.skip_rounds": NONNEG,
     "logging.log_every": POS,
     "checkpoint.save_steps": POS, "checkpoint.max_keep": NONNEG,
@@ -457,6 +482,8 @@ _CHOICES = {
     "rft.loss_agg": ("seq-mean-token-mean", "token-mean"),
     "rft.importance_correction": ("none", "tis"),
     "reward.accuracy_curve": ("progressive", "linear"),
+    "reward.mode": ("offline", "online"),
+    "online.protocol": ("embodiedbench", "embrl_v0"),
     "filter.metric": ("full_match_fraction", "mean_accuracy"),
     "sft.overlong": ("truncate", "drop"),
     "sft.lr_scheduler": ("constant", "cosine"),
@@ -617,6 +644,18 @@ def _check_repro_habitat(cfg: EmbrlConfig) -> None:
                               "enter SFT or RFT")
 
 
+def _check_online(cfg: EmbrlConfig) -> None:
+    src = cfg.online.src or cfg.data.src
+    if not os.path.exists(src):
+        raise ConfigError(f"'reward.mode'=online runs episodes of the ALFRED trajectories in 'online.src' (null: 'data.src'); "
+                          f"not found: {src}")
+    if cfg.reward.reward_file:
+        raise ConfigError("'reward.reward_file' scores single responses (the offline reward); with 'reward.mode'=online the "
+                          "episode's outcome is the reward: unset one of them")
+    if cfg.rft.async_rollout:
+        raise ConfigError("'reward.mode'=online runs with 'rft.async_rollout'=false (not yet supported together)")
+
+
 def validate(cfg: EmbrlConfig) -> None:
     """Ranges, then cross-field rules; each error names the keys involved."""
     check_ranges(cfg)
@@ -731,6 +770,8 @@ def validate(cfg: EmbrlConfig) -> None:
     if cfg.reward.reward_file and not os.path.isfile(cfg.reward.reward_file):
         raise ConfigError(f"'reward.reward_file' file not found: {cfg.reward.reward_file}")
 
+    if cfg.reward.mode == "online":
+        _check_online(cfg)
     if cfg.learner.backend == "deepspeed" and cfg.learner.zero_stage not in (0, 1, 2, 3):
         raise ConfigError(f"'learner.zero_stage' must be 0..3 (got {cfg.learner.zero_stage})")
     if cfg.sft.zero_stage not in (0, 1, 2, 3):

@@ -45,15 +45,31 @@ class GroupScorer:
         self.user_fn = load_reward_file(cfg.reward.reward_file) if cfg.reward.reward_file else None
         self.filter = cfg.filter
         self.estimator = cfg.rft.advantage_estimator
+        self.mode = cfg.reward.mode
+        self.online_weights = (cfg.reward.progress_weight, cfg.reward.turn_format_weight)
+
+    def _score_online(self, g: Group, reasons: Counter) -> None:
+        """An episode's outcome is its reward; accuracy_reward holds the success, so the filter drops groups whose
+        episodes all succeeded or all failed, as it drops all-right or all-wrong groups offline."""
+        from embrl.online import online_reward
+
+        for s in g.samples:
+            if not s.episode:
+                raise ValueError(f"'reward.mode'=online: sample {s.uid}#{s.index} carries no episode outcome (an offline sample?)")
+            s.reward, s.accuracy_reward, s.format_reward = online_reward(s.episode, *self.online_weights)
+            s.reason = "success" if s.accuracy_reward else "failure"
+            reasons[s.reason] += 1
 
     def process(self, groups: List[Group]) -> ScoredBatch:
         out = ScoredBatch([], [])
         for g in groups:
             g.policy_version  # raises if the group mixes versions
-            for s in g.samples:
+            for s in (g.samples if self.mode == "offline" else ()):
                 sc = score_response(s.response_text, s.label, self.action_map, self.rules)
                 s.format_reward, s.accuracy_reward, s.reward, s.reason = sc.format_reward, sc.accuracy_reward, sc.reward, sc.reason
                 out.reasons[sc.reason] += 1
+            if self.mode == "online":
+                self._score_online(g, out.reasons)
             if self.user_fn is not None:
                 res = call_reward_func(self.user_fn, [s.response_text for s in g.samples], [g.uid] * len(g.samples), [s.label for s in g.samples])
                 for s, r in zip(g.samples, res["rewards"]):

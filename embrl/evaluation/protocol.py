@@ -139,20 +139,26 @@ def run_protocol(states: List[EpisodeState], policy: Any, max_planner_steps: int
             return
         outputs = policy.plan(live)
         for st, text in zip(live, outputs):
-            st.planner_steps += 1
-            st.outputs.append(text)
-            st.format_rewards.append(score_response(text, [], st.env.action_space.as_map(), _RULES).format_reward)
-            if st.protocol == "embodiedbench":
-                _step_embodiedbench(st, text)
-                continue
-            actions = plan_actions(text, st.env.action_space)
-            if not actions:
-                st.planner_output_error += 1
-                st.done = True  # an empty plan ends the episode
-                continue
-            execute_plan(st, actions)
-            if st.planner_steps >= max_planner_steps:
-                st.done = True
+            step_once(st, text, max_planner_steps)
+
+
+def step_once(st: EpisodeState, text: str, max_planner_steps: int = 30) -> None:
+    """One planner output applied to one episode (evaluation and online RFT share it): its format reward, then the
+    plan executed until an action fails or the episode ends."""
+    st.planner_steps += 1
+    st.outputs.append(text)
+    st.format_rewards.append(score_response(text, [], st.env.action_space.as_map(), _RULES).format_reward)
+    if st.protocol == "embodiedbench":
+        _step_embodiedbench(st, text)
+        return
+    actions = plan_actions(text, st.env.action_space)
+    if not actions:
+        st.planner_output_error += 1
+        st.done = True  # an empty plan ends the episode
+        return
+    execute_plan(st, actions)
+    if st.planner_steps >= max_planner_steps:
+        st.done = True
 
 
 def episode_record(st: EpisodeState) -> Dict[str, Any]:

@@ -35,7 +35,12 @@ def collate(samples: Sequence[Sample], proc: Any, pad_id: int, keep_mask: bool =
         input_ids[i, : len(ids)] = torch.tensor(ids)
         attention[i, : len(ids)] = 1
         p, r = len(s.prompt_ids), len(s.response_ids)
-        mask[i, p - 1: p - 1 + r] = True
+        if s.loss_mask is None:
+            mask[i, p - 1: p - 1 + r] = True
+        else:  # a multi-turn trajectory: the environment's feedback tokens carry no gradient
+            if len(s.loss_mask) != r:
+                raise ValueError(f"sample {s.uid}#{s.index}: loss_mask has {len(s.loss_mask)} entries for {r} response tokens")
+            mask[i, p - 1: p - 1 + r] = torch.tensor(s.loss_mask, dtype=torch.bool)
     batch = {"input_ids": input_ids, "attention_mask": attention, "response_mask": mask}
     if not keep_mask:
         drop_right_padding_mask(batch)
@@ -46,6 +51,11 @@ def collate(samples: Sequence[Sample], proc: Any, pad_id: int, keep_mask: bool =
         pv, grid = proc.images(images)
         batch["pixel_values"], batch["image_grid_thw"] = pv, grid
     return batch
+
+
+def trained_tokens(s: Sample) -> int:
+    """Response tokens that carry gradient: all of a single-turn response, the planner turns of a trajectory."""
+    return len(s.response_ids) if s.loss_mask is None else int(sum(s.loss_mask))
 
 
 def micro_batches(items: List[Any], size: int) -> List[List[Any]]:

@@ -57,11 +57,15 @@ class HFBackend(WeightReceiver, SleepState):
     @torch.no_grad()
     def generate(self, requests: List[PromptRequest], params: SamplingParams, engine_id: int) -> List[Group]:
         self._check_awake()
-        if params.temperature == 0 and not isinstance(self.proc, VLProcessor) and len(requests) > 1:
+        if params.temperature == 0 and not isinstance(self.proc, VLProcessor) and len(requests) > 1 and all(r.prompt_ids is None for r in requests):
             return self._generate_greedy_batch(requests, params, engine_id)
         groups = []
         for req in requests:
-            inputs = {k: v.to(self.device) for k, v in prompt_inputs(self.proc, req.message).items()}
+            if req.prompt_ids is not None:  # an online turn: its exact token context (text only)
+                ids = torch.tensor([req.prompt_ids], dtype=torch.long)
+                inputs = {"input_ids": ids.to(self.device), "attention_mask": torch.ones_like(ids).to(self.device)}
+            else:
+                inputs = {k: v.to(self.device) for k, v in prompt_inputs(self.proc, req.message).items()}
             torch.manual_seed(req.seed)  # the request's seed alone decides its samples
             sample = params.temperature > 0
             n = req.n if sample else 1  # greedy: one decode, copied to the group's n samples below

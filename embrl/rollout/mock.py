@@ -9,7 +9,7 @@ import random
 import time
 from typing import Any, Dict, List
 
-from embrl.actions import rft225
+from embrl.actions import ActionSpace, rft225
 from embrl.rollout.receiver import SleepState, WeightReceiver
 from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams, tensor_checksum
 
@@ -42,25 +42,26 @@ class MockBackend(WeightReceiver, SleepState):
         self._weights: Dict[str, Any] = {}
         self.calls = 0
 
-    def _plan(self, label: List[str], acc: float, rng: random.Random) -> List[dict]:
+    def _plan(self, label: List[str], acc: float, rng: random.Random, space=None) -> List[dict]:
+        space = space or self.space
         plan, on_track = [], True
         for gold in label:
             if on_track and rng.random() < acc:
                 name = gold
             else:
                 on_track = False
-                name = self.space.actions[rng.randrange(len(self.space))]
-            plan.append({"action_id": self.space.id_of(name) if name in self.space else 0, "action_name": name})
+                name = space.actions[rng.randrange(len(space))]
+            plan.append({"action_id": space.id_of(name) if name in space else 0, "action_name": name})
         return plan
 
-    def _response(self, label: List[str], acc: float, rng: random.Random) -> str:
+    def _response(self, label: List[str], acc: float, rng: random.Random, space=None) -> str:
         if rng.random() < self.cfg.format_error_rate:
             return '{"reasoning_and_reflection": "I will'
         obj = {
             "reasoning_and_reflection": "The remaining steps follow from the history.",
             "visual_state_description": "A room.",
             "language_plan": "Carry on with the task.",
-            "executable_plan": self._plan(label, acc, rng),
+            "executable_plan": self._plan(label, acc, rng, space),
         }
         return json.dumps(obj)
 
@@ -76,10 +77,12 @@ class MockBackend(WeightReceiver, SleepState):
         for req in requests:
             rng = random.Random(req.seed)
             acc = prompt_accuracy(req.uid, self.cfg.accuracy, self.cfg.per_prompt_spread, self.cfg.learn_rate, self.version)
-            prompt_ids = self._encode(text_prompt(req.message))[-self.prompt_tokens:]
+            # an online turn brings its exact context and the episode's own action list (ids differ per scene)
+            prompt_ids = list(req.prompt_ids) if req.prompt_ids is not None else self._encode(text_prompt(req.message))[-self.prompt_tokens:]
+            space = ActionSpace("episode", list(req.action_space)) if req.action_space else None
             samples = []
             for i in range(req.n):
-                text = self._response(req.label, acc, rng)
+                text = self._response(req.label, acc, rng, space)
                 ids = self._encode(text)[: params.max_new_tokens]
                 tokens += len(ids)
                 samples.append(Sample(req.key, req.uid, i, prompt_ids, ids, text, [-1.0] * len(ids), self.version, engine_id, list(req.label), []))

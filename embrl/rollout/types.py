@@ -17,6 +17,10 @@ class PromptRequest:
     label: List[str]
     n: int
     seed: int
+    # online multi-turn rollouts (embrl/online.py): the exact token context to continue (prompt, earlier turns and
+    # the environment's feedback), so the learner later scores the very tokens the engine conditioned on
+    prompt_ids: Optional[List[int]] = None
+    action_space: Optional[List[str]] = None  # the episode's actions, for engines that script plans (the mock)
 
     @property
     def images(self) -> List[str]:
@@ -50,6 +54,10 @@ class Sample:
     accuracy_reward: float = 0.0
     reason: str = ""
     advantage: float = 0.0
+    # a multi-turn trajectory (embrl/multiturn.py): 1 on planner tokens (trained), 0 on environment feedback; None =
+    # every response token is trained (the single-turn path)
+    loss_mask: Optional[List[int]] = None
+    episode: Optional[Dict[str, Any]] = None  # online rollouts: success, progress, per-turn format rewards, steps
 
 
 @dataclass
