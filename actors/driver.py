@@ -28,6 +28,7 @@ from embrl.config import EmbrlConfig, to_dict
 from embrl.data.feeder import PromptFeeder
 from embrl.learner.weight_sync import check_synced, fingerprint, ipc_owner
 from embrl.metrics import MetricsLogger, mean
+from embrl.multiturn import trained_values
 from embrl.rollout.types import Group, PromptRequest
 
 
@@ -43,7 +44,7 @@ def prepare_inputs(cfg: EmbrlConfig) -> str:
     from embrl.models.tiny import ensure_model
 
     model_path = ensure_model(cfg)
-    if not os.path.isdir(os.path.join(cfg.data.dataset_dir, "hf")):
+    if cfg.reward.mode == "offline" and not os.path.isdir(os.path.join(cfg.data.dataset_dir, "hf")):
         if not cfg.data.build_if_missing:
             raise FileNotFoundError(f"'data.dataset_dir' {cfg.data.dataset_dir} holds no dataset; run `embrl data alfred` or set data.build_if_missing=true")
         build_rft_dataset(cfg.data.src, cfg.data.dataset_dir, cfg, tokenizer_path=model_path, progress=False)
@@ -56,8 +57,13 @@ class RFTDriver:
 
         self.cfg = cfg
         self.model_path = prepare_inputs(cfg)
-        ds = load_rft_dataset(cfg.data.dataset_dir)
-        rows = ds.to_list()
+        self.online = None  # reward.mode=online: the env workers (actors/online_rollout.py), started with the actors
+        if cfg.reward.mode == "online":
+            from actors.online_rollout import online_rows
+
+            rows, self._online_records = online_rows(cfg)  # one row per task: its groups are whole episodes
+        else:
+            rows = load_rft_dataset(cfg.data.dataset_dir).to_list()
         if cfg.data.max_samples:
             rows = rows[: cfg.data.max_samples]
         r = cfg.rft
@@ -102,6 +108,11 @@ class RFTDriver:
             opts = actor_options(self.layout, self._pgs, "reference")[0]
             self.reference = ReferenceModel.options(**opts).remote(cfg, self.model_path)
             refs["reference model"] = self.reference.ready.remote()
+        if cfg.reward.mode == "online":  # the env workers start beside the other actors
+            from actors.online_rollout import OnlineRollout
+
+            self.online = OnlineRollout(self, self._online_records)
+            refs.update(self.online.ready_refs())
         wait_ready(refs, cfg.rollout.start_timeout_s)
         where = [f"rollout engine {i} on {ip}" for i, ip in enumerate(ray.get([e.node_ip.remote() for e in self.engines]))]
         where += [f"learner rank {i} on {self.learner.node_of(i)}" for i in range(self.learner.world_size)]
@@ -113,6 +124,8 @@ class RFTDriver:
         if self._pool is not None:
             self._pool.shutdown(wait=False, cancel_futures=True)
 
+        if self.online is not None:
+            self.online.shutdown()
         actors = list(getattr(self, "engines", []) or []) + list(getattr(getattr(self, "learner", None), "ranks", []))
         actors += [getattr(self, name, None) for name in ("reference", "reward", "buffer")]
         for a in actors:
@@ -220,7 +233,7 @@ class RFTDriver:
             if not prompts:
                 break
             self.counters["prompts_sent"] += len(prompts)
-            round_results = self.generate_round(prompts)
+            round_results = (self.online.generate_round if self.online is not None else self.generate_round)(prompts)
             if self.cfg.filter.skip_rounds > 0:
                 self.feeder.mark_filtered([u for r in round_results for u in r["rejected_uids"]], self.cfg.filter.skip_rounds)
             results += round_results
@@ -307,6 +320,8 @@ class RFTDriver:
                   "step": time.time() - t_step}
         m = self._metrics(gen, results, groups, samples, old, train_stats, timing)
         m["buffer/stale_dropped"] = stale["groups"]
+        if self.online is not None:
+            m.update(self.online.metrics(samples))
         m.update(getattr(self, "_sync_check", {}))
         return m
 
@@ -430,8 +445,8 @@ class RFTDriver:
         scored = sum(r["groups"] for r in results)
         kept = sum(r["kept"] for r in results)
         trained = [s for g in groups for s in g.samples]
-        eng_lp = [lp for s in trained for lp in s.engine_logprobs]
-        own_lp = [lp for o in old for lp in o]
+        eng_lp = [lp for s in trained for lp in trained_values(s, s.engine_logprobs)]  # planner tokens only (multi-turn)
+        own_lp = [lp for s, o in zip(trained, old) for lp in trained_values(s, o)]
         tokens = sum(len(s.response_ids) for s in trained)
         step_s = timing["step"]  # wall clock: in async mode generation overlaps the rest
         m = {

@@ -4,7 +4,8 @@ Sections: reward scoring throughput; orchestration overhead (mock engines, zero 
 scaling and balanced vs static dispatch under stragglers; generation wasted by the filter with and without
 `filter.skip_rounds`; learner padding with and without length grouping; weight-sync seconds against model size;
 the synchronous loop against the asynchronous (one-step off-policy) mode; TRL's GRPOTrainer against embrl on long
-and short prompts (bench/trl_compare.py); framework overhead with engines that cost nothing (bench/zero_mock.py).
+and short prompts (bench/trl_compare.py); framework overhead with engines that cost nothing (bench/zero_mock.py);
+online multi-turn RFT's throughput (episodes/s, generated tokens/s, share of time in the environment).
 
 `--smoke` runs every section at tiny sizes (the test suite's check that the benchmark still runs, not figures).
 """
@@ -293,6 +294,39 @@ def bench_async(shared: str) -> None:
         row("async", f"original accuracy, steps {first}-{steps}, {name} - sync", late(name) - late("sync"), "delta", "cost of staleness")
 
 
+# ----------------------------------------------------------------------------------------- online multi-turn
+def bench_online(shared: str) -> None:
+    """reward.mode=online (configs/rft_online_cpu.yaml): whole EB-ALFRED episodes played by env workers against
+    mock engines with a per-call latency, the tiny text learner on the trajectories. Episodes/s and generated
+    tokens/s over the generation rounds' wall time; the env workers' time split between the environment (stepping,
+    feedback, tokenizing) and waiting for engines."""
+    from actors.driver import RFTDriver
+    from embrl.config import load_config
+
+    steps, lat, workers = (2, 0.02, 2) if SMOKE else (4, 0.1, 4)
+    cfg = load_config(os.path.join(ROOT, "configs", "rft_online_cpu.yaml"), [
+        f"model.path={shared}/tiny-text", f"logging.output_dir={tempfile.mkdtemp()}", f"data.src={ROOT}/data/alfred/alfred_subset_train.jsonl",
+        "logging.tensorboard=false", f"rft.max_steps={steps}", f"rollout.mock.latency_base_s={lat}", f"online.num_env_workers={workers}",
+        "checkpoint.save_final=false", "checkpoint.save_steps=1000"])
+    d = RFTDriver(cfg)
+    d.start()
+    try:
+        t = time.perf_counter()
+        d.run()
+        wall = time.perf_counter() - t
+        h = d.history
+    finally:
+        d.shutdown()
+    tot = {k: sum(x.get(f"online/{k}", 0.0) for x in h) for k in ("episodes", "generated_tokens", "round_seconds", "env_seconds", "engine_wait_seconds")}
+    note = f"{len(h)} steps, {workers} env workers, 2 mock engines ({lat}s/call)"
+    row("online", "episodes/s (generation rounds)", tot["episodes"] / tot["round_seconds"], "ep/s", note)
+    row("online", "generated tokens/s (generation rounds)", tot["generated_tokens"] / tot["round_seconds"], "tok/s", note)
+    row("online", "env-worker time in the environment", tot["env_seconds"] / (tot["env_seconds"] + tot["engine_wait_seconds"]), "share",
+        "the rest waits for engines")
+    row("online", "planner turns per episode", sum(x["online/turns_per_episode"] * x["online/episodes"] for x in h) / tot["episodes"], "turns")
+    row("online", "seconds per step", wall / len(h), "s", f"generation {sum(x['time/generate'] for x in h) / wall:.0%} of it")
+
+
 # ----------------------------------------------------------------------------------------- TRL side by side
 def _init_ray(threads: int = 1, setup_hook: str = "") -> None:
     """A fresh local cluster (fresh workers): `threads` per actor; `setup_hook` runs in every worker before any actor."""
@@ -348,7 +382,7 @@ def main() -> None:
     sections = {"scoring": bench_scoring, "orchestration": lambda: bench_orchestration(shared),
                 "overhead": lambda: bench_overhead(shared), "scaling": lambda: bench_scaling(shared),
                 "filter": lambda: bench_filter_waste(shared), "learner": lambda: bench_learner(shared), "prefix": lambda: bench_prefix(shared), "sync": bench_sync,
-                "async": lambda: bench_async(shared), "trl": lambda: bench_trl(shared)}
+                "async": lambda: bench_async(shared), "online": lambda: bench_online(shared), "trl": lambda: bench_trl(shared)}
     unknown = sorted(set(args.only or ()) - set(sections))
     if unknown:
         ray.shutdown()

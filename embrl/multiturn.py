@@ -68,6 +68,13 @@ def trajectory_sample(key: tuple, uid: str, index: int, prompt_ids: List[int], t
                   turns[0].engine_id, list(label), [], turns[-1].finish_reason, loss_mask=mask, episode=episode)
 
 
+def trained_values(s: Sample, values: Sequence[float]) -> List[float]:
+    """Per-response-token values at the tokens that carry gradient (all of them for a single-turn sample)."""
+    if s.loss_mask is None:
+        return list(values)
+    return [v for v, m in zip(values, s.loss_mask) if m]
+
+
 def split_turns(s: Sample) -> List[Sample]:
     """The trajectory as K single-turn samples (turn k's prompt = everything before it): what the multi-turn loss is
     the sum of (tests/unit/test_online.py)."""

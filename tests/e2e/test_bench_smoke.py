@@ -13,7 +13,7 @@ import pytest
 
 from tests.conftest import ROOT
 
-SECTIONS = ["scoring", "orchestration", "overhead", "scaling", "filter", "learner", "prefix", "sync", "async"]
+SECTIONS = ["scoring", "orchestration", "overhead", "scaling", "filter", "learner", "prefix", "sync", "async", "online"]
 
 
 def _smoke(tmp_path, *only):
@@ -56,6 +56,9 @@ def test_every_section_prints_finite_rows(tmp_path):
     # the async section's step/accuracy rows survive steps that generated nothing
     assert {r["what"] for r in by["async"]} >= {"seconds per step, sync", "seconds per step, async", "seconds per step, async, max_staleness=2"}
     assert all(_value(by["filter"], w) >= 1 for w in ("generated/trained samples, paper (skip off)", "generated/trained samples, skip_rounds=2"))
+    # online: whole episodes were played, and the env workers' time splits between environment and engines
+    assert _value(by["online"], "episodes/s (generation rounds)") > 0 and _value(by["online"], "planner turns per episode") >= 1
+    assert 0 < _value(by["online"], "env-worker time in the environment") < 1
 
 
 @pytest.mark.ray

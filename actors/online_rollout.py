@@ -1,0 +1,123 @@
+"""reward.mode=online on the driver's side: task rows for the feeder, the environment workers, and a generation
+round that hands each task group to a free env worker paired with the least busy engine. A group whose worker or
+engine dies mid-episode is played again from the start (nothing of it has reached the reward worker), so no episode
+is lost or trained twice."""
+
+from __future__ import annotations
+
+import time
+from collections import Counter
+from typing import Any, Dict, List, Tuple
+
+import ray
+
+from actors.env_worker import EnvWorker
+from actors.placement import wait_ready
+from embrl.online import episode_stats, load_task_records
+from embrl.rollout.types import PromptRequest, Sample
+
+STAT_KEYS = ("generate_seconds", "env_seconds", "turns", "generated_tokens", "episodes")
+
+
+def online_rows(cfg: Any) -> Tuple[List[Dict[str, Any]], Dict[str, dict]]:
+    o = cfg.online
+    src = o.src or cfg.data.src
+    rows, recs, skipped = load_task_records(src, o.max_tasks, o.protocol)
+    if skipped:
+        print(f"online: {len(skipped)} of {len(rows) + len(skipped)} trajectories of {src} left out (their episode does not "
+              f"build), e.g. {skipped[0]}", flush=True)
+    return rows, recs
+
+
+class OnlineRollout:
+    def __init__(self, driver: Any, records: Dict[str, dict]):
+        self.d = driver
+        cfg = driver.cfg
+        self._records = ray.put(records)
+        self.workers = [self._start_worker(j) for j in range(cfg.online.num_env_workers)]
+        self.acc: Counter = Counter()  # since the last metrics(): time and sizes of the groups played
+        self.generated: List[Dict[str, Any]] = []  # outcomes of every episode generated since then
+
+    def ready_refs(self) -> Dict[str, Any]:
+        return {f"env worker {j}": w.ready.remote() for j, w in enumerate(self.workers)}
+
+    def _start_worker(self, j: int):
+        cfg = self.d.cfg
+        return EnvWorker.options(num_cpus=cfg.online.env_num_cpus).remote(cfg, self.d.model_path, j, self._records)
+
+    def generate_round(self, prompts: List[PromptRequest]) -> List[Dict[str, Any]]:
+        d = self.d
+        queue = list(prompts)
+        free = list(range(len(self.workers)))
+        load = Counter()
+        inflight: Dict[Any, tuple] = {}
+        reward_refs = []
+        t0 = time.time()
+        while queue or inflight:
+            while queue and free:
+                usable = [i for i in range(len(d.engines)) if i not in d._unsynced]
+                if not usable:
+                    raise RuntimeError(f"no rollout engine can play the remaining {len(queue)} groups: engines "
+                                       f"{sorted(d._unsynced)} were replaced and wait for the next weight sync")
+                i = min(usable, key=lambda k: (load[k], k))
+                j, req = free.pop(0), queue.pop(0)
+                engine = d.engines[i]
+                inflight[self.workers[j].rollout.remote(req, engine)] = (j, i, engine, req)
+                load[i] += 1
+            done, _ = ray.wait(list(inflight), num_returns=1)
+            j, i, engine, req = inflight.pop(done[0])
+            load[i] -= 1
+            try:
+                out = ray.get(done[0])
+            except ray.exceptions.RayActorError:  # the env worker died mid-episode: a new one plays the group again
+                d.counters["env_workers_replaced"] += 1
+                self.workers[j] = self._start_worker(j)
+                wait_ready({f"replacement env worker {j}": self.workers[j].ready.remote()}, d.cfg.rollout.start_timeout_s)
+                queue.insert(0, req)
+                free.append(j)
+                continue
+            free.append(j)
+            if out.get("engine_lost"):
+                if d.engines[i] is engine:  # the first report replaces it; the others saw the same death
+                    d._replace_engine(i)
+                d.counters["groups_replayed"] += 1
+                queue.insert(0, req)
+                continue
+            stats, group = out["stats"], out["group"]
+            self.acc.update({k: stats[k] for k in STAT_KEYS})
+            if group is None:
+                d.counters["groups_dropped_overlong"] += 1
+                continue
+            self.generated += [s.episode for s in group.samples]
+            d.counters["groups_generated"] += 1
+            d.counters["samples_generated"] += len(group.samples)
+            reward_refs.append(d.reward.process.remote([group]))
+        self.acc["wall_seconds"] += time.time() - t0
+        return ray.get(reward_refs)
+
+    def metrics(self, trained: List[Sample]) -> Dict[str, float]:
+        """Throughput of the rounds since the last call (episodes/s and generated tokens/s over their wall time; the
+        share of the env workers' time spent in the environment rather than waiting for engines) and outcomes."""
+        a, gen = self.acc, self.generated
+        wall = a["wall_seconds"]
+        busy = a["generate_seconds"] + a["env_seconds"]
+        m = {"online/episodes": a["episodes"], "online/episodes_per_s": a["episodes"] / wall if wall else 0.0,
+             "online/generated_tokens_per_s": a["generated_tokens"] / wall if wall else 0.0,
+             "online/env_time_share": a["env_seconds"] / busy if busy else 0.0,
+             "online/turns_per_episode": a["turns"] / a["episodes"] if a["episodes"] else 0.0,
+             # raw sums, so a run's totals are exact (bench/run_all.py's online section adds them up)
+             "online/generated_tokens": a["generated_tokens"], "online/round_seconds": wall,
+             "online/env_seconds": a["env_seconds"], "online/engine_wait_seconds": a["generate_seconds"]}
+        if gen:
+            m["online/success_rate_original"] = sum(e["success"] for e in gen) / len(gen)
+            m["online/progress_original"] = sum(e["progress"] for e in gen) / len(gen)
+        m.update(episode_stats(trained))
+        self.acc, self.generated = Counter(), []
+        return m
+
+    def shutdown(self) -> None:
+        for w in self.workers:
+            try:
+                ray.kill(w)
+            except Exception:  # already dead
+                pass
