@@ -19,7 +19,7 @@ def _cfg(tmp, shared, *extra):
     return load_config(os.path.join(CONFIGS, "rft_online_cpu.yaml"), [
         f"model.path={shared}/tiny-text", f"logging.output_dir={tmp}/run", f"data.src={ROOT}/data/alfred/alfred_subset_train.jsonl",
         "logging.tensorboard=false", "online.max_tasks=16", "online.max_invalid_actions=3", "rollout.mock.latency_base_s=0.1",
-        "rft.max_steps=2", "rft.rollout_batch_size=2", "rft.train_batch_size=4", "rft.micro_train_batch_size=4",
+        "rft.max_steps=2", "rft.rollout_batch_size=1", "rft.train_batch_size=4", "rft.micro_train_batch_size=4",
         "checkpoint.save_steps=1", "rollout.generate_max_len=128",
         # one engine and one env worker: each actor is a process that imports torch, which dominates the test's time
         "rollout.num_engines=1", "online.num_env_workers=1", *extra])
@@ -50,7 +50,7 @@ def _check_run(d, summary, steps):
         assert g["samples"] == n and g["step"] - 1 - d.cfg.rft.max_staleness <= g["version"] <= g["step"] - 1
 
 
-def test_online_rft_survives_dying_workers_accounts_exactly_and_resumes(ray_cluster, shared_models, tmp_path):
+def test_online_rft_survives_dying_workers_accounts_exactly_and_resumes(ray_cluster, shared_models, tmp_path, capsys):
     cfg = _cfg(tmp_path, shared_models)
     d = RFTDriver(cfg)
     d.start()
@@ -78,24 +78,27 @@ def test_online_rft_survives_dying_workers_accounts_exactly_and_resumes(ray_clus
         _check_run(d, s, 2)
         last = d.history[-1]
         assert last["online/episodes"] > 0 and 0 < last["online/env_time_share"] < 1 and last["online/turns_per_episode"] >= 1
-        samples = ray.get(d.buffer.state_dict.remote())["groups"]
-        first_keys = {tuple(g["key"]) for g in d.trained_groups}
-        first = dict(c)
+        first, first_ckpt = dict(c), s["checkpoint"]
     finally:
         d.shutdown()
-    # the trajectories left in the buffer travel through the checkpoint with their loss masks and outcomes
-    assert all(s["loss_mask"] is not None and s["episode"] is not None for g in samples for s in g["samples"])
+    # resumed through the dry run's entry point (`embrl dry-run --config configs/rft_online_cpu.yaml`), in process
+    import json
 
-    r = RFTDriver(_cfg(tmp_path, shared_models, "rft.max_steps=3", "checkpoint.resume=auto"))
-    r.start()
-    try:
-        s = r.run()
-        assert s["steps"] == 3 and r.history[0]["step"] == 3
-        assert all(g["version"] in (1, 2) for g in r.trained_groups)
-        assert not first_keys & {tuple(g["key"]) for g in r.trained_groups}  # the feeder went on, nothing was redone
-        assert s["counters"]["prompts_sent"] >= first["prompts_sent"] and s["counters"]["samples_trained"] == 3 * 4
-    finally:
-        r.shutdown()
+    from transformers import Qwen2ForCausalLM
+
+    from actors.driver import run_dry_run
+
+    with open(os.path.join(first_ckpt, "driver_state.json")) as f:
+        pos = json.load(f)["feeder"]
+    s = run_dry_run(_cfg(tmp_path, shared_models, "rft.max_steps=3", "checkpoint.resume=auto"))
+    assert "dry run finished" in capsys.readouterr().out
+    assert s["steps"] == 3 and [h["step"] for h in s["history"]] == [3] and s["history"][0]["online/episodes"] > 0
+    c = s["counters"]
+    assert c["prompts_sent"] > first["prompts_sent"] and c["samples_trained"] == 3 * 4 and c["groups_trained"] == first["groups_trained"] + 1
+    assert c["env_workers_replaced"] == 1 and c["engines_replaced"] == 1  # the counters travel with the checkpoint
+    with open(os.path.join(s["checkpoint"], "driver_state.json")) as f:
+        assert json.load(f)["feeder"]["pos"] > pos["pos"]  # the feeder went on from where the first run stopped
+    Qwen2ForCausalLM.from_pretrained(os.path.join(s["checkpoint"], "model"))
 
 
 def test_online_paper_preset_runs_on_cpu_with_its_own_settings(ray_cluster, shared_models, tmp_path):
@@ -107,7 +110,9 @@ def test_online_paper_preset_runs_on_cpu_with_its_own_settings(ray_cluster, shar
     cfg = load_config(os.path.join(CONFIGS, "rft_online_paper.yaml"), [
         f"model.path={shared_models}/tiny-vl-preset", f"logging.output_dir={tmp_path}/run", f"data.src={ROOT}/data/alfred/alfred_subset_train.jsonl",
         *SIZES, "rft.train_batch_size=8", "rft.rollout_batch_size=1", "rft.max_steps=1", "online.num_env_workers=1", "online.max_tasks=8",
-        "online.env_num_cpus=0.25", "rollout.generate_max_len=96"])
+        "online.env_num_cpus=0.25", "rollout.generate_max_len=96", "rollout.num_engines=1",
+        # a size: the first prompt is cut to fit (the preset's overlong=truncate) and episodes end at the limit
+        "data.prompt_max_len=1536"])
     assert (cfg.reward.mode, cfg.online.protocol, cfg.online.max_env_steps, cfg.online.max_invalid_actions) == ("online", "embodiedbench", 30, 10)
     assert (cfg.learner.backend, cfg.learner.zero_stage, cfg.rollout.sync_backend, cfg.rollout.n_samples_per_prompt) == ("deepspeed", 3, "nccl", 8)
     assert (cfg.filter.metric, cfg.filter.lower, cfg.filter.upper, cfg.data.overlong) == ("full_match_fraction", 0.1, 0.9, "truncate")
@@ -118,6 +123,6 @@ def test_online_paper_preset_runs_on_cpu_with_its_own_settings(ray_cluster, shar
         assert s["steps"] == 1 and s["counters"]["samples_trained"] == 8 and len(d.trained_groups) == 1
         assert set(ray.get([e.weights_checksum.remote() for e in d.engines])) == {d.learner.collective("checksum", True)}
         h = d.history[0]
-        assert 0 < h["online/success_rate"] < 1 and h["train/total_length"] > 2000  # a kept group has a spread; whole episodes
+        assert 0 < h["online/success_rate"] < 1 and h["train/total_length"] > 1000  # a kept group has a spread
     finally:
         d.shutdown()

@@ -207,3 +207,27 @@ def _state(runner, uid):
 
     ep = runner.episode(uid)
     return EpisodeState("k", "train", ep, ep.make_env(render=False), None, with_image=False, protocol="embodiedbench")
+
+
+def test_online_trajectories_survive_the_checkpointed_buffer_and_the_feeder_resumes():
+    """Resume at the data level: trajectories waiting in the buffer come back with their masks and outcomes, and the
+    task feeder goes on from its saved position (the env workers keep nothing between groups)."""
+    import json
+
+    from embrl.buffer import GroupBuffer
+    from embrl.data.feeder import PromptFeeder
+
+    buf = GroupBuffer()
+    buf.add([Group((0, 1), "task", [_traj(), _traj(adv=-0.7)])])
+    back = GroupBuffer()
+    back.load_state_dict(json.loads(json.dumps(buf.state_dict())))  # what driver_state.json holds
+    (g,) = back.pop_round(2)
+    assert [s.loss_mask for s in g.samples] == [_traj().loss_mask] * 2 and g.samples[0].episode == {"success": 1.0, "progress": 1.0}
+    assert [s.advantage for s in g.samples] == [0.7, -0.7]
+    rows, _, _ = load_task_records(SUBSET_TRAIN, 5, "embodiedbench")
+    a = PromptFeeder(rows, 2, 2, 4, 0, 1)
+    first = [r.uid for r in a.next_batch(0)]
+    b = PromptFeeder(rows, 2, 2, 4, 0, 1)
+    b.load_state_dict(json.loads(json.dumps(a.state_dict())))
+    nxt = b.next_batch(1)
+    assert [r.uid for r in nxt] == [r.uid for r in a.next_batch(1)] and not set(first) & {r.uid for r in nxt}
