@@ -145,7 +145,7 @@ class EpisodeRunner:
             for i in live:
                 st = states[i]
                 done_steps = sum(1 for h in st.history if h["success"])
-                reqs.append(PromptRequest(req.key, req.uid, "", list(ep.expert_actions[done_steps:]), 1,
+                reqs.append(PromptRequest(req.key, req.uid, "[]", list(ep.expert_actions[done_steps:]), 1,
                                           request_seed(req.seed, f"{req.uid}#{i}", len(turns[i]), 0),
                                           prompt_ids=contexts[i], action_space=list(st.env.action_space.actions)))
             t0 = time.time()

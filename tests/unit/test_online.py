@@ -231,3 +231,36 @@ def test_online_trajectories_survive_the_checkpointed_buffer_and_the_feeder_resu
     b.load_state_dict(json.loads(json.dumps(a.state_dict())))
     nxt = b.next_batch(1)
     assert [r.uid for r in nxt] == [r.uid for r in a.next_batch(1)] and not set(first) & {r.uid for r in nxt}
+
+
+def test_online_hf_engine_continues_exact_contexts_and_the_learner_scores_what_it_sampled(tok, tmp_path):
+    """The hf engine continues each turn from the trajectory's exact token ids, so the learner's log-probs of the
+    planner tokens (one pass over the whole trajectory) are the engine's, and every turn's context is a prefix of it."""
+    from transformers import Qwen2Config, Qwen2ForCausalLM
+
+    from embrl.rollout.hf import HFBackend
+
+    torch.manual_seed(0)
+    model = Qwen2ForCausalLM(Qwen2Config(vocab_size=len(tok), hidden_size=32, num_hidden_layers=1, num_attention_heads=2,
+                                         num_key_value_heads=1, intermediate_size=64, max_position_embeddings=8192,
+                                         eos_token_id=tok.eos_token_id, pad_token_id=tok.pad_token_id))
+    model.save_pretrained(tmp_path)
+    tok.save_pretrained(tmp_path)
+    hf = HFBackend(str(tmp_path), load_config(None, ["model.kind=qwen2"]).model)
+    runner, uids = _runner(tok, prompt_max_len=20000, max_invalid=2)
+    seen = []
+
+    def gen(reqs):
+        seen.extend(r.prompt_ids for r in reqs)
+        return hf.generate(reqs, SamplingParams(1.0, 1.0, -1, 12), 0)
+
+    g, _ = runner.run_group(PromptRequest((0, 0), uids[0], "", [], 2, 5), gen)
+    ctx = [tuple(s.prompt_ids + s.response_ids[:a]) for s in g.samples for a, _ in turn_spans(s.loss_mask)]
+    assert len(ctx) >= 4 and sorted(ctx) == sorted(map(tuple, seen))  # random weights: unreadable plans, replans
+    batch = collate(g.samples, None, tok.pad_token_id)
+    with torch.no_grad():
+        lp = token_logprobs(model(input_ids=batch["input_ids"]).logits[:, :-1], batch["input_ids"][:, 1:])
+    for i, s in enumerate(g.samples):
+        p, m = len(s.prompt_ids), torch.tensor(s.loss_mask, dtype=torch.bool)
+        mine = lp[i, p - 1: p - 1 + len(s.response_ids)]
+        torch.testing.assert_close(mine[m], torch.tensor(s.engine_logprobs)[m], rtol=0, atol=1e-4)
