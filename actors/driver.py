@@ -61,7 +61,7 @@ class RFTDriver:
         if cfg.reward.mode == "online":
             from actors.online_rollout import online_rows
 
-            rows, self._online_records = online_rows(cfg)  # one row per task: its groups are whole episodes
+            rows, self._online_tasks = online_rows(cfg)  # one row per task: its groups are whole episodes
         else:
             rows = load_rft_dataset(cfg.data.dataset_dir).to_list()
         if cfg.data.max_samples:
@@ -111,7 +111,7 @@ class RFTDriver:
         if cfg.reward.mode == "online":  # the env workers start beside the other actors
             from actors.online_rollout import OnlineRollout
 
-            self.online = OnlineRollout(self, self._online_records)
+            self.online = OnlineRollout(self, self._online_tasks)
             refs.update(self.online.ready_refs())
         wait_ready(refs, cfg.rollout.start_timeout_s)
         where = [f"rollout engine {i} on {ip}" for i, ip in enumerate(ray.get([e.node_ip.remote() for e in self.engines]))]

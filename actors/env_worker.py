@@ -1,4 +1,4 @@
-"""An environment worker: a Ray actor holding symbolic EB-ALFRED episodes. It plays a whole group of one task
+"""An environment worker: a Ray actor holding symbolic EB-ALFRED (or EB-Habitat) episodes. It plays a whole group of one task
 (plan -> execute until an action fails -> feedback -> replan) against one rollout engine, so every turn of the
 group comes from that engine's current policy version; the loop itself is embrl/online.py."""
 
@@ -14,7 +14,7 @@ from embrl.rollout.types import PromptRequest
 
 @ray.remote
 class EnvWorker:
-    def __init__(self, cfg: Any, model_path: str, worker_id: int, records: Dict[str, dict]):
+    def __init__(self, cfg: Any, model_path: str, worker_id: int, tasks: Dict[str, Any]):
         import torch
         from transformers import AutoTokenizer
 
@@ -23,7 +23,8 @@ class EnvWorker:
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
         self.worker_id = worker_id
         # the policy's own tokenizer: feedback tokens and contexts are the ones the engine and the learner see
-        self.runner = EpisodeRunner(AutoTokenizer.from_pretrained(model_path), records, Limits.from_config(cfg))
+        self.runner = EpisodeRunner(AutoTokenizer.from_pretrained(model_path), tasks["episodes"], Limits.from_config(cfg),
+                                    tasks["template"], tasks["examples"])
         self.groups_played = 0
 
     def ready(self) -> int:

@@ -13,27 +13,31 @@ import ray
 
 from actors.env_worker import EnvWorker
 from actors.placement import wait_ready
-from embrl.online import episode_stats, load_task_records
+from embrl.online import episode_stats, load_habitat_episodes, load_task_records
 from embrl.rollout.types import PromptRequest, Sample
 
 STAT_KEYS = ("generate_seconds", "env_seconds", "turns", "generated_tokens", "episodes")
 
 
-def online_rows(cfg: Any) -> Tuple[List[Dict[str, Any]], Dict[str, dict]]:
+def online_rows(cfg: Any) -> Tuple[List[Dict[str, Any]], Dict[str, Any]]:
+    """Feeder rows and what the env workers need: the built episodes by uid, the prompt template and its examples."""
     o = cfg.online
+    if o.domain == "eb_habitat":
+        rows, episodes, examples = load_habitat_episodes(o.habitat_src, o.habitat_subset, o.max_tasks, o.habitat_seed)
+        return rows, {"episodes": episodes, "template": "eb_habitat", "examples": examples}
     src = o.src or cfg.data.src
-    rows, recs, skipped = load_task_records(src, o.max_tasks, o.protocol)
+    rows, episodes, skipped = load_task_records(src, o.max_tasks, o.protocol)
     if skipped:
         print(f"online: {len(skipped)} of {len(rows) + len(skipped)} trajectories of {src} left out (their episode does not "
               f"build), e.g. {skipped[0]}", flush=True)
-    return rows, recs
+    return rows, {"episodes": episodes, "template": "eb_alfred", "examples": []}
 
 
 class OnlineRollout:
-    def __init__(self, driver: Any, records: Dict[str, dict]):
+    def __init__(self, driver: Any, tasks: Dict[str, Any]):
         self.d = driver
         cfg = driver.cfg
-        self._records = ray.put(records)
+        self._tasks = ray.put(tasks)  # built episodes, once in the object store for every worker
         self.workers = [self._start_worker(j) for j in range(cfg.online.num_env_workers)]
         self.acc: Counter = Counter()  # since the last metrics(): time and sizes of the groups played
         self.generated: List[Dict[str, Any]] = []  # outcomes of every episode generated since then
@@ -43,7 +47,7 @@ class OnlineRollout:
 
     def _start_worker(self, j: int):
         cfg = self.d.cfg
-        return EnvWorker.options(num_cpus=cfg.online.env_num_cpus).remote(cfg, self.d.model_path, j, self._records)
+        return EnvWorker.options(num_cpus=cfg.online.env_num_cpus).remote(cfg, self.d.model_path, j, self._tasks)
 
     def generate_round(self, prompts: List[PromptRequest]) -> List[Dict[str, Any]]:
         d = self.d

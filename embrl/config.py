@@ -207,10 +207,14 @@ class OnlineConfig:
     """reward.mode=online: environment workers (Ray actors) that hold symbolic EB-ALFRED episodes and run whole
     episodes against the engines: plan, execute until an action fails, feedback, replan, up to the limits."""
 
+    domain: str = "eb_alfred"  # eb_alfred (trajectories of `src`) | eb_habitat (a set generated from `habitat_src`)
     num_env_workers: int = 2  # episode groups in flight at once
     env_num_cpus: float = 0.25  # CPU per environment worker actor
     src: Optional[str] = None  # ALFRED trajectories the episodes come from; null: data.src
-    max_tasks: Optional[int] = None  # the first N buildable trajectories (null: all)
+    max_tasks: Optional[int] = None  # the first N buildable trajectories / N generated EB-Habitat episodes (null: all / the set's size)
+    habitat_src: Optional[str] = None  # EmbodiedBench's habitat configs (domain=eb_habitat)
+    habitat_subset: str = "train"  # the generated set the tasks come from (train: 400 episodes, LLaRP's training families)
+    habitat_seed: int = 0
     protocol: str = "embodiedbench"  # embodiedbench | embrl_v0 (the evaluation's readings, embrl/evaluation/protocol.py)
     max_env_steps: int = 30  # EmbodiedBench's limits
     max_invalid_actions: int = 10
@@ -408,7 +412,7 @@ RANGES: Dict[str, Range] = {
     "rft.tis_cap": Range(0, lo_open=True), "rft.seed": SEED,
     "reward.format_weights": Range(0, 0.5), "reward.single_step_penalty": Range(0, 1),
     "reward.progress_weight": Range(0, 1), "reward.turn_format_weight": Range(0, 2),
-    "online.num_env_workers": POS, "online.env_num_cpus": Range(0, lo_open=True), "online.max_tasks": POS,
+    "online.num_env_workers": POS, "online.env_num_cpus": Range(0, lo_open=True), "online.max_tasks": POS, "online.habitat_seed": SEED,
     "online.max_env_steps": POS, "online.max_invalid_actions": POS, "online.max_planner_steps": POS,
     "filter.lower": FRACTION, "filter.upper": FRACTION, "filter.skip_rounds": NONNEG,
     "logging.log_every": POS,
@@ -484,6 +488,7 @@ _CHOICES = {
     "reward.accuracy_curve": ("progressive", "linear"),
     "reward.mode": ("offline", "online"),
     "online.protocol": ("embodiedbench", "embrl_v0"),
+    "online.domain": ("eb_alfred", "eb_habitat"),
     "filter.metric": ("full_match_fraction", "mean_accuracy"),
     "sft.overlong": ("truncate", "drop"),
     "sft.lr_scheduler": ("constant", "cosine"),
@@ -646,7 +651,15 @@ def _check_repro_habitat(cfg: EmbrlConfig) -> None:
 
 def _check_online(cfg: EmbrlConfig) -> None:
     src = cfg.online.src or cfg.data.src
-    if not os.path.exists(src):
+    if cfg.online.domain == "eb_habitat":
+        from embrl.envs.habitat_tasks import EVAL_SUBSETS, TRAIN
+
+        if not cfg.online.habitat_src or not os.path.isdir(cfg.online.habitat_src):
+            raise ConfigError("'online.domain'=eb_habitat needs 'online.habitat_src': the directory of EmbodiedBench's habitat "
+                              f"configs (instructions.yaml, dataset.yaml); got {cfg.online.habitat_src}")
+        if cfg.online.habitat_subset not in EVAL_SUBSETS + (TRAIN,):
+            raise ConfigError(f"'online.habitat_subset' is '{cfg.online.habitat_subset}', not an EB-Habitat set ({', '.join(EVAL_SUBSETS + (TRAIN,))})")
+    elif not os.path.exists(src):
         raise ConfigError(f"'reward.mode'=online runs episodes of the ALFRED trajectories in 'online.src' (null: 'data.src'); "
                           f"not found: {src}")
     if cfg.reward.reward_file:

@@ -23,13 +23,14 @@ GenerateFn = Callable[[List[PromptRequest]], List[Group]]
 # ---------------------------------------------------------------------------------------------- tasks
 
 
-def load_task_records(src: str, max_tasks: Optional[int], protocol: str) -> Tuple[List[Dict[str, Any]], Dict[str, dict], List[str]]:
-    """The trajectories whose episode builds (its expert plan reaches the goal in the symbolic scene): feeder rows
-    ({id, message, label}), the records by uid for the env workers, and why the others were left out."""
+def load_task_records(src: str, max_tasks: Optional[int], protocol: str) -> Tuple[List[Dict[str, Any]], Dict[str, Any], List[str]]:
+    """EB-ALFRED: the trajectories whose episode builds (its expert plan reaches the goal in the symbolic scene):
+    feeder rows ({id, message, label}), the built episodes by uid for the env workers, and why the others were left
+    out."""
     from embrl.envs.episode import ExpertError, build_episode
     from embrl.evaluation.tasks import _records
 
-    rows, recs, skipped = [], {}, []
+    rows, episodes, skipped = [], {}, []
     for uid, rec in sorted(_records(src).items()):
         if max_tasks and len(rows) >= max_tasks:
             break
@@ -39,10 +40,20 @@ def load_task_records(src: str, max_tasks: Optional[int], protocol: str) -> Tupl
             skipped.append(f"{uid}: {err}")
             continue
         rows.append({"id": uid, "message": "", "label": list(ep.expert_actions)})
-        recs[uid] = rec
+        episodes[uid] = ep
     if not rows:
         raise ValueError(f"{src}: no episode could be built from {len(skipped)} trajectories (first: {skipped[:3]})")
-    return rows, recs, skipped
+    return rows, episodes, skipped
+
+
+def load_habitat_episodes(src: str, subset: str, max_tasks: Optional[int], seed: int) -> Tuple[List[Dict[str, Any]], Dict[str, Any], List[str]]:
+    """EB-Habitat: one set generated from EmbodiedBench's habitat configs (every episode carries a checked expert
+    plan), as rows and episodes by uid; and the in-context examples of its prompt."""
+    from embrl.envs.habitat_tasks import generate, load_habitat
+
+    data = load_habitat(src)
+    eps = generate(data, subset, n=max_tasks, seed=seed)
+    return [{"id": ep.uid, "message": "", "label": list(ep.expert_actions)} for ep in eps], {ep.uid: ep for ep in eps}, list(data.examples)
 
 
 # ---------------------------------------------------------------------------------------------- rewards
@@ -88,25 +99,22 @@ def feedback_text(new_steps: Sequence[Dict[str, Any]], first_index: int) -> str:
 
 
 class EpisodeRunner:
-    """Builds a task's episode once, then plays groups of it. `proc` is the policy's processor or tokenizer."""
+    """Plays groups of built episodes (EB-ALFRED or EB-Habitat; every env is a fresh copy of the episode's scene).
+    `proc` is the policy's processor or tokenizer; `template` and `examples` make the domain's prompt."""
 
-    def __init__(self, proc: Any, records: Dict[str, dict], limits: Limits):
+    def __init__(self, proc: Any, episodes: Dict[str, Any], limits: Limits, template: str = "eb_alfred", examples: Sequence[str] = ()):
         from embrl.models.processor import tokenizer_of
 
         self.proc = proc
         self.tok = tokenizer_of(proc)
-        self.records = records
+        self.episodes = episodes
         self.limits = limits
-        self._episodes: Dict[str, Any] = {}
+        self.template, self.examples = template, list(examples)
 
     def episode(self, uid: str):
-        from embrl.envs.episode import build_episode
-
-        if uid not in self._episodes:
-            if uid not in self.records:
-                raise KeyError(f"task {uid} is not among the environment worker's trajectories")
-            self._episodes[uid] = build_episode(self.records[uid], protocol=self.limits.protocol)
-        return self._episodes[uid]
+        if uid not in self.episodes:
+            raise KeyError(f"task {uid} is not among the environment worker's episodes")
+        return self.episodes[uid]
 
     def _prompt_ids(self, st: EpisodeState) -> Optional[List[int]]:
         from embrl.models.processor import chat_text
@@ -128,7 +136,7 @@ class EpisodeRunner:
         lim = self.limits
         ep = self.episode(req.uid)
         states = [EpisodeState(f"{req.uid}#{i}", "train", ep, ep.make_env(lim.max_env_steps, lim.max_invalid, render=False), None,
-                               with_image=False, protocol=lim.protocol) for i in range(req.n)]
+                               self.examples, with_image=False, template=self.template, protocol=lim.protocol) for i in range(req.n)]
         stats = {"generate_seconds": 0.0, "env_seconds": 0.0, "turns": 0, "generated_tokens": 0, "episodes": req.n, "dropped": 0}
         prompt = self._prompt_ids(states[0])  # the same first prompt for the whole group
         if prompt is None:

@@ -264,3 +264,26 @@ def test_online_hf_engine_continues_exact_contexts_and_the_learner_scores_what_i
         p, m = len(s.prompt_ids), torch.tensor(s.loss_mask, dtype=torch.bool)
         mine = lp[i, p - 1: p - 1 + len(s.response_ids)]
         torch.testing.assert_close(mine[m], torch.tensor(s.engine_logprobs)[m], rtol=0, atol=1e-4)
+
+
+def test_online_eb_habitat_episodes_play_through_the_same_loop(tok):
+    """online.domain=eb_habitat: a set generated from the habitat configs (the shipped hand-written fixture families
+    here), the EB-Habitat prompt, the same protocol and trajectories."""
+    import os
+
+    from embrl.online import load_habitat_episodes
+    from tests.conftest import ROOT
+
+    src = os.path.join(ROOT, "tests", "fixtures", "habitat")
+    rows, eps, examples = load_habitat_episodes(src, "train", 3, 0)
+    assert len(rows) == 3 and all(r["label"] == eps[r["id"]].expert_actions for r in rows)
+    runner = EpisodeRunner(tok, eps, Limits(prompt_max_len=20000), "eb_habitat", examples)
+    _, gen = _mock(tok, accuracy=0.7, per_prompt_spread=0.0, format_error_rate=0.2)
+    g, stats = runner.run_group(PromptRequest((0, 0), rows[0]["id"], "", [], 4, 2), gen)
+    assert "navigate to" in tok.decode(g.samples[0].prompt_ids)  # the EB-Habitat action list, not EB-ALFRED's
+    assert all(s.loss_mask is not None and s.episode["planner_steps"] >= 1 for s in g.samples) and stats["turns"] >= 4
+    assert 0 < sum(s.episode["success"] for s in g.samples)
+    cfg = load_config(None, ["reward.mode=online", "online.domain=eb_habitat", f"online.habitat_src={src}"])
+    assert cfg.online.habitat_subset == "train"
+    with pytest.raises(ConfigError, match="online.habitat_src"):
+        load_config(None, ["reward.mode=online", "online.domain=eb_habitat"])
