@@ -7,6 +7,7 @@ metrics and checkpoints.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import random
@@ -82,6 +83,14 @@ class RFTDriver:
         self._synced_fp = ""
         self._unsynced: set = set()  # replaced engines that wait for the next sync
         self._group_ready = False
+        # rollout.stream: engine calls and reward results that outlive a fill, micro-batches drawn and not yet sent,
+        # reward results collected between fills (the next fill reports them), and the pass rate so far
+        self._s_inflight: Dict[Any, tuple] = {}
+        self._s_rewards: List[Any] = []
+        self._s_queue: List[List[PromptRequest]] = []
+        self._s_carry: List[Dict[str, Any]] = []
+        self._s_pending_samples = 0
+        self._s_scored = self._s_kept = 0
 
     # ------------------------------------------------------------------ actors
     def start(self) -> None:
@@ -164,16 +173,25 @@ class RFTDriver:
         return held
 
     def generate_round(self, prompts: List[PromptRequest]) -> List[Dict[str, Any]]:
-        """Micro-batches of prompts go to whichever engine is free; finished groups go to the reward worker."""
+        """Micro-batches of prompts go to whichever engine is free; finished groups go to the reward worker. With
+        filter.partial_group=k each group's first k samples go first and the rest only for groups the reward worker
+        says can still pass; the round ends when every group is decided."""
         mb = self.cfg.rollout.micro_rollout_batch_size
+        k, n_full = self.cfg.filter.partial_group, self.cfg.rollout.n_samples_per_prompt
+        full = {p.key: p for p in prompts} if k else {}
+        if k:
+            prompts = [dataclasses.replace(p, n=k) for p in prompts]
         queue = [prompts[i: i + mb] for i in range(0, len(prompts), mb)]
         n = len(self.engines)
         # static: chunk j belongs to engine j % n (the baseline); balanced: the next chunk goes to the first free engine
         own = {i: [c for j, c in enumerate(queue) if j % n == i] for i in range(n)} if self.cfg.rollout.dispatch == "static" else None
-        free = [i for i in range(n) if i not in self._unsynced]
+        sent = len(queue)
         inflight: Dict[Any, tuple] = {}
-        reward_refs = []
-        while queue or inflight:
+        reward_refs: List[Any] = []
+        pending: List[Any] = []  # partial groups: reward results that may ask for the rest of some groups
+        done_results: Dict[Any, Dict[str, Any]] = {}
+        free = [i for i in range(n) if i not in self._unsynced]
+        while queue or inflight or pending:
             while queue and free:
                 i = free.pop(0)
                 if own is not None:
@@ -184,10 +202,25 @@ class RFTDriver:
                 else:
                     chunk = queue.pop(0)
                 inflight[self.engines[i].generate.remote(chunk)] = (i, chunk)
-            if not inflight:
+            if not inflight and not pending:
                 raise RuntimeError(f"no rollout engine can take the remaining {len(queue)} micro-batches: engines "
                                    f"{sorted(self._unsynced)} were replaced and wait for the next weight sync")
-            done, _ = ray.wait(list(inflight), num_returns=1)
+            done, _ = ray.wait(list(inflight) + pending, num_returns=1)
+            if done[0] not in inflight:  # a reward result of partly drawn groups: the ones worth finishing
+                pending.remove(done[0])
+                res = done_results[done[0]] = ray.get(done[0])
+                rest = [dataclasses.replace(full[tuple(key)], n=n_full - k, start=k) for key in res["continued"]]
+                chunks = [rest[j: j + mb] for j in range(0, len(rest), mb)]
+                queue[:0] = chunks  # first: they finish groups already half paid for
+                if own is not None:
+                    busy = {j for j, _ in inflight.values()}
+                    for c in chunks:
+                        j = sent % n
+                        own[j].insert(0, c)
+                        sent += 1
+                        if j not in busy and j not in free and j not in self._unsynced:
+                            free.append(j)  # it had run out of micro-batches of its own and left the free list
+                continue
             i, chunk = inflight.pop(done[0])
             try:
                 groups: List[Group] = ray.get(done[0])
@@ -200,15 +233,22 @@ class RFTDriver:
                     free.append(i)
                 continue
             free.append(i)
-            self.counters["groups_generated"] += len(groups)
+            self.counters["groups_generated"] += sum(1 for g in groups if g.samples[0].index == 0)
             self.counters["samples_generated"] += sum(len(g.samples) for g in groups)
-            reward_refs.append(self.reward.process.remote(groups))
-        return ray.get(reward_refs)
+            ref = self.reward.process.remote(groups)
+            reward_refs.append(ref)
+            if k:
+                pending.append(ref)
+        rest = [r for r in reward_refs if r not in done_results]
+        done_results.update(zip(rest, ray.get(rest)))
+        return [done_results[r] for r in reward_refs]
 
     def fill_round(self, version: int, train_version: int) -> Dict[str, Any]:
         """Dynamic sampling: generation rounds until the buffer holds a training round (or the cap). `version` is
         the policy the engines hold; `train_version` the learner's when the round trains (one more in async mode):
         only groups the staleness bound will still admit then count towards the round."""
+        if self.cfg.rollout.stream:
+            return self._fill_stream(version, train_version)
         need = self.cfg.rft.train_batch_size
         min_version = train_version - self.cfg.rft.max_staleness
         results, rounds = [], 0
@@ -229,6 +269,104 @@ class RFTDriver:
         self.timeline.append({"phase": "generate", "version": version, "start": t0, "end": t1})
         return {"results": results, "rounds": rounds, "generate_seconds": t1 - t0, "exhausted": self.feeder.exhausted,
                 "prompts_skipped": self.feeder.skipped}
+
+    # ------------------------------------------------------------------ streaming (rollout.stream=true)
+    def _stream_dispatch(self, engine: int, chunk: List[PromptRequest]) -> None:
+        self._s_inflight[self.engines[engine].generate.remote(chunk)] = (engine, chunk)
+        self._s_pending_samples += sum(r.n for r in chunk)
+
+    def _stream_event(self, ref: Any, min_version: int) -> Optional[Dict[str, Any]]:
+        """One finished call: an engine's groups go to the reward worker; a reward result comes back (returned)."""
+        if ref in self._s_inflight:
+            i, chunk = self._s_inflight.pop(ref)
+            try:
+                groups: List[Group] = ray.get(ref)
+            except ray.exceptions.RayActorError:
+                self._s_pending_samples -= sum(r.n for r in chunk)
+                self._replace_engine(i)
+                self._s_queue.insert(0, chunk)  # re-sent once, so no group is lost or counted twice
+                return None
+            self.counters["groups_generated"] += len(groups)
+            self.counters["samples_generated"] += sum(len(g.samples) for g in groups)
+            self._s_rewards.append(self.reward.process.remote(groups))
+            return None
+        self._s_rewards.remove(ref)
+        r = ray.get(ref)
+        self._s_pending_samples -= r["samples"]
+        self._s_scored += r["samples"]
+        self._s_kept += r["kept_samples"]
+        if self.cfg.filter.skip_rounds > 0:
+            self.feeder.mark_filtered(r["rejected_uids"], self.cfg.filter.skip_rounds)
+        return r
+
+    def _fill_stream(self, version: int, train_version: int) -> Dict[str, Any]:
+        """Dynamic sampling without a round barrier: the fill ends as soon as the buffer holds a training round of
+        groups the staleness bound admits, and the engines' last micro-batches go on (their groups, tagged with the
+        version that generated them, enter the buffer for the next round). Free engines keep taking micro-batches,
+        of this round or the next, while the expected kept samples (fresh, plus what is in flight at the pass rate so
+        far) stay under two rounds; drawing from the feeder stops at the rounds cap, as in the barrier fill. Each
+        engine holds up to rollout.stream_depth calls (the next one waits in its queue, so it starts without a round
+        trip through the driver)."""
+        need = self.cfg.rft.train_batch_size
+        min_version = train_version - self.cfg.rft.max_staleness
+        t0 = time.time()
+        while self._s_rewards:  # scored groups already in the buffer must not be counted twice below
+            self._s_carry.append(self._stream_event(self._s_rewards[0], min_version))
+        results, self._s_carry = self._s_carry, []
+        fresh = ray.get(self.buffer.fresh_samples.remote(min_version))
+        rounds = 0
+        n = len(self.engines)
+        depth = self.cfg.rollout.stream_depth
+        while fresh < need:
+            rate = self._s_kept / self._s_scored if self._s_scored else 1.0
+            busy = Counter(i for i, _ in self._s_inflight.values())
+            # round-robin over depth levels: every free engine gets one call before any gets a second
+            for i in [i for level in range(depth) for i in range(n) if busy[i] <= level]:
+                if i in self._unsynced or fresh + rate * self._s_pending_samples >= 2 * need:
+                    continue
+                if not self._s_queue:
+                    if rounds >= self.cfg.rft.max_generation_rounds or self.feeder.exhausted:
+                        break
+                    prompts = self.feeder.next_batch(version)
+                    if not prompts:
+                        break
+                    self.counters["prompts_sent"] += len(prompts)
+                    rounds += 1
+                    mb = self.cfg.rollout.micro_rollout_batch_size
+                    self._s_queue += [prompts[j: j + mb] for j in range(0, len(prompts), mb)]
+                self._stream_dispatch(i, self._s_queue.pop(0))
+            waiting = list(self._s_inflight) + self._s_rewards
+            if not waiting:
+                break  # nothing more can arrive: the rounds cap or the data's end
+            done, _ = ray.wait(waiting, num_returns=1)
+            r = self._stream_event(done[0], min_version)
+            if r is not None:
+                results.append(r)
+                fresh += sum(c for v, c in r["kept_by_version"] if v >= min_version)
+        t1 = time.time()
+        self.timeline.append({"phase": "generate", "version": version, "start": t0, "end": t1})
+        return {"results": results, "rounds": rounds, "generate_seconds": t1 - t0, "exhausted": self.feeder.exhausted and not self._s_queue,
+                "prompts_skipped": self.feeder.skipped}
+
+    def drain_stream(self) -> List[Dict[str, Any]]:
+        """Every micro-batch drawn is generated and scored, and its groups are in the buffer (before a checkpoint, and
+        at the end of a run): the reward results wait for the next fill, which counts them."""
+        if not self.cfg.rollout.stream:
+            return []
+        n = len(self.engines)
+        while self._s_queue or self._s_inflight or self._s_rewards:
+            busy = {i for i, _ in self._s_inflight.values()}
+            for i in range(n):
+                if self._s_queue and i not in busy and i not in self._unsynced:
+                    self._stream_dispatch(i, self._s_queue.pop(0))
+            waiting = list(self._s_inflight) + self._s_rewards
+            if not waiting:
+                raise RuntimeError(f"no rollout engine can take the remaining {len(self._s_queue)} micro-batches")
+            done, _ = ray.wait(waiting, num_returns=1)
+            r = self._stream_event(done[0], -1)
+            if r is not None:
+                self._s_carry.append(r)
+        return self._s_carry
 
     def _take_fill(self) -> Dict[str, Any]:
         """The round generated while the previous one trained (async mode), else one generated now."""
@@ -266,10 +404,7 @@ class RFTDriver:
         results = gen["results"]
         scored = sum(r["groups"] for r in results)
         kept = sum(r["kept"] for r in results)
-        self.counters["groups_scored"] += scored
-        self.counters["groups_kept"] += kept
-        self.counters["samples_scored"] += sum(r["samples"] for r in results)
-        self.counters["samples_kept"] += sum(r["kept_samples"] for r in results)
+        self._count(results)
         if not groups:
             if gen["exhausted"] and not results:
                 return None  # the data ran out
@@ -309,6 +444,13 @@ class RFTDriver:
         m["buffer/stale_dropped"] = stale["groups"]
         m.update(getattr(self, "_sync_check", {}))
         return m
+
+    def _count(self, results: List[Dict[str, Any]]) -> None:
+        self.counters["groups_scored"] += sum(r["groups"] for r in results)
+        self.counters["groups_kept"] += sum(r["kept"] for r in results)
+        self.counters["samples_scored"] += sum(r["samples"] for r in results)
+        self.counters["samples_kept"] += sum(r["kept_samples"] for r in results)
+        self.counters["groups_early_dropped"] += sum(r.get("early_dropped", 0) for r in results)
 
     def _sync_path(self) -> str:
         """`rollout.sync_backend` for every engine: broadcast ("nccl": NCCL on GPUs, gloo on CPU), "ipc" (CUDA IPC
@@ -481,12 +623,14 @@ class RFTDriver:
 
     # ------------------------------------------------------------------ checkpoints
     def save_checkpoint(self) -> str:
+        self.drain_stream()  # every micro-batch drawn is in the buffer: the feeder's position and the buffer agree
         tmp = ckpt.tmp_dir(self.ckpt_root, self.step)
         self.learner.call_all("save", tmp, self.model_path)
         state = {
             "step": self.step, "version": self.version, "feeder": self.feeder.state_dict(), "counters": dict(self.counters),
             "buffer": ray.get(self.buffer.state_dict.remote()), "python_rng": list(random.getstate()[1]), "config": to_dict(self.cfg),
             "prefetched": self._prefetched,  # async mode: the next round's generation statistics (its groups are in the buffer)
+            "stream_carry": self._s_carry,  # rollout.stream: scored after the last fill; the next one reports them
         }
         with open(os.path.join(tmp, "driver_state.json"), "w") as f:
             json.dump(state, f)
@@ -501,6 +645,7 @@ class RFTDriver:
         self.feeder.load_state_dict(st["feeder"])
         self.counters = Counter(st["counters"])
         self._prefetched = st.get("prefetched")
+        self._s_carry = st.get("stream_carry", [])
         ray.get(self.buffer.load_state_dict.remote(st["buffer"]))
         self.learner.call_all("load_state", path)
         self.sync_weights()
@@ -537,6 +682,9 @@ class RFTDriver:
         final = None
         if (cfg.checkpoint.save_final or self.stop_requested) and self.step != last_saved and self.step > 0:
             final = self.save_checkpoint()
+        if cfg.rollout.stream:  # what the engines generated past the last round: counted, left in the buffer
+            self._count(self.drain_stream())
+            self._s_carry = []
         return {"steps": self.step, "policy_version": self.version, "counters": dict(self.counters),
                 "checkpoint": final or ckpt.latest_checkpoint(self.ckpt_root), "output_dir": self.out_dir}
 

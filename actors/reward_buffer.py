@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import time
+from collections import Counter
 from typing import Any, Dict, List
 
 import ray
@@ -59,9 +60,12 @@ class RewardWorker:
         return {
             "stats": batch.sample_stats(),
             "reasons": dict(batch.reasons),
-            "groups": len(groups),
+            "groups": len(batch.accepted) + len(batch.rejected),  # decided here (a partly drawn group counts once, when decided)
             "kept": len(batch.accepted),
-            "samples": sum(len(g.samples) for g in groups),
+            "samples": sum(len(g.samples) for g in groups),  # scored here: every generated sample once
+            "continued": [list(k) for k in batch.continued],
+            "early_dropped": batch.early_dropped,
+            "kept_by_version": sorted(Counter(g.policy_version for g in batch.accepted for _ in g.samples).items()),
             "kept_samples": sum(len(g.samples) for g in batch.accepted),
             "kept_uids": [g.uid for g in batch.accepted],
             "rejected_uids": [g.uid for g in batch.rejected],

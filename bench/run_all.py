@@ -106,26 +106,89 @@ def bench_orchestration(shared: str) -> None:
         d.shutdown()
 
 
+def _scaling_cfg(shared: str, engines: int, *over: str):
+    from embrl.config import load_config
+
+    per_engine = 2 if SMOKE else 4  # micro-batches per engine per round
+    prompts = engines * per_engine * 2
+    return load_config(os.path.join(ROOT, "configs", "test_cpu.yaml"), [
+        f"model.path={shared}/tiny-text", f"data.dataset_dir={shared}/rft-text", f"logging.output_dir={tempfile.mkdtemp()}",
+        f"data.src={ROOT}/data/alfred/alfred_subset_train.jsonl", "logging.progress_bar=false", "logging.tensorboard=false",
+        f"rollout.num_engines={engines}", "rollout.micro_rollout_batch_size=2", f"rft.rollout_batch_size={prompts}",
+        f"rft.train_batch_size={prompts * 4}", "rft.micro_train_batch_size=4", "rft.num_episodes=1000", "filter.enabled=false",
+        # 1 s per call (a GPU takes seconds per micro-batch): 64 engines then ask the driver for ~35 calls/s
+        f"rollout.mock.latency_base_s={0.02 if SMOKE else 1.0}", "rollout.mock.latency_per_token_s=0.0",
+        "rollout.mock.straggler_prob=0.2", "rollout.mock.straggler_factor=5", *over])
+
+
+def _scaling_run(shared: str, actors, engines: int, rounds: int, *over: str) -> Dict[str, float]:
+    """`rounds` fills on sleeping engines (bench/sleep_engines.py), each followed at once by taking a training round
+    from the buffer (no learner). Ideal: per round, the work of the groups that trained in it (a call's delay shared
+    by its groups) over the engines, or its longest call if that is larger."""
+    import ray
+
+    from bench.sleep_engines import lean_driver
+
+    cfg = _scaling_cfg(shared, engines, *over)
+    d = lean_driver(cfg, engines, actors)
+    trained, ends = [], [time.perf_counter()]
+    for _ in range(rounds):
+        d.fill_round(0, 0)
+        trained.append([tuple(g.key) for g in ray.get(d.buffer.pop_round.remote(cfg.rft.train_batch_size))])
+        ends.append(time.perf_counter())
+    calls = ray.get(d.pool.calls.remote())
+    d.drain_stream()  # the stream's last micro-batches: nothing left running into the next run
+    # steady state: rounds 2..R, from the end of round 1 to the end of round R (a run's first round starts with idle
+    # engines, and a finite run ends with each engine part way through a call: those are once per run, not per round)
+    wall = ends[-1] - ends[1]
+    trained = trained[1:]
+    share = {tuple(k): (c["delay"] / len(c["keys"]), c["delay"]) for c in calls for k in c["keys"]}
+    ideal = sum(max(sum(share[k][0] for k in keys) / engines, max(share[k][1] for k in keys)) for keys in trained)
+    samples = sum(len(keys) for keys in trained) * cfg.rollout.n_samples_per_prompt
+    # engine time between calls (dispatch latency): what the driver's round trips cost the engines
+    gaps = []
+    for lane in {c["lane"] for c in calls}:
+        cs = sorted((c for c in calls if c["lane"] == lane), key=lambda c: c["start"])
+        gaps += [b["start"] - a["end"] for a, b in zip(cs, cs[1:])]
+    work = sum(share[k][0] for keys in trained for k in keys)
+    return {"wall": wall, "ideal": ideal, "tput": samples / wall, "gap": sum(gaps) / len(gaps) if gaps else 0.0,
+            "work_per_sample": work / samples}
+
+
 def bench_scaling(shared: str) -> None:
-    """Mock engines with a per-token latency and stragglers (5x, p=0.2): throughput against ideal linear scaling,
-    and balanced dispatch against a static split at the same engine count."""
-    base = None
-    for n in (1, 2) if SMOKE else (1, 4, 16):
-        res = {}
-        for mode in ("balanced", "static"):
-            d = _driver(tempfile.mkdtemp(), shared, f"rollout.num_engines={n}", "resources.actor_num_cpus=0.01", "rollout.micro_rollout_batch_size=2",
-                        "rollout.mock.latency_base_s=0.02", "rollout.mock.latency_per_token_s=0.0002", "rollout.mock.straggler_prob=0.2",
-                        "rollout.mock.straggler_factor=5", f"rollout.dispatch={mode}")
-            try:
-                res[mode] = _round_seconds(d, 16 * n)
-            finally:
-                d.shutdown()
-        tput = 16 * n / res["balanced"]
-        base = base or tput
-        row("scaling", f"{n:>2} engines: throughput / (n x 1-engine)", tput / (base * n), "ratio", f"{tput:.1f} prompts/s")
-        # the mock tokenizes its responses: CPU work that 2 cores share, so many engines stop scaling here
-        row("scaling", f"{n:>2} engines: static-split / balanced makespan", res["static"] / res["balanced"], "ratio",
-            f"{res['static']:.2f}s vs {res['balanced']:.2f}s")
+    """Engines that cost no CPU (one async actor, a sleep per call), the mock's latency model with stragglers (5x on
+    a seeded 20% of calls): round makespan against the ideal, throughput against linear, with the round barrier
+    (each round waits for its last micro-batch) and with `rollout.stream=true` (free engines go on to the next
+    round's micro-batches), and the barrier's balanced dispatch against a static split."""
+    from bench.sleep_engines import lean_actors, shutdown_lean
+
+    rounds = 2 if SMOKE else 4
+    actors = lean_actors(_scaling_cfg(shared, 1))
+    try:
+        _scaling_loop(shared, actors, rounds)
+    finally:
+        shutdown_lean(actors)
+
+
+def _scaling_loop(shared: str, actors, rounds: int) -> None:
+    base = {}
+    for n in (1, 4) if SMOKE else (1, 4, 16, 64):
+        res = {mode: _scaling_run(shared, actors, n, rounds, *over) for mode, over in
+               (("barrier", ()), ("stream", ("rollout.stream=true",)))}
+        for mode in ("barrier", "stream"):
+            r = res[mode]
+            b = base.setdefault(mode, r)
+            # stragglers are seeded per engine and call, so engine counts draw different work per sample: linear is
+            # n x the mode's 1-engine rate at this run's work per sample
+            linear = n * b["tput"] * b["work_per_sample"] / r["work_per_sample"]
+            row("scaling", f"{n:>2} engines, {mode}: makespan / ideal", r["wall"] / r["ideal"], "ratio",
+                f"{r['wall'] / (rounds - 1):.2f}s vs {r['ideal'] / (rounds - 1):.2f}s per round; engine idle {r['gap']:.3f}s between calls")
+            row("scaling", f"{n:>2} engines, {mode}: throughput / linear", r["tput"] / linear, "ratio",
+                f"{r['tput']:.0f} samples/s vs linear {linear:.0f} (n x the 1-engine {mode} rate, per unit of work)")
+        if n in ((4,) if SMOKE else (4, 16)):
+            st = _scaling_run(shared, actors, n, rounds, "rollout.dispatch=static")
+            row("scaling", f"{n:>2} engines: static-split / balanced makespan", st["wall"] / res["barrier"]["wall"], "ratio",
+                f"{st['wall']:.2f}s vs {res['barrier']['wall']:.2f}s (barrier)")
 
 
 def bench_filter_waste(shared: str) -> None:

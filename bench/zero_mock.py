@@ -30,20 +30,25 @@ class ZeroCostMock(MockBackend):
         self._prompt_ids = list(range(1, 1 + self.prompt_tokens))
 
     def generate(self, requests: List[PromptRequest], params: SamplingParams, engine_id: int) -> List[Group]:
+        groups, tokens = self.answer(requests, params, engine_id)
+        self._wait_latency(engine_id, tokens)  # the mock's latency model, unchanged
+        return groups
+
+    def answer(self, requests: List[PromptRequest], params: SamplingParams, engine_id: int):
+        """The groups and their token count, without the wait."""
         self._check_awake()
         self.calls += 1
         groups, tokens = [], 0
         for req in requests:
             prompt_ids = list(self._prompt_ids)  # shared by the group's samples, as the real mock's are
             samples = []
-            for i in range(req.n):
+            for i in range(req.start, req.start + req.n):
                 text, ids = self._answers[(req.seed + i) % 3 == 0]
                 ids = ids[: params.max_new_tokens]
                 tokens += len(ids)
                 samples.append(Sample(req.key, req.uid, i, prompt_ids, list(ids), text, [-1.0] * len(ids), self.version, engine_id, list(req.label), []))
             groups.append(Group(req.key, req.uid, samples))
-        self._wait_latency(engine_id, tokens)  # the mock's latency model, unchanged
-        return groups
+        return groups, tokens
 
 
 def install() -> None:

@@ -115,6 +115,9 @@ class RolloutConfig:
     seed: int = 1234
     start_timeout_s: float = 600.0
     dispatch: str = "balanced"  # balanced (whichever engine is free) | static (a fixed split; the baseline in benchmarks)
+    # no round barrier: free engines take the next round's micro-batches while this round's last ones finish
+    stream: bool = False
+    stream_depth: int = 2  # rollout.stream: calls queued per engine (2: the next starts without a driver round trip)
     mock: MockEngineConfig = field(default_factory=MockEngineConfig)
 
 
@@ -194,6 +197,9 @@ class FilterConfig:
     lower: float = 0.1
     upper: float = 0.9
     skip_rounds: int = 0  # >0: a prompt whose group was dropped is not re-sent for this many episodes (0 = the paper)
+    # >0: draw this many of a group's n samples first and the rest only if the group can still pass (0 = the paper)
+    partial_group: int = 0
+    partial_rule: str = "feasible"  # feasible (never drops a group the filter would keep) | prefix (the k pass on their own)
 
 
 @dataclass
@@ -369,7 +375,7 @@ RANGES: Dict[str, Range] = {
     "model.tiny.seed": SEED,
     "data.prompt_max_len": POS, "data.max_samples": POS, "data.seed": SEED, "data.sft_replan_rows": NONNEG,
     "rollout.num_engines": POS, "rollout.tensor_parallel_size": POS, "rollout.gpu_memory_utilization": Range(0, 1, lo_open=True),
-    "rollout.n_samples_per_prompt": POS, "rollout.micro_rollout_batch_size": POS,
+    "rollout.n_samples_per_prompt": POS, "rollout.micro_rollout_batch_size": POS, "rollout.stream_depth": POS,
     "rollout.temperature": NONNEG, "rollout.top_p": Range(0, 1, lo_open=True), "rollout.top_k": Range(-1),
     "rollout.generate_max_len": POS, "rollout.max_model_len": POS, "rollout.seed": SEED, "rollout.start_timeout_s": SECONDS,
     "rollout.mock.accuracy": PROB, "rollout.mock.per_prompt_spread": PROB, "rollout.mock.format_error_rate": PROB,
@@ -385,7 +391,7 @@ RANGES: Dict[str, Range] = {
     "rft.init_kl_coef": NONNEG, "rft.max_generation_rounds": POS, "rft.max_staleness": NONNEG,
     "rft.tis_cap": Range(0, lo_open=True), "rft.seed": SEED,
     "reward.format_weights": Range(0, 0.5), "reward.single_step_penalty": Range(0, 1),
-    "filter.lower": FRACTION, "filter.upper": FRACTION, "filter.skip_rounds": NONNEG,
+    "filter.lower": FRACTION, "filter.upper": FRACTION, "filter.skip_rounds": NONNEG, "filter.partial_group": NONNEG,
     "logging.log_every": POS,
     "checkpoint.save_steps": POS, "checkpoint.max_keep": NONNEG,
     "sft.cutoff_len": POS, "sft.max_samples": POS, "sft.num_train_epochs": NONNEG, "sft.learning_rate": LR,
@@ -458,6 +464,7 @@ _CHOICES = {
     "rft.importance_correction": ("none", "tis"),
     "reward.accuracy_curve": ("progressive", "linear"),
     "filter.metric": ("full_match_fraction", "mean_accuracy"),
+    "filter.partial_rule": ("feasible", "prefix"),
     "sft.overlong": ("truncate", "drop"),
     "sft.lr_scheduler": ("constant", "cosine"),
     "eval.policy": ("model", "expert", "random"),
@@ -707,6 +714,20 @@ def validate(cfg: EmbrlConfig) -> None:
             raise ConfigError(f"config key '{key}' must be within [0, 1] (got {value})")
     if f.lower > f.upper:
         raise ConfigError(f"'filter.lower' ({f.lower}) must be <= 'filter.upper' ({f.upper})")
+    if f.partial_group:
+        if f.partial_group >= ro.n_samples_per_prompt:
+            raise ConfigError(f"'filter.partial_group' ({f.partial_group}) must be below 'rollout.n_samples_per_prompt' "
+                              f"({ro.n_samples_per_prompt}), or 0 (off)")
+        if not f.enabled:
+            raise ConfigError("'filter.partial_group' decides whether a group can still pass the filter; it needs 'filter.enabled'=true")
+        if ro.stream:
+            raise ConfigError("'filter.partial_group' and 'rollout.stream'=true do not combine yet: a group's two parts must come from "
+                              "one policy version, and streaming lets generation run past a weight sync")
+    if ro.stream and r.max_staleness < (2 if r.async_rollout else 1):
+        need = 2 if r.async_rollout else 1
+        raise ConfigError(f"'rollout.stream'=true trains what engines generated past the end of a round one round later; with "
+                          f"'rft.async_rollout'={str(r.async_rollout).lower()} that needs 'rft.max_staleness' >= {need} "
+                          f"(got {r.max_staleness}), or every such group is dropped as stale")
 
     w = cfg.reward.format_weights
     if len(w) != 3 or any(x < 0 for x in w):

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 from typing import Any, Dict, List
 
 from embrl.advantage import group_advantages
-from embrl.filter import filter_group
+from embrl.filter import can_still_pass, filter_group
 from embrl.reward import RewardRules, call_reward_func, load_action_map, load_reward_file, score_response
 from embrl.rollout.types import Group
 
@@ -18,6 +18,8 @@ class ScoredBatch:
     accepted: List[Group]
     rejected: List[Group]
     reasons: Counter = field(default_factory=Counter)
+    continued: List[tuple] = field(default_factory=list)  # keys of partly drawn groups worth finishing (filter.partial_group)
+    early_dropped: int = 0  # rejected groups of which only the first filter.partial_group samples were drawn
 
     def sample_stats(self) -> Dict[str, List[float]]:
         all_s = [s for g in self.accepted + self.rejected for s in g.samples]
@@ -45,19 +47,45 @@ class GroupScorer:
         self.user_fn = load_reward_file(cfg.reward.reward_file) if cfg.reward.reward_file else None
         self.filter = cfg.filter
         self.estimator = cfg.rft.advantage_estimator
+        self.n = cfg.rollout.n_samples_per_prompt
+        self.partial: Dict[tuple, Group] = {}  # key -> the scored first samples of a group whose rest is being drawn
+
+    def _score(self, g: Group, out: ScoredBatch) -> None:
+        for s in g.samples:
+            sc = score_response(s.response_text, s.label, self.action_map, self.rules)
+            s.format_reward, s.accuracy_reward, s.reward, s.reason = sc.format_reward, sc.accuracy_reward, sc.reward, sc.reason
+            out.reasons[sc.reason] += 1
+        if self.user_fn is not None:
+            res = call_reward_func(self.user_fn, [s.response_text for s in g.samples], [g.uid] * len(g.samples), [s.label for s in g.samples])
+            for s, r in zip(g.samples, res["rewards"]):
+                s.reward = r
 
     def process(self, groups: List[Group]) -> ScoredBatch:
+        """Whole groups are decided by the filter; with filter.partial_group a group arrives in two parts: its first
+        k samples (kept aside when the group can still pass, else rejected) and the rest, after which the whole
+        group gets exactly the decision an undivided one would."""
         out = ScoredBatch([], [])
         for g in groups:
             g.policy_version  # raises if the group mixes versions
-            for s in g.samples:
-                sc = score_response(s.response_text, s.label, self.action_map, self.rules)
-                s.format_reward, s.accuracy_reward, s.reward, s.reason = sc.format_reward, sc.accuracy_reward, sc.reward, sc.reason
-                out.reasons[sc.reason] += 1
-            if self.user_fn is not None:
-                res = call_reward_func(self.user_fn, [s.response_text for s in g.samples], [g.uid] * len(g.samples), [s.label for s in g.samples])
-                for s, r in zip(g.samples, res["rewards"]):
-                    s.reward = r
+            self._score(g, out)
+            first = g.samples[0].index
+            if first > 0:  # the rest of a group whose first samples wait here
+                head = self.partial.pop(g.key, None)
+                if head is None or len(head.samples) != first:
+                    raise ValueError(f"prompt group {g.uid} {g.key}: samples from index {first} arrived without its first {first}")
+                g = Group(g.key, g.uid, head.samples + g.samples)
+                g.policy_version  # both parts by one policy
+            elif self.filter.partial_group and len(g.samples) < self.n:
+                if can_still_pass([s.accuracy_reward for s in g.samples], self.n, self.filter.metric, self.filter.lower,
+                                  self.filter.upper, self.filter.partial_rule):
+                    self.partial[g.key] = g
+                    out.continued.append(g.key)
+                    continue
+                d = filter_group([s.accuracy_reward for s in g.samples], self.filter.metric, self.filter.lower, self.filter.upper)
+                g.metric, g.kept = d.metric, False
+                out.rejected.append(g)
+                out.early_dropped += 1
+                continue
             d = filter_group([s.accuracy_reward for s in g.samples], self.filter.metric, self.filter.lower, self.filter.upper, self.filter.enabled)
             g.metric, g.kept = d.metric, d.kept
             if d.kept:

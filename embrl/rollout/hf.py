@@ -10,7 +10,7 @@ import torch
 from embrl.models.processor import VLProcessor, chat_text, load_processor, tokenizer_of
 from embrl.models.tiny import load_model
 from embrl.rollout.receiver import SleepState, WeightReceiver
-from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams, tensor_checksum
+from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams, sampling_seed, tensor_checksum
 
 
 def prompt_inputs(proc, message: str) -> Dict[str, Any]:
@@ -62,7 +62,7 @@ class HFBackend(WeightReceiver, SleepState):
         groups = []
         for req in requests:
             inputs = {k: v.to(self.device) for k, v in prompt_inputs(self.proc, req.message).items()}
-            torch.manual_seed(req.seed)  # the request's seed alone decides its samples
+            torch.manual_seed(sampling_seed(req))  # the request's seed alone decides its samples
             sample = params.temperature > 0
             n = req.n if sample else 1  # greedy: one decode, copied to the group's n samples below
             if self.share_prompt and n > 1 and "pixel_values" not in inputs and inputs["input_ids"].shape[1] > 1:
@@ -85,7 +85,7 @@ class HFBackend(WeightReceiver, SleepState):
             logps = torch.stack([torch.log_softmax(s.float(), -1) for s in out.scores], 1) if out.scores else None
             prompt_ids = inputs["input_ids"][0].tolist()
             samples = [self._decode(req, prompt_ids, seqs[i if sample else 0], (logps[i if sample else 0]) if logps is not None else None,
-                                    engine_id, i) for i in range(req.n)]
+                                    engine_id, req.start + i) for i in range(req.n)]
             groups.append(Group(req.key, req.uid, samples))
         return groups
 
@@ -115,7 +115,7 @@ class HFBackend(WeightReceiver, SleepState):
                                   max_new_tokens=params.max_new_tokens, pad_token_id=pad, eos_token_id=self.eos, **self._processors(params))
         groups = []
         for i, r in enumerate(requests):
-            groups.append(Group(r.key, r.uid, [self._decode(r, enc[i].tolist(), out[i, L:], None, engine_id, j) for j in range(r.n)]))
+            groups.append(Group(r.key, r.uid, [self._decode(r, enc[i].tolist(), out[i, L:], None, engine_id, r.start + j) for j in range(r.n)]))
         return groups
 
     def _load_named(self, named: List[tuple]) -> None:

@@ -77,8 +77,10 @@ class MockBackend(WeightReceiver, SleepState):
             rng = random.Random(req.seed)
             acc = prompt_accuracy(req.uid, self.cfg.accuracy, self.cfg.per_prompt_spread, self.cfg.learn_rate, self.version)
             prompt_ids = self._encode(text_prompt(req.message))[-self.prompt_tokens:]
+            for _ in range(req.start):  # a continuation replays the draws of the group's first samples: its samples are
+                self._response(req.label, acc, rng)  # those of an undivided group (filter.partial_group)
             samples = []
-            for i in range(req.n):
+            for i in range(req.start, req.start + req.n):
                 text = self._response(req.label, acc, rng)
                 ids = self._encode(text)[: params.max_new_tokens]
                 tokens += len(ids)
@@ -87,11 +89,15 @@ class MockBackend(WeightReceiver, SleepState):
         self._wait_latency(engine_id, tokens)
         return groups
 
-    def _wait_latency(self, engine_id: int, tokens: int) -> None:
+    def latency(self, engine_id: int, tokens: int) -> float:
         """The latency model: a base plus a per-token cost, times the straggler factor on a seeded share of calls."""
         delay = self.cfg.latency_base_s + self.cfg.latency_per_token_s * tokens
         if self.cfg.straggler_prob > 0 and random.Random(hash((engine_id, self.calls))).random() < self.cfg.straggler_prob:
             delay *= self.cfg.straggler_factor
+        return delay
+
+    def _wait_latency(self, engine_id: int, tokens: int) -> None:
+        delay = self.latency(engine_id, tokens)
         if delay > 0:
             time.sleep(delay)
 

@@ -17,6 +17,7 @@ class PromptRequest:
     label: List[str]
     n: int
     seed: int
+    start: int = 0  # index of the first sample asked for: > 0 continues a group drawn in part (filter.partial_group)
 
     @property
     def images(self) -> List[str]:
@@ -87,6 +88,14 @@ class RolloutBackend(Protocol):
     def load_weights(self, state: Dict[str, Any], version: int) -> None: ...
 
     def weights_checksum(self) -> str: ...
+
+
+def sampling_seed(req: "PromptRequest") -> int:
+    """The seed an engine samples a request with: a continuation (start > 0) gets its own, or it would redraw the
+    group's first samples."""
+    if not req.start:
+        return req.seed
+    return int.from_bytes(hashlib.sha256(f"{req.seed}:{req.start}".encode()).digest()[:4], "little")
 
 
 def request_seed(base: int, uid: str, episode: int, version: int) -> int:

@@ -17,7 +17,7 @@ from typing import Any, Dict, List
 from embrl.models.processor import chat_text
 from embrl.models.tiny import model_kind
 from embrl.rollout.receiver import SleepState
-from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams
+from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams, sampling_seed
 
 WORKER_EXTENSION = "embrl.rollout.vllm_worker.WeightSyncExtension"
 
@@ -81,7 +81,7 @@ class VLLMBackend(SleepState):
         # batched seeded requests ("CPU Generator does not use offset"), so on CPU the engine's own seed decides
         seeded = self.cfg.resources.use_gpu or len(requests) == 1
         sps = [vllm.SamplingParams(n=r.n, temperature=params.temperature, top_p=params.top_p, top_k=params.top_k,
-                                   max_tokens=params.max_new_tokens, logprobs=0, seed=r.seed if seeded else None) for r in requests]
+                                   max_tokens=params.max_new_tokens, logprobs=0, seed=sampling_seed(r) if seeded else None) for r in requests]
         outs = self.llm.generate(prompts, sampling_params=sps, use_tqdm=False)
         groups = []
         for req, out in zip(requests, outs):
@@ -89,7 +89,7 @@ class VLLMBackend(SleepState):
             for i, o in enumerate(out.outputs):
                 ids = list(o.token_ids)
                 lps = [float(d[t].logprob) if d and t in d else 0.0 for d, t in zip(o.logprobs or [None] * len(ids), ids)]
-                samples.append(Sample(req.key, req.uid, i, list(out.prompt_token_ids), ids, o.text, lps, self.version, engine_id,
+                samples.append(Sample(req.key, req.uid, req.start + i, list(out.prompt_token_ids), ids, o.text, lps, self.version, engine_id,
                                       list(req.label), req.images, o.finish_reason or "stop"))
             groups.append(Group(req.key, req.uid, samples))
         return groups
