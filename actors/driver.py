@@ -403,7 +403,6 @@ class RFTDriver:
         groups: List[Group] = ray.get(self.buffer.pop_round.remote(cfg.rft.train_batch_size))
         results = gen["results"]
         scored = sum(r["groups"] for r in results)
-        kept = sum(r["kept"] for r in results)
         self._count(results)
         if not groups:
             if gen["exhausted"] and not results:

@@ -131,26 +131,30 @@ def _scaling_run(shared: str, actors, engines: int, rounds: int, *over: str) -> 
 
     cfg = _scaling_cfg(shared, engines, *over)
     d = lean_driver(cfg, engines, actors)
-    trained, ends = [], [time.perf_counter()]
+    trained, ends = [], [time.time()]  # the pool's clock (same machine)
     for _ in range(rounds):
         d.fill_round(0, 0)
         trained.append([tuple(g.key) for g in ray.get(d.buffer.pop_round.remote(cfg.rft.train_batch_size))])
-        ends.append(time.perf_counter())
-    calls = ray.get(d.pool.calls.remote())
+        ends.append(time.time())
     d.drain_stream()  # the stream's last micro-batches: nothing left running into the next run
+    calls = ray.get(d.pool.calls.remote())
     # steady state: rounds 2..R, from the end of round 1 to the end of round R (a run's first round starts with idle
-    # engines, and a finite run ends with each engine part way through a call: those are once per run, not per round)
-    wall = ends[-1] - ends[1]
+    # engines, and a finite run ends with each engine part way through a call: those are once per run, not per round).
+    # Ideal: the engine work done inside that window (calls cut at its edges; with the stream some of it is the next
+    # round's, which a longer run trains) over the engines, or the longest call if that is larger
+    t0, t1 = ends[1], ends[-1]
+    wall = t1 - t0
     trained = trained[1:]
-    share = {tuple(k): (c["delay"] / len(c["keys"]), c["delay"]) for c in calls for k in c["keys"]}
-    ideal = sum(max(sum(share[k][0] for k in keys) / engines, max(share[k][1] for k in keys)) for keys in trained)
+    inside = [max(0.0, min(c["start"] + c["delay"], t1) - max(c["start"], t0)) for c in calls]
+    ideal = max(sum(inside) / engines, max(c["delay"] for c in calls))
+    share = {tuple(k): c["delay"] / len(c["keys"]) for c in calls for k in c["keys"]}
     samples = sum(len(keys) for keys in trained) * cfg.rollout.n_samples_per_prompt
     # engine time between calls (dispatch latency): what the driver's round trips cost the engines
     gaps = []
     for lane in {c["lane"] for c in calls}:
         cs = sorted((c for c in calls if c["lane"] == lane), key=lambda c: c["start"])
         gaps += [b["start"] - a["end"] for a, b in zip(cs, cs[1:])]
-    work = sum(share[k][0] for keys in trained for k in keys)
+    work = sum(share[k] for keys in trained for k in keys)
     return {"wall": wall, "ideal": ideal, "tput": samples / wall, "gap": sum(gaps) / len(gaps) if gaps else 0.0,
             "work_per_sample": work / samples}
 
@@ -192,26 +196,51 @@ def _scaling_loop(shared: str, actors, rounds: int) -> None:
 
 
 def bench_filter_waste(shared: str) -> None:
-    """A mock curriculum where many prompts are too easy or too hard: generated per trained sample, paper
-    behaviour (every prompt every episode) against filter.skip_rounds=2, for the same number of steps."""
+    """A mock curriculum where many prompts are too easy or too hard (the mock policy, whose accuracy grows with its
+    version): generated per trained sample for the same steps, paper behaviour (every prompt every episode, whole
+    groups) against filter.skip_rounds=2 and filter.partial_group. The learner is left out (bench/sleep_engines.py's
+    lean loop: a step takes a round and moves the engines one version on), since the mock learns by version alone:
+    every arm's policy is the same at each step, and "progress" is the original accuracy of what each step generated."""
+
+    from bench.sleep_engines import lean_actors, lean_driver, lean_train, shutdown_lean
+    from embrl.config import load_config
+
+    arms = [("paper (whole groups)", ()), ("skip_rounds=2", ("filter.skip_rounds=2",)),
+            ("partial_group=2, feasible", ("filter.partial_group=2",)),
+            ("partial_group=2, prefix", ("filter.partial_group=2", "filter.partial_rule=prefix"))]
+    if not SMOKE:
+        arms += [("partial_group=3, prefix", ("filter.partial_group=3", "filter.partial_rule=prefix")),
+                 ("partial_group=2, prefix + skip_rounds=2", ("filter.partial_group=2", "filter.partial_rule=prefix", "filter.skip_rounds=2")),
+                 # bounds that 2 of 4 samples can rule out: there the exact rule saves, and the same groups train
+                 ("bounds [0.75, 1], whole groups", ("filter.lower=0.75", "filter.upper=1.0")),
+                 ("bounds [0.75, 1], partial_group=2, feasible", ("filter.lower=0.75", "filter.upper=1.0", "filter.partial_group=2"))]
+    steps = 4 if SMOKE else 24
     out = {}
-    for skip in (0, 2):
-        d = _driver(tempfile.mkdtemp(), shared, "data.max_samples=48", "rft.num_episodes=50", f"rft.max_steps={4 if SMOKE else 24}", "rollout.n_samples_per_prompt=4",
-                    "rft.rollout_batch_size=8", "rft.train_batch_size=16", "rollout.mock.accuracy=0.5", "rollout.mock.per_prompt_spread=0.6",
-                    "rollout.mock.learn_rate=0.01", "filter.lower=0.25", "filter.upper=0.75", f"filter.skip_rounds={skip}",
-                    "rft.max_generation_rounds=20", "checkpoint.save_final=false")
+    for name, over in arms:
+        cfg = load_config(os.path.join(ROOT, "configs", "test_cpu.yaml"), [
+            f"model.path={shared}/tiny-text", f"data.dataset_dir={shared}/rft-text", f"logging.output_dir={tempfile.mkdtemp()}",
+            f"data.src={ROOT}/data/alfred/alfred_subset_train.jsonl", "data.max_samples=48", "rft.num_episodes=50",
+            "rollout.n_samples_per_prompt=4", "rft.rollout_batch_size=8", "rft.train_batch_size=16", "rft.micro_train_batch_size=4",
+            "rollout.mock.accuracy=0.5", "rollout.mock.per_prompt_spread=0.6", "rollout.mock.learn_rate=0.01", "filter.lower=0.25",
+            "filter.upper=0.75", "rft.max_generation_rounds=20", *over])  # an arm's bounds override the curriculum's
+        actors = lean_actors(cfg, "policy")
         try:
-            d.run()
+            d = lean_driver(cfg, 2, actors)
+            hist = lean_train(d, steps)
             c = d.counters
-            # steps served from the buffer alone generated nothing and log no "original" means: skipped, never read as 0
-            gen = [h["train/accuracy_rewards_original"] for h in d.history if h.get("train/accuracy_rewards_original") is not None]
+            # steps served from the buffer alone generated nothing and have no "original" mean: skipped, never read as 0
+            gen = [h["accuracy_original"] for h in hist if h["accuracy_original"] is not None]
             late = gen[len(gen) // 2:]
-            out[skip] = (c["samples_generated"] / c["samples_trained"], sum(late) / len(late) if late else float("nan"))
+            out[name] = (c["samples_generated"] / c["samples_trained"] if c["samples_trained"] else float("nan"),
+                         sum(late) / len(late) if late else float("nan"), len(hist), c["groups_early_dropped"], c["samples_trained"])
         finally:
-            d.shutdown()
-    row("filter waste", "generated/trained samples, paper (skip off)", out[0][0], "ratio", f"acc, 2nd half {out[0][1]:.3f}")
-    row("filter waste", "generated/trained samples, skip_rounds=2", out[2][0], "ratio", f"acc, 2nd half {out[2][1]:.3f}")
-    row("filter waste", "reduction of generation per trained sample", out[0][0] / out[2][0], "x", "same steps")
+            shutdown_lean(actors)
+    paper = out[arms[0][0]][0]
+    for name, _ in arms:
+        ratio, acc, done, early, trained = out[name]
+        row("filter waste", f"generated/trained samples, {name}", ratio, "ratio",
+            f"paper / this {paper / ratio:.2f}; acc, 2nd half {acc:.3f}; {done} steps, {trained} trained, {early} groups stopped early")
+    row("filter waste", "reduction of generation per trained sample, skip_rounds=2", paper / out["skip_rounds=2"][0], "x", "same steps")
 
 
 def bench_learner(shared: str) -> None:

@@ -50,12 +50,19 @@ def test_every_section_prints_finite_rows(tmp_path):
     assert 0 <= _value(by["overhead"], "  of it: serialize + deserialize, one hop") < per
     for what in ("round outside engine compute (0.1s/call)", "step outside model compute (0.1s/call)"):
         assert 0 <= _value(by["overhead"], what) < 1
-    # scaling: one row pair per engine count; the 1-engine throughput is its own baseline
-    assert _value(by["scaling"], " 1 engines: throughput / (n x 1-engine)") == pytest.approx(1.0)
-    assert len(by["scaling"]) == 4
+    # scaling: barrier and stream rows per engine count (each mode's 1-engine rate is its own linear baseline), and
+    # the ideal makespan is a lower bound of the measured one
+    for mode in ("barrier", "stream"):
+        assert _value(by["scaling"], f" 1 engines, {mode}: throughput / linear") == pytest.approx(1.0)
+        assert all(_value(by["scaling"], f"{n:>2} engines, {mode}: makespan / ideal") > 0.9 for n in (1, 4))
+    assert len(by["scaling"]) == 9
     # the async section's step/accuracy rows survive steps that generated nothing
     assert {r["what"] for r in by["async"]} >= {"seconds per step, sync", "seconds per step, async", "seconds per step, async, max_staleness=2"}
-    assert all(_value(by["filter"], w) >= 1 for w in ("generated/trained samples, paper (skip off)", "generated/trained samples, skip_rounds=2"))
+    waste = {r["what"].split(", ", 1)[1]: r["value"] for r in by["filter"] if r["what"].startswith("generated/trained samples, ")}
+    assert set(waste) == {"paper (whole groups)", "skip_rounds=2", "partial_group=2, feasible", "partial_group=2, prefix"}
+    assert all(v >= 1 for v in waste.values())
+    # these bounds drop only groups without a spread, which 2 of 4 samples cannot decide: the exact rule changes nothing
+    assert waste["partial_group=2, feasible"] == waste["paper (whole groups)"]
 
 
 @pytest.mark.ray

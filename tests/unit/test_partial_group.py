@@ -10,7 +10,7 @@ from embrl.config import ConfigError, load_config
 from embrl.filter import can_still_pass, filter_group
 from embrl.reward_filter import GroupScorer
 from embrl.rollout.mock import MockBackend
-from embrl.rollout.types import Group, PromptRequest, SamplingParams
+from embrl.rollout.types import PromptRequest, SamplingParams
 
 
 @pytest.mark.parametrize("n", [4, 8])
