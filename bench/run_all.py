@@ -123,8 +123,9 @@ def _scaling_cfg(shared: str, engines: int, *over: str):
 
 def _scaling_run(shared: str, actors, engines: int, rounds: int, *over: str) -> Dict[str, float]:
     """`rounds` fills on sleeping engines (bench/sleep_engines.py), each followed at once by taking a training round
-    from the buffer (no learner). Ideal: per round, the work of the groups that trained in it (a call's delay shared
-    by its groups) over the engines, or its longest call if that is larger."""
+    from the buffer (no learner). Returns the steady-state window's wall time and ideal (below), the trained samples
+    per second, the mean engine idle time between calls and the work per trained sample (a call's delay shared by
+    its groups)."""
     import ray
 
     from bench.sleep_engines import lean_driver
@@ -141,12 +142,12 @@ def _scaling_run(shared: str, actors, engines: int, rounds: int, *over: str) -> 
     # steady state: rounds 2..R, from the end of round 1 to the end of round R (a run's first round starts with idle
     # engines, and a finite run ends with each engine part way through a call: those are once per run, not per round).
     # Ideal: the engine work done inside that window (calls cut at its edges; with the stream some of it is the next
-    # round's, which a longer run trains) over the engines, or the longest call if that is larger
+    # round's, which a longer run trains) over the engines, or the longest call (its part inside) if that is larger
     t0, t1 = ends[1], ends[-1]
     wall = t1 - t0
     trained = trained[1:]
     inside = [max(0.0, min(c["start"] + c["delay"], t1) - max(c["start"], t0)) for c in calls]
-    ideal = max(sum(inside) / engines, max(c["delay"] for c in calls))
+    ideal = max(sum(inside) / engines, max(inside))
     share = {tuple(k): c["delay"] / len(c["keys"]) for c in calls for k in c["keys"]}
     samples = sum(len(keys) for keys in trained) * cfg.rollout.n_samples_per_prompt
     # engine time between calls (dispatch latency): what the driver's round trips cost the engines
