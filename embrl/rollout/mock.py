@@ -80,8 +80,10 @@ class MockBackend(WeightReceiver, SleepState):
             # an online turn brings its exact context and the episode's own action list (ids differ per scene)
             prompt_ids = list(req.prompt_ids) if req.prompt_ids is not None else self._encode(text_prompt(req.message))[-self.prompt_tokens:]
             space = ActionSpace("episode", list(req.action_space)) if req.action_space else None
+            for _ in range(req.start):  # a continuation replays the draws of the group's first samples: its samples are
+                self._response(req.label, acc, rng, space)  # those of an undivided group (filter.partial_group)
             samples = []
-            for i in range(req.n):
+            for i in range(req.start, req.start + req.n):
                 text = self._response(req.label, acc, rng, space)
                 ids = self._encode(text)[: params.max_new_tokens]
                 tokens += len(ids)
@@ -90,11 +92,15 @@ class MockBackend(WeightReceiver, SleepState):
         self._wait_latency(engine_id, tokens)
         return groups
 
-    def _wait_latency(self, engine_id: int, tokens: int) -> None:
+    def latency(self, engine_id: int, tokens: int) -> float:
         """The latency model: a base plus a per-token cost, times the straggler factor on a seeded share of calls."""
         delay = self.cfg.latency_base_s + self.cfg.latency_per_token_s * tokens
         if self.cfg.straggler_prob > 0 and random.Random(hash((engine_id, self.calls))).random() < self.cfg.straggler_prob:
             delay *= self.cfg.straggler_factor
+        return delay
+
+    def _wait_latency(self, engine_id: int, tokens: int) -> None:
+        delay = self.latency(engine_id, tokens)
         if delay > 0:
             time.sleep(delay)
 

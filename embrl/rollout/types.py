@@ -21,6 +21,7 @@ class PromptRequest:
     # the environment's feedback), so the learner later scores the very tokens the engine conditioned on
     prompt_ids: Optional[List[int]] = None
     action_space: Optional[List[str]] = None  # the episode's actions, for engines that script plans (the mock)
+    start: int = 0  # index of the first sample asked for: > 0 continues a group drawn in part (filter.partial_group)
 
     @property
     def images(self) -> List[str]:
@@ -95,6 +96,14 @@ class RolloutBackend(Protocol):
     def load_weights(self, state: Dict[str, Any], version: int) -> None: ...
 
     def weights_checksum(self) -> str: ...
+
+
+def sampling_seed(req: "PromptRequest") -> int:
+    """The seed an engine samples a request with: a continuation (start > 0) gets its own, or it would redraw the
+    group's first samples."""
+    if not req.start:
+        return req.seed
+    return int.from_bytes(hashlib.sha256(f"{req.seed}:{req.start}".encode()).digest()[:4], "little")
 
 
 def request_seed(base: int, uid: str, episode: int, version: int) -> int:

@@ -139,6 +139,9 @@ def test_online_config_rules():
         load_config(None, ["reward.mode=both"])
     with pytest.raises(ConfigError, match="online.src"):
         load_config(None, ["reward.mode=online", "online.src=/nonexistent.jsonl"])
+    for over in (["filter.partial_group=2"], ["rollout.stream=true", "rft.max_staleness=1"]):
+        with pytest.raises(ConfigError, match="offline-only"):
+            load_config(None, ["reward.mode=online", "rollout.n_samples_per_prompt=4", *over])
 
 
 def _runner(tok, **limits):
