@@ -95,14 +95,14 @@ class LearnerRank:
         """Names, dtypes and full shapes (ZeRO-3 partitions report their real shape as `ds_shape`)."""
         from embrl.learner.weight_sync import param_meta
 
-        return param_meta([(n, p) for n, p in self.learner.model.named_parameters() if p.requires_grad])
+        return param_meta(list(self.learner.sync_params()))
 
     def broadcast_weights(self) -> str:
         """Every rank walks the parameters (gathering ZeRO-3 shards is collective); rank 0 broadcasts and returns the
         fingerprint of what it sent."""
-        from embrl.learner.weight_sync import gathered_params, send_params
+        from embrl.learner.weight_sync import send_params
 
-        params = gathered_params(self.learner.model, self.learner.cfg.learner.zero_stage if self.learner.engine else 0)
+        params = self.learner.sync_params()
         if self.learner.rank == 0:
             return send_params(self.broadcaster, params)
         for _ in params:
@@ -112,11 +112,10 @@ class LearnerRank:
     def export_ipc(self) -> Dict[str, Any]:
         """This rank's full parameters (gathered: collective under ZeRO-3) behind handles its colocated engine opens;
         kept alive until `release_ipc`."""
-        from embrl.learner.weight_sync import IpcExport, gathered_params
+        from embrl.learner.weight_sync import IpcExport
 
         self.release_ipc()
-        params = gathered_params(self.learner.model, self.learner.cfg.learner.zero_stage if self.learner.engine else 0)
-        self._ipc = IpcExport(params, self.learner.device)
+        self._ipc = IpcExport(self.learner.sync_params(), self.learner.device)
         return {"handles": self._ipc.handles, "fingerprint": self._ipc.fingerprint.hexdigest()}
 
     def release_ipc(self) -> None:
@@ -125,9 +124,9 @@ class LearnerRank:
             self._ipc = None
 
     def trainable_fingerprint(self) -> str:
-        from embrl.learner.weight_sync import fingerprint, gathered_params
+        from embrl.learner.weight_sync import fingerprint
 
-        return fingerprint(gathered_params(self.learner.model, self.learner.cfg.learner.zero_stage if self.learner.engine else 0))
+        return fingerprint(self.learner.sync_params())
 
     def frozen_checksum(self) -> str:
         return self.learner.frozen_checksum()

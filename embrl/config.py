@@ -134,6 +134,13 @@ class LearnerConfig:
     max_norm: float = 1.0
     seed: int = 42
     share_prefix: bool = True  # run a micro-batch's common leading tokens once (embrl/learner/prefix.py)
+    # LoRA through peft (embrl/learner/lora.py), for RFT and SFT alike: 0 = off (full fine-tuning). The engines and
+    # checkpoints get the merged weights under the plain model's names.
+    lora_rank: int = 0
+    lora_alpha: float = 16.0  # the update is scaled by lora_alpha / lora_rank
+    lora_dropout: float = 0.0
+    lora_target_modules: List[str] = field(default_factory=lambda: ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj",
+                                                                    "up_proj", "down_proj"])
 
 
 @dataclass
@@ -378,6 +385,7 @@ RANGES: Dict[str, Range] = {
     "learner.zero_stage": Range(0, 3), "learner.num_nodes": POS, "learner.num_gpus_per_node": POS,
     "learner.learning_rate": LR, "learner.lr_warmup_ratio": RATIO, "learner.adam_betas": RATIO,
     "learner.weight_decay": NONNEG, "learner.max_norm": Range(0, lo_open=True), "learner.seed": SEED,
+    "learner.lora_rank": NONNEG, "learner.lora_alpha": Range(0, lo_open=True), "learner.lora_dropout": RATIO,
     "reference.num_nodes": POS, "reference.num_gpus_per_node": POS,
     "resources.num_cpus": POS, "resources.actor_num_cpus": Range(0, lo_open=True), "resources.placement_timeout_s": SECONDS,
     "rft.rollout_batch_size": POS, "rft.train_batch_size": POS, "rft.micro_train_batch_size": POS, "rft.max_epochs": POS,
@@ -617,6 +625,12 @@ def _check_repro_habitat(cfg: EmbrlConfig) -> None:
                               "enter SFT or RFT")
 
 
+def check_lora_zero(backend: str, stage: int, key: str) -> None:
+    if backend == "deepspeed" and stage == 3:
+        raise ConfigError(f"'learner.lora_rank' > 0 does not work with ZeRO-3 ('{key}'=3): use stage 0-2 or 'learner.backend=torch' "
+                          "(the adapters are small; ZeRO-3's partitioning buys nothing for them)")
+
+
 def validate(cfg: EmbrlConfig) -> None:
     """Ranges, then cross-field rules; each error names the keys involved."""
     check_ranges(cfg)
@@ -735,6 +749,13 @@ def validate(cfg: EmbrlConfig) -> None:
         raise ConfigError(f"'learner.zero_stage' must be 0..3 (got {cfg.learner.zero_stage})")
     if cfg.sft.zero_stage not in (0, 1, 2, 3):
         raise ConfigError(f"'sft.zero_stage' must be 0..3 (got {cfg.sft.zero_stage})")
+    if ln.lora_rank > 0:
+        mods = ln.lora_target_modules
+        if not isinstance(mods, (list, tuple)) or not mods or not all(isinstance(m, str) and m for m in mods):
+            raise ConfigError(f"'learner.lora_target_modules' must be a non-empty list of module names (e.g. [q_proj, v_proj]) "
+                              f"when 'learner.lora_rank' > 0 (got {mods!r})")
+        # the merged weights are computed from whole tensors, which ZeRO-3 partitions (`embrl sft` checks sft.zero_stage)
+        check_lora_zero(ln.backend, ln.zero_stage, "learner.zero_stage")
     if ro.sync_backend == "nccl" and cfg.resources.colocate_all and cfg.resources.use_gpu:
         raise ConfigError("'rollout.sync_backend=nccl' with 'resources.colocate_all=true' puts an engine and the learner on one "
                           "GPU, which NCCL refuses; use 'rollout.sync_backend=ipc' (CUDA IPC) for colocated engines")

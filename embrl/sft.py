@@ -114,6 +114,10 @@ def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
     steps_per_epoch = max(1, math.ceil(len(train_set) / per_step))
     total = max(1, int(steps_per_epoch * s.num_train_epochs))
     lcfg = _learner_cfg(cfg)
+    if lcfg.learner.lora_rank > 0:
+        from embrl.config import check_lora_zero
+
+        check_lora_zero(lcfg.learner.backend, lcfg.learner.zero_stage, "sft.zero_stage")
     device = "cuda" if cfg.resources.use_gpu else "cpu"
     learner = PolicyLearner(model_path, lcfg, total_steps=total, device=device, freeze_language=s.freeze_language_model)
     logger = MetricsLogger(s.output_dir, cfg.logging.tensorboard, cfg.logging.jsonl)
@@ -154,4 +158,5 @@ def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
             "bad_rows": len(errors), "resumed_from": resume_from, "losses": [h["loss"] for h in history],
             "first_loss": history[0]["loss"] if history else None, "last_loss": history[-1]["loss"] if history else None,
             "eval_loss_before": first_eval, "eval_loss_after": final_eval, "seconds": time.time() - t0,
-            "frozen_parameters": len(learner.frozen)}
+            "frozen_parameters": len(learner.frozen),
+            "trainable_parameters": sum(p.numel() for p in learner.model.parameters() if p.requires_grad)}

@@ -69,6 +69,9 @@ class PolicyLearner(LogProbModel):
         if cfg.model.gradient_checkpointing:
             self.model.gradient_checkpointing_enable()
         self.frozen = apply_freezing(self.model, cfg.model.freeze_visual_encoder, cfg.model.freeze_projector, freeze_language)
+        self.lora = cfg.learner.lora_rank > 0
+        if self.lora:
+            self._apply_lora(cfg)
         self.proc = load_processor(model_path, cfg.model)
         self.pad_id = tokenizer_of(self.proc).pad_token_id
         self.temperature = cfg.rollout.temperature if cfg.rollout.temperature > 0 else 1.0
@@ -85,6 +88,23 @@ class PolicyLearner(LogProbModel):
         if ln.backend == "deepspeed":
             self._init_deepspeed()
         self.step = 0
+
+    def _apply_lora(self, cfg: Any) -> None:
+        """Adapters on the language model's target modules; a frozen vision tower gets none (it stays frozen)."""
+        from embrl.learner.freeze import find_vision_modules
+        from embrl.learner.lora import apply_lora
+
+        ln = cfg.learner
+        tower, _ = find_vision_modules(self.model)
+        exclude = []
+        if tower is not None and cfg.model.freeze_visual_encoder:
+            tower_ids = {id(m) for m in tower.modules()}
+            exclude = [n for n, m in self.model.named_modules() if id(m) in tower_ids and n]
+        self.lora_modules = apply_lora(self.model, ln.lora_rank, ln.lora_alpha, ln.lora_dropout, ln.lora_target_modules, exclude)
+        if cfg.model.gradient_checkpointing:
+            # with the embeddings frozen, checkpointed blocks would see inputs without grad and return none
+            self.model.enable_input_require_grads()
+        self.frozen = [n for n, p in self.model.named_parameters() if not p.requires_grad]
 
     # ------------------------------------------------------------------ deepspeed
     def _init_deepspeed(self) -> None:
@@ -313,11 +333,33 @@ class PolicyLearner(LogProbModel):
 
     # ------------------------------------------------------------------ weights and state
     def trainable_state(self) -> Dict[str, torch.Tensor]:
-        """What the engines need after an update: trainable parameters only, gathered, on CPU."""
+        """What the engines need after an update: trainable parameters only, gathered, on CPU. With LoRA: the
+        adapted weights merged (W + BA), under the plain model's names."""
+        if self.lora:
+            from embrl.learner.lora import merged_state
+
+            return merged_state(self.model, changed_only=True)
         with self._gathered():
             return {n: p.detach().cpu().clone() for n, p in self.model.named_parameters() if p.requires_grad}
 
+    def sync_params(self):
+        """The tensors every weight-sync path sends, one at a time in a fixed order (collective under ZeRO-3: every
+        rank walks the whole iterator): the trainable parameters, or with LoRA the merged adapted weights."""
+        from embrl.learner.weight_sync import gathered_params
+
+        if self.lora:
+            from embrl.learner.lora import merged_params
+
+            return merged_params(self.model, changed_only=True)
+        return gathered_params(self.model, self.cfg.learner.zero_stage if self.engine is not None else 0)
+
     def checksum(self, trainable_only: bool = False) -> str:
+        """Of what the engines hold after a sync: with LoRA the merged model under the plain names (trainable_only:
+        the adapted weights), so an hf/mock engine's checksum equals it."""
+        if self.lora:
+            from embrl.learner.lora import merged_params
+
+            return tensor_checksum(dict(merged_params(self.model, changed_only=trainable_only)))
         with self._gathered():
             return tensor_checksum({n: p for n, p in self.model.named_parameters() if p.requires_grad or not trainable_only})
 
@@ -331,7 +373,12 @@ class PolicyLearner(LogProbModel):
 
         with self._gathered():
             if self.rank == 0:
-                self.model.save_pretrained(out_dir, safe_serialization=True)
+                if self.lora:  # the merged model, loadable by anything that loads the base (no adapter files)
+                    from embrl.learner.lora import merged_state
+
+                    self.model.save_pretrained(out_dir, state_dict=merged_state(self.model), safe_serialization=True)
+                else:
+                    self.model.save_pretrained(out_dir, safe_serialization=True)
                 os.makedirs(out_dir, exist_ok=True)
         if self.rank == 0:
             for name in os.listdir(src_path):
@@ -342,9 +389,14 @@ class PolicyLearner(LogProbModel):
         if self.engine is not None:
             self.engine.save_checkpoint(out_dir, tag="rank_state", client_state={"step": self.step})
             return
-        torch.save({"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(), "step": self.step,
-                    "rng": torch.get_rng_state(), "model": {n: p.detach().cpu() for n, p in self.model.named_parameters()}},
-                   os.path.join(out_dir, f"learner_rank{self.rank}.pt"))
+        # with LoRA only the adapters (the base is frozen and reloaded from model.path) plus the base's checksum, so
+        # a resume onto another base fails instead of training a mismatched pair
+        named = [(n, p) for n, p in self.model.named_parameters() if p.requires_grad or not self.lora]
+        st = {"optimizer": self.optimizer.state_dict(), "scheduler": self.scheduler.state_dict(), "step": self.step,
+              "rng": torch.get_rng_state(), "model": {n: p.detach().cpu() for n, p in named}}
+        if self.lora:
+            st["lora_base_checksum"] = self.frozen_checksum()
+        torch.save(st, os.path.join(out_dir, f"learner_rank{self.rank}.pt"))
 
     def load_state(self, ckpt_dir: str) -> None:
         if self.engine is not None:
@@ -355,7 +407,17 @@ class PolicyLearner(LogProbModel):
         if not os.path.isfile(path):
             path = os.path.join(ckpt_dir, "learner_rank0.pt")  # resuming on another world size: rank 0's state
         st = torch.load(path, weights_only=True)  # tensors and plain containers only: a checkpoint runs no code
+        if ("lora_base_checksum" in st) != self.lora:
+            raise ValueError(f"checkpoint {ckpt_dir} was written {'with' if 'lora_base_checksum' in st else 'without'} LoRA "
+                             f"but 'learner.lora_rank' is {self.cfg.learner.lora_rank}: resume with the setting it was trained with")
+        if self.lora and st["lora_base_checksum"] != self.frozen_checksum():
+            raise ValueError(f"checkpoint {ckpt_dir} holds LoRA adapters of another base model than 'model.path': resume "
+                             "from the model it was trained on")
         own = dict(self.model.named_parameters())
+        unknown = [n for n in st["model"] if n not in own]
+        if unknown:
+            raise ValueError(f"checkpoint {ckpt_dir} holds parameters this learner lacks ({unknown[:3]}): resume with the "
+                             "model and 'learner.lora_*' settings it was trained with")
         with torch.no_grad():
             for n, v in st["model"].items():
                 own[n].copy_(v)

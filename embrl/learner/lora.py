@@ -1,0 +1,80 @@
+"""LoRA through peft as a learner option (`learner.lora_rank` > 0): the adapters are injected into the model in place
+(it stays the transformers class, so the shared-prefix forward, DeepSpeed and `save_pretrained` see the same module),
+only the adapters train, and everything that leaves the learner (weight sync, fingerprints, the HF checkpoint) is the
+merged model under the base model's own parameter names: engines (hf, mock, vLLM) never know LoRA was used."""
+
+from __future__ import annotations
+
+from typing import Any, Dict, Iterator, List, Sequence, Tuple
+
+import torch
+
+INSTALL_HINT = "pip install 'peft==0.22.0' (or pip install -e '.[lora]', or `make setup`)"
+ADAPTER = "default"
+
+
+def _lora_layer_cls():
+    try:
+        from peft.tuners.lora import LoraLayer
+    except ModuleNotFoundError as e:
+        raise ModuleNotFoundError(f"'learner.lora_rank' > 0 needs the package 'peft'; install it: {INSTALL_HINT}") from e
+    return LoraLayer
+
+
+def apply_lora(model: torch.nn.Module, rank: int, alpha: float, dropout: float, target_modules: Sequence[str],
+               exclude_modules: Sequence[str] = ()) -> List[str]:
+    """Injects LoRA adapters into the modules whose names end with one of `target_modules` (outside
+    `exclude_modules`, e.g. a frozen vision tower) and freezes everything else; returns the adapted module names."""
+    _lora_layer_cls()
+    from peft import LoraConfig, inject_adapter_in_model
+
+    cfg = LoraConfig(r=rank, lora_alpha=alpha, lora_dropout=dropout, target_modules=list(target_modules),
+                     exclude_modules=list(exclude_modules) or None, bias="none")
+    try:
+        inject_adapter_in_model(cfg, model, adapter_name=ADAPTER)
+    except ValueError as e:  # peft's "Target modules {...} not found in the base model"
+        names = sorted({n.rsplit(".", 1)[-1] for n, m in model.named_modules() if isinstance(m, torch.nn.Linear)})
+        raise ValueError(f"'learner.lora_target_modules' {list(target_modules)} matches no module of this model "
+                         f"(its linear layers end in: {', '.join(names)}): {e}") from e
+    for name, p in model.named_parameters():
+        p.requires_grad_(".lora_" in name)  # peft does this too; stated here because the optimizer relies on it
+    return adapted_modules(model)
+
+
+def adapted_modules(model: torch.nn.Module) -> List[str]:
+    LoraLayer = _lora_layer_cls()
+    return [n for n, m in model.named_modules() if isinstance(m, LoraLayer)]
+
+
+def has_lora(model: torch.nn.Module) -> bool:
+    return any(".lora_" in n for n, _ in model.named_parameters())
+
+
+def base_name(name: str) -> str:
+    """peft moves an adapted module's weight under `base_layer`: the plain model's name for it."""
+    return name.replace(".base_layer.", ".")
+
+
+def merged_params(model: torch.nn.Module, changed_only: bool) -> Iterator[Tuple[str, torch.Tensor]]:
+    """(plain model name, tensor) in the model's parameter order: an adapted module's weight is W + B A * alpha / r
+    (peft's own delta, so fan-in/fan-out and scaling are its), other parameters as they are; adapter tensors never.
+    `changed_only`: just the adapted weights, the only tensors training changes (what the engines need)."""
+    LoraLayer = _lora_layer_cls()
+    adapted: Dict[int, Any] = {}
+    for _, m in model.named_modules():
+        if isinstance(m, LoraLayer):
+            adapted[id(m.get_base_layer().weight)] = m
+    for name, p in model.named_parameters():
+        if ".lora_" in name:
+            continue
+        m = adapted.get(id(p))
+        if m is not None:
+            with torch.no_grad():
+                delta = m.get_delta_weight(ADAPTER) if ADAPTER in m.active_adapters and not m.merged else 0
+                yield base_name(name), (p.detach() + delta).to(p.dtype)
+        elif not changed_only:
+            yield base_name(name), p.detach()
+
+
+def merged_state(model: torch.nn.Module, changed_only: bool = False) -> Dict[str, torch.Tensor]:
+    return {n: t.cpu().clone() for n, t in merged_params(model, changed_only)}
