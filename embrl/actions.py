@@ -7,7 +7,7 @@ import json
 import os
 from dataclasses import dataclass, field
 from functools import lru_cache
-from typing import Dict, List, Mapping, Optional
+from typing import Dict, List, Mapping, Optional, Sequence
 
 from embrl.plan import normalize_name
 
@@ -56,9 +56,11 @@ class ActionSpace:
         """id -> normalised name, the shape the reward's format check takes."""
         return {i: normalize_name(a) for i, a in enumerate(self.actions)}
 
-    def numbered(self) -> str:
-        """The prompt's action list: 'action id 0: goto alarmclock, action id 1: ...'."""
-        return ", ".join(f"action id {i}: {a}" for i, a in enumerate(self.actions))
+    def numbered(self, only: Optional[Sequence[int]] = None) -> str:
+        """The prompt's action list: 'action id 0: goto alarmclock, action id 1: ...'; `only`: those ids (their own
+        numbers kept, so a plan means the same actions whichever list the prompt showed)."""
+        ids = range(len(self.actions)) if only is None else only
+        return ", ".join(f"action id {i}: {self.actions[i]}" for i in ids)
 
 
 @lru_cache(maxsize=4)

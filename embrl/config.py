@@ -72,6 +72,9 @@ class DataConfig:
     action_space: str = "rft225"  # rft225 | eb_alfred
     prompt_template: str = "rft"  # rft | eb_alfred | eb_habitat
     prompt_max_len: int = 3000
+    # EB-ALFRED prompts (SFT rows, eb_alfred RFT prompts, embrl_v0 evaluation): all = the paper's action list (every
+    # GPU preset); scene = a CPU option listing only the actions of the episode's own objects (ids unchanged)
+    prompt_actions: str = "all"
     overlong: str = "drop"  # drop | truncate | error
     max_samples: Optional[int] = None
     shuffle: bool = True
@@ -455,6 +458,7 @@ _CHOICES = {
     "data.prompt_template": ("rft", "eb_alfred", "eb_habitat"),
     "data.overlong": ("drop", "truncate", "error"),
     "data.sft_target": ("annotated", "compact"),
+    "data.prompt_actions": ("all", "scene"),
     "rollout.backend": ("mock", "hf", "vllm"),
     "rollout.sync_backend": ("nccl", "ipc", "object_store"),
     "rollout.dispatch": ("balanced", "static"),

@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import os
+import re
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Callable, List, Optional, Sequence, Tuple
+from typing import Any, Callable, List, Optional, Sequence, Set, Tuple
 
 from embrl.actions import ActionSpace
 
@@ -41,14 +42,41 @@ def format_feedback_history(steps: Sequence[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def eval_prompt(template: str, instruction: str, space: ActionSpace, history_steps: Sequence[dict] = (), examples: Sequence[str] = ()) -> str:
-    """EB-ALFRED / EB-Habitat evaluation prompt (also the SFT prompt)."""
+PROMPT_ACTIONS = ("all", "scene")
+
+
+def scene_action_ids(space: ActionSpace, object_types: Set[str]) -> List[int]:
+    """The ids of the actions a scene can make sense of: those naming an object type the scene holds (`find a
+    Cabinet_2` names Cabinet) and those naming none (`put down the object in hand`). Ids are the space's own."""
+    out = []
+    for i, name in enumerate(space.actions):
+        last = name.rsplit(" ", 1)[-1]
+        obj = re.sub(r"_\d+$", "", last)
+        if not obj[:1].isupper() or obj in object_types:
+            out.append(i)
+    return out
+
+
+def prompt_action_ids(env: Any, mode: str) -> Optional[List[int]]:
+    """`data.prompt_actions`: all (the paper's prompt, None) | scene (a CPU option: only the actions of the episode's
+    own objects are listed, about a third of EB-ALFRED's ~170; ids unchanged)."""
+    if mode == "all":
+        return None
+    if mode != "scene":
+        raise ValueError(f"'data.prompt_actions' is '{mode}'; expected one of {', '.join(PROMPT_ACTIONS)}")
+    scene = env._template  # the episode's scene as built, before any action moved things
+    return scene_action_ids(env.action_space, {e.type for e in scene.entities.values()})
+
+
+def eval_prompt(template: str, instruction: str, space: ActionSpace, history_steps: Sequence[dict] = (), examples: Sequence[str] = (),
+                only_ids: Optional[Sequence[int]] = None) -> str:
+    """EB-ALFRED / EB-Habitat evaluation prompt (also the SFT prompt); `only_ids`: list just those actions."""
     ex = ""
     if examples:
         ex = "\n## Task Execution Example:\n" + "\n\n".join(examples) + "\n"
     return load_template(template).format(
         max_id=len(space) - 1,
-        action_list=space.numbered(),
+        action_list=space.numbered(only_ids),
         examples=ex,
         instruction=instruction.strip(),
         history=format_feedback_history(history_steps),

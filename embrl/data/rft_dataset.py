@@ -22,7 +22,7 @@ from embrl.data.alfred import (
 )
 from embrl.errors import InputError
 from embrl.filenames import safe_filename
-from embrl.prompts import check_length, eval_prompt, rft_prompt, user_message
+from embrl.prompts import check_length, eval_prompt, prompt_action_ids, rft_prompt, user_message
 
 
 def _eb_alfred_steps(traj):
@@ -42,7 +42,7 @@ def _eb_alfred_steps(traj):
             break
     if not env.success:
         return None
-    return ep.expert_actions, ep.step_spans, env.action_space
+    return ep.expert_actions, ep.step_spans, env.action_space, env
 
 
 def _token_counter(tokenizer_path: Optional[str]) -> Optional[Callable[[str], int]]:
@@ -122,7 +122,7 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
                 history, label = actions[:n], actions[n:]
                 eb_space = None
                 if eb_steps is not None:
-                    eb_actions, spans, eb_space = eb_steps
+                    eb_actions, spans, eb_space, eb_env = eb_steps
                     if n >= len(spans):
                         continue
                     history, label = eb_actions[: spans[n][0]], eb_actions[spans[n][0]:]
@@ -142,7 +142,8 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
                     text = rft_prompt(instruction, history, space)
                 else:
                     done = [{"action_id": (eb_space or space).id_of(a), "action_name": a, "env_feedback": "Last action executed successfully."} for a in history]
-                    text = eval_prompt(d.prompt_template, instruction, eb_space or space, done)
+                    only = prompt_action_ids(eb_env, d.prompt_actions) if eb_steps is not None else None
+                    text = eval_prompt(d.prompt_template, instruction, eb_space or space, done, only_ids=only)
                 text, chk = check_length(text, count_tokens, d.prompt_max_len, d.overlong)
                 if not chk.kept:
                     length["dropped"] += 1

@@ -20,7 +20,7 @@ from embrl.envs.episode import Episode, ExpertError, build_episode
 from embrl.envs.render import render_world
 from embrl.errors import InputError
 from embrl.filenames import safe_filename
-from embrl.prompts import eval_prompt
+from embrl.prompts import eval_prompt, prompt_action_ids
 
 
 def _sentence(text: str) -> str:
@@ -118,7 +118,8 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
                 if not os.path.exists(os.path.join(out_dir, image)):
                     render_world(env.world).save(os.path.join(out_dir, image))
                 images = [image]
-            prompt = eval_prompt("eb_alfred", ep.instruction, space, examples=examples or ())
+            only = prompt_action_ids(env, cfg.data.prompt_actions)
+            prompt = eval_prompt("eb_alfred", ep.instruction, space, examples=examples or (), only_ids=only)
             rows.append({
                 "messages": [{"role": "user", "content": "<image>" * len(images) + prompt},
                              {"role": "assistant", "content": expert_target(ep, space, ann.get("high_descs", []), env, style=cfg.data.sft_target)}],
@@ -136,7 +137,7 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
                 if images:  # the observation where the replanning happens
                     r_images = [os.path.join("images", f"{safe_filename(traj.trial)}_{ann_idx}_replan{k}.png")]
                     render_world(renv.world).save(os.path.join(out_dir, r_images[0]))
-                prompt = eval_prompt("eb_alfred", ep.instruction, space, history, examples=examples or ())
+                prompt = eval_prompt("eb_alfred", ep.instruction, space, history, examples=examples or (), only_ids=only)
                 rows.append({
                     "messages": [{"role": "user", "content": "<image>" * len(r_images) + prompt},
                                  {"role": "assistant", "content": expert_target(ep, space, descs, renv, start=k, style=cfg.data.sft_target)}],

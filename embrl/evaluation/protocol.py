@@ -18,7 +18,7 @@ from typing import Any, Callable, Dict, List, Optional, Sequence, Union
 
 from embrl.actions import ActionSpace
 from embrl.plan import is_int_id, parse_response, plan_items
-from embrl.prompts import eval_prompt, user_message
+from embrl.prompts import eval_prompt, prompt_action_ids, user_message
 from embrl.reward import RewardRules, score_response
 
 _RULES = RewardRules()  # the paper's format reward: 0.5 for a well-formed plan of known actions
@@ -44,6 +44,7 @@ class EpisodeState:
     template: str = "eb_alfred"  # the prompt template of the episode's domain (eb_alfred | eb_habitat)
     protocol: str = "embrl_v0"
     prompt_fn: Optional[Callable[["EpisodeState"], str]] = None  # the domain's prompt; None: embrl_v0's template
+    prompt_actions: str = "all"  # data.prompt_actions: the SFT and RFT prompts' action list, for embrl_v0's EB-ALFRED prompt
     empty_plan: int = 0
     recorded_progress: Optional[float] = None  # EmbodiedBench records 0 for episodes its planner ended
 
@@ -51,9 +52,10 @@ class EpisodeState:
         if self.prompt_fn is not None:
             text = self.prompt_fn(self)
         else:
+            only = prompt_action_ids(self.env, self.prompt_actions) if self.template == "eb_alfred" else None
             text = eval_prompt(self.template, self.episode.instruction, self.env.action_space,
                                [{"action_id": h["action_id"], "action_name": h["action_name"], "env_feedback": h["env_feedback"]}
-                                for h in self.history], self.examples)
+                                for h in self.history], self.examples, only_ids=only)
         image = None
         if self.with_image and self.image_dir:
             image = os.path.join(self.image_dir, f"{self.key.replace('/', '_')}_{self.planner_steps}.png")

@@ -72,6 +72,11 @@ def _eb_prompt_fn(files: PromptFiles, n_shot: int):
 def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: int = 16) -> Dict[str, Any]:
     e = cfg.eval
     habitat = e.domain == "eb_habitat"
+    if not habitat and e.protocol == "embodiedbench" and cfg.data.prompt_actions != "all":
+        from embrl.config import ConfigError
+
+        raise ConfigError(f"'data.prompt_actions={cfg.data.prompt_actions}' shortens embrl's own prompt; 'eval.protocol=embodiedbench' "
+                          "shows EmbodiedBench's with every action: use 'eval.protocol=embrl_v0' or 'data.prompt_actions=all'")
     tasks = [] if habitat else load_tasks(e.src, e.splits, list(e.subsets), e.max_episodes)
     if habitat:
         habitat_eps, habitat_examples = load_habitat_tasks(e.habitat_src, list(e.subsets), e.max_episodes, e.habitat_seed)
@@ -97,7 +102,7 @@ def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: int = 
             continue
         env = ep.make_env(e.max_env_steps, e.max_invalid_actions, render=with_image)
         states.append(EpisodeState(f"{t.subset}/{t.index}", t.subset, ep, env, image_dir, examples, with_image, protocol=e.protocol,
-                                   prompt_fn=_eb_prompt_fn(files, e.n_shot) if files else None))
+                                   prompt_fn=_eb_prompt_fn(files, e.n_shot) if files else None, prompt_actions=cfg.data.prompt_actions))
     if habitat:
         examples[:] = habitat_examples
         for name, i, ep in habitat_eps:
