@@ -12,7 +12,7 @@ export TOKENIZERS_PARALLELISM = false
 # the venv's tools (ninja for DeepSpeed's JIT-built CPU Adam, ray) reach every subprocess and Ray actor
 export PATH := $(abspath $(BIN)):$(PATH)
 
-.PHONY: setup test test-fast dry-run lint bench repro-mini repro-fast clean gpu-check
+.PHONY: setup test test-fast dry-run lint bench repro-mini repro-fast repro-smol repro-smol-fast clean gpu-check
 
 setup: $(STAMP)
 
@@ -78,3 +78,18 @@ repro-mini: setup
 # from the shipped hand-written families in tests/fixtures/habitat
 repro-fast: setup
 	$(BIN)/embrl repro mini --config configs/repro_fast.yaml
+
+# the comparison on a real pretrained model, SmolLM2-135M-Instruct (configs/repro_smol.yaml; README, SmolLM2): imported
+# once into SMOL_DIR; EB-ALFRED's six subsets when ../shared is there; then the two RFT ablations on seed 0 from the
+# main run's SFT model
+SMOL_DIR ?= runs/models/smollm2
+$(SMOL_DIR)/config.json:
+	$(BIN)/embrl model import-gguf --out $(SMOL_DIR)
+repro-smol: setup $(SMOL_DIR)/config.json
+	$(BIN)/embrl repro mini --config configs/repro_smol.yaml model.path=$(SMOL_DIR) $(REPRO_EVAL) $(ARGS)
+	$(BIN)/embrl repro mini --config configs/repro_smol_no_filter.yaml model.path=$(SMOL_DIR) repro.sft_model=runs/repro_smol/seed0/sft/model $(REPRO_EVAL) $(ARGS)
+	$(BIN)/embrl repro mini --config configs/repro_smol_linear.yaml model.path=$(SMOL_DIR) repro.sft_model=runs/repro_smol/seed0/sft/model $(REPRO_EVAL) $(ARGS)
+
+# the same stages at the size of tests/e2e/test_repro_smol_fast.py
+repro-smol-fast: setup $(SMOL_DIR)/config.json
+	$(BIN)/embrl repro mini --config configs/repro_smol_fast.yaml model.path=$(SMOL_DIR) $(ARGS)

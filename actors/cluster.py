@@ -14,6 +14,7 @@ ACTOR_ENV = {
 
 def actor_env(cfg: Any) -> Dict[str, str]:
     env = dict(ACTOR_ENV)
+    env["OMP_NUM_THREADS"] = str(cfg.resources.actor_threads)
     if not cfg.resources.use_gpu:
         env["DS_ACCELERATOR"] = "cpu"
         env["CUDA_VISIBLE_DEVICES"] = ""

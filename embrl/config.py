@@ -160,6 +160,9 @@ class ResourcesConfig:
     ray_address: Optional[str] = None  # None: start a local cluster bound to 127.0.0.1
     num_cpus: Optional[int] = None  # local cluster size
     actor_num_cpus: float = 1.0  # CPU per actor when use_gpu=false
+    # torch threads per actor (OMP_NUM_THREADS); 1 keeps processes from fighting over a small machine's cores, but in
+    # synchronous mode the learner and the engines take turns, so each can have them all
+    actor_threads: int = 1
     placement_timeout_s: float = 60.0
 
 
@@ -300,12 +303,18 @@ class ReproConfig:
     # evaluation. The SFT of a from-scratch model is the costly stage on CPU.
     shared_sft: bool = False
     # start from models trained elsewhere (e.g. a longer SFT than fits one repro run): then no base/SFT is trained
-    # here and every seed shares them
+    # here and every seed shares them. base_model alone: a pretrained base that the repro's SFT starts from
     base_model: Optional[str] = None
     sft_model: Optional[str] = None
     # trajectories for SFT->SFT and SFT->RFT (default: the part of data.src alternated away from SFT); with
     # sft_model, point this at trajectories that SFT did not train on
     extra_src: Optional[str] = None
+    # tiny: each seed's base is a small model from random weights (model.tiny); model: the pretrained model at
+    # model.path (e.g. SmolLM2 from `embrl model import-gguf`), which SFT starts from
+    base_from: str = "tiny"
+    # which models to build and evaluate (an ablation of RFT needs only sft_rft; base and sft are still loaded)
+    models: List[str] = field(default_factory=lambda: ["base", "sft", "sft_sft", "sft_rft"])
+    extra_spread: bool = False  # take the extra trajectories evenly over the alternate half (every task type), not its first rows
     # rerun into the same out_dir and keep the stages that finished (SFT->SFT model, final RFT checkpoint at
     # rft.max_steps, evaluation summaries); delete a stage's directory to redo it
     reuse: bool = False
@@ -390,7 +399,7 @@ RANGES: Dict[str, Range] = {
     "learner.weight_decay": NONNEG, "learner.max_norm": Range(0, lo_open=True), "learner.seed": SEED,
     "learner.lora_rank": NONNEG, "learner.lora_alpha": Range(0, lo_open=True), "learner.lora_dropout": RATIO,
     "reference.num_nodes": POS, "reference.num_gpus_per_node": POS,
-    "resources.num_cpus": POS, "resources.actor_num_cpus": Range(0, lo_open=True), "resources.placement_timeout_s": SECONDS,
+    "resources.num_cpus": POS, "resources.actor_num_cpus": Range(0, lo_open=True), "resources.actor_threads": POS, "resources.placement_timeout_s": SECONDS,
     "rft.rollout_batch_size": POS, "rft.train_batch_size": POS, "rft.micro_train_batch_size": POS, "rft.max_epochs": POS,
     "rft.num_episodes": POS, "rft.max_steps": POS, "rft.eps_clip_low": RATIO, "rft.eps_clip_high": NONNEG,
     "rft.init_kl_coef": NONNEG, "rft.max_generation_rounds": POS, "rft.max_staleness": NONNEG,
@@ -476,6 +485,7 @@ _CHOICES = {
     "eval.domain": ("eb_alfred", "eb_habitat"),
     "eval.protocol": ("embodiedbench", "embrl_v0"),
     "repro.rft_action_space": ("rft225", "eb_alfred"),
+    "repro.base_from": ("tiny", "model"),
 }
 
 
@@ -707,8 +717,13 @@ def validate(cfg: EmbrlConfig) -> None:
         path = getattr(cfg.repro, key)
         if path is not None and not os.path.exists(path):
             raise ConfigError(f"'repro.{key}' does not exist: {path}")
-    if cfg.repro.base_model is not None and cfg.repro.sft_model is None:
-        raise ConfigError("'repro.base_model' is only used with 'repro.sft_model' (the SFT trained from that base)")
+    bad = [m for m in cfg.repro.models if m not in ("base", "sft", "sft_sft", "sft_rft")]
+    if bad or not cfg.repro.models:
+        raise ConfigError(f"'repro.models' must be a non-empty list of base, sft, sft_sft, sft_rft (got {list(cfg.repro.models)})")
+    for key in ("base_model", "sft_model"):
+        path = getattr(cfg.repro, key)
+        if path is not None and not os.path.isfile(os.path.join(path, "config.json")):
+            raise ConfigError(f"'repro.{key}' must be an HF model directory (no config.json in {path})")
     if cfg.repro.warmup_epochs < 0:
         raise ConfigError(f"'repro.warmup_epochs' must be >= 0 (got {cfg.repro.warmup_epochs}; 0 = no warm-up)")
     _check_repro_habitat(cfg)

@@ -17,11 +17,13 @@ from embrl.config import ConfigError, EmbrlConfig, under
 DOMAINS = {"eb_alfred": "EB-ALFRED = in-domain (seen)", "eb_habitat": "EB-Habitat = out-of-domain (unseen)"}
 
 
-def _split_source(src: str, out_dir: str, n_sft: int, n_extra: int) -> Dict[str, str]:
-    """Alternate rows, so both parts hold every task type (the shipped subset is ordered by type)."""
+def _split_source(src: str, out_dir: str, n_sft: int, n_extra: int, spread: bool = False) -> Dict[str, str]:
+    """Alternate rows, so both parts hold every task type (the shipped subset is ordered by type); `spread` takes
+    the extra rows evenly over their half (its first rows are all one task type)."""
     with open(src) as f:
         rows = [line for line in f if line.strip()]
-    sft, extra = rows[0::2][:n_sft], rows[1::2][:n_extra]
+    sft, rest = rows[0::2][:n_sft], rows[1::2]
+    extra = [rest[i * len(rest) // n_extra] for i in range(min(n_extra, len(rest)))] if spread else rest[:n_extra]
     os.makedirs(out_dir, exist_ok=True)
     paths = {"sft": os.path.join(out_dir, "sft_trajectories.jsonl"), "extra": os.path.join(out_dir, "extra_trajectories.jsonl")}
     for key, part in (("sft", sft), ("extra", extra)):
@@ -81,13 +83,26 @@ def _build_base(cfg: EmbrlConfig, out: str, seed: int) -> str:
     return build_tiny_model(cfg.model.kind, out, size, corpus_src=cfg.data.src)
 
 
+def pretrained_base(cfg: EmbrlConfig):
+    """The pretrained model SFT starts from (repro.base_model, or model.path with repro.base_from=model), or None
+    when each seed builds a small model from random weights."""
+    R = cfg.repro
+    path = R.base_model or (cfg.model.path if R.base_from == "model" else None)
+    if path is not None and not _saved_model(path):
+        raise ConfigError(f"the repro's base model {path} ('repro.base_from=model' takes 'model.path') is not an HF model directory; "
+                          "for SmolLM2: embrl model import-gguf --out " + path)
+    return path
+
+
 def _base_and_sft(cfg: EmbrlConfig, R: Any, data: str, sd: str, seed: int):
     from embrl.sft import run_sft
 
-    base, sft = os.path.join(sd, "base"), os.path.join(sd, "sft", "model")
+    pretrained = pretrained_base(cfg)
+    base, sft = pretrained or os.path.join(sd, "base"), os.path.join(sd, "sft", "model")
     if R.reuse and _saved_model(base) and _saved_model(sft):
         return base, sft  # the per-seed SFT of an earlier run into the same out_dir
-    base = _build_base(cfg, base, seed)
+    if pretrained is None:
+        base = _build_base(cfg, base, seed)
     start = base
     if R.warmup_epochs > 0:
         start = run_sft(_with(cfg, model__path=base, sft__dataset=os.path.join(data, "sft_rows"), sft__output_dir=os.path.join(sd, "sft_warmup"),
@@ -114,10 +129,11 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
         from embrl.evaluation.tasks import load_habitat_tasks
 
         load_habitat_tasks(R.habitat_src, [], n_habitat, cfg.eval.habitat_seed)
+    pretrained_base(cfg)  # before anything trains
     root = R.out_dir
     t0 = time.time()
     data = os.path.join(root, "data")
-    srcs = _split_source(cfg.data.src, data, R.sft_trajectories, R.extra_trajectories)
+    srcs = _split_source(cfg.data.src, data, R.sft_trajectories, R.extra_trajectories, R.extra_spread)
     if R.extra_src:
         srcs["extra"] = _take(R.extra_src, os.path.join(data, "extra_trajectories.jsonl"), R.extra_trajectories)
     _no_habitat_in_training({"data.src": cfg.data.src, "SFT trajectories": srcs["sft"], "extra trajectories": srcs["extra"],
@@ -139,14 +155,16 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
         sd = os.path.join(root, f"seed{seed}")
         t = time.time()
         if shared is None and R.sft_model is not None:
-            shared = (R.base_model or _build_base(cfg, os.path.join(sd, "base"), seed), R.sft_model)
+            shared = (pretrained_base(cfg) or _build_base(cfg, os.path.join(sd, "base"), seed), R.sft_model)
         elif shared is None or not one_sft:
             shared = _base_and_sft(cfg, R, data, sd, seed)
             timings["sft"] = timings.get("sft", 0) + time.time() - t
         base, sft = shared
         t = time.time()
         sft_sft = os.path.join(sd, "sft_sft", "model")
-        if not (R.reuse and _saved_model(sft_sft)):
+        if "sft_sft" not in R.models:
+            sft_sft = None
+        elif not (R.reuse and _saved_model(sft_sft)):
             sft_sft = run_sft(_with(cfg, model__path=sft, sft__dataset=os.path.join(data, "extra_rows"), sft__output_dir=os.path.join(sd, "sft_sft"),
                                     sft__seed=seed, sft__warmup_ratio=0.0), progress=False)["model"]
         timings["sft_sft"] = timings.get("sft_sft", 0) + time.time() - t
@@ -158,18 +176,19 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
                         rft__seed=seed, rollout__seed=1234 + seed, learner__seed=seed, checkpoint__save_dir=os.path.join(sd, "rft", "checkpoints"))
         done = _finished_rft(os.path.join(sd, "rft", "checkpoints"), cfg.rft.max_steps) if R.reuse else None
         rft = None
-        try:
-            rft = os.path.join(done or run_training(rft_cfg)["checkpoint"], "model")
-        except FilterStarvation as e:
-            # one seed's policy giving the filter nothing is a result of the comparison, not a reason to lose the others
-            starved[seed] = {"step": e.step, "error": str(e)}
-            print(f"repro: seed {seed}: SFT->RFT starved at step {e.step}, so this seed has no SFT->RFT model: {e}", flush=True)
-        if rft is not None or starved[seed]["step"] > 1:
+        if "sft_rft" in R.models:
+            try:
+                rft = os.path.join(done or run_training(rft_cfg)["checkpoint"], "model")
+            except FilterStarvation as e:
+                # one seed's policy giving the filter nothing is a result of the comparison, not a reason to lose the others
+                starved[seed] = {"step": e.step, "error": str(e)}
+                print(f"repro: seed {seed}: SFT->RFT starved at step {e.step}, so this seed has no SFT->RFT model: {e}", flush=True)
+        if rft is not None or (seed in starved and starved[seed]["step"] > 1):
             rft_logs.append(os.path.join(sd, "rft"))
             rft_labels.append(f"seed {seed}" + (" (starved)" if rft is None else ""))
         timings["rft"] = timings.get("rft", 0) + time.time() - t
         for name, path in (("base", base), ("sft", sft), ("sft_sft", sft_sft), ("sft_rft", rft)):
-            if path is None:
+            if path is None or name not in R.models:
                 continue
             for sub, res, kv in evals:
                 t = time.time()

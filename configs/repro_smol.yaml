@@ -1,0 +1,66 @@
+# `make repro-smol`: the paper's comparison on a real pretrained instruct model, SmolLM2-135M-Instruct (imported by
+# `embrl model import-gguf --out runs/models/smollm2`; the Makefile does it), on 2 CPU cores. base = SmolLM2 zero-shot;
+# SFT = LoRA SFT on expert-rendered EB-ALFRED rows of 100 shipped train trajectories (one SFT model for every seed);
+# SFT->SFT = more LoRA SFT on 16 other train trajectories spread over the task types; SFT->RFT = GRPO with the
+# accuracy filter on the same 16 trajectories' per-step prompts. Each model evaluated greedily on EB-ALFRED's six
+# subsets (the Makefile passes ../shared's splits when present). CPU levers (README, SmolLM2): LoRA, the scene's own
+# actions in the prompt (data.prompt_actions=scene; the paper's full list is the default of every other preset), the
+# learner's shared prefix, two torch threads per actor (learner and engine take turns).
+base: repro_mini.yaml
+model:
+  path: runs/models/smollm2
+  kind: qwen2  # "text model": the Llama directory loads by its own config
+  build_tiny_if_missing: false
+data:
+  prompt_actions: scene
+  prompt_max_len: 2600
+  overlong: drop
+  sft_replan_rows: 1  # a replan row per trajectory: the evaluation asks for a replan after every failed action
+  max_samples: 24  # RFT prompts: per-step prompts of the 16 extra trajectories
+rollout:
+  backend: hf
+  num_engines: 1
+  n_samples_per_prompt: 4
+  micro_rollout_batch_size: 2
+  temperature: 1.0
+  generate_max_len: 160
+learner:
+  learning_rate: 5.0e-5
+  lora_rank: 16
+  lora_alpha: 32
+resources:
+  num_cpus: 2
+  actor_threads: 2
+rft:
+  rollout_batch_size: 4
+  train_batch_size: 16
+  micro_train_batch_size: 4
+  num_episodes: 10
+  max_steps: 8
+  max_generation_rounds: 6
+filter:
+  enabled: true
+  metric: mean_accuracy  # as repro-mini: a group trains when some sample earns accuracy and not all are perfect
+  lower: 0.001
+  upper: 0.99
+sft:
+  cutoff_len: 2800
+  num_train_epochs: 1
+  learning_rate: 5.0e-4  # LoRA: the adapters start at 0 and need a larger rate than full fine-tuning
+  lr_scheduler: cosine
+  warmup_ratio: 0.05
+  per_device_batch_size: 4
+  group_by_prompt: true
+eval:
+  protocol: embrl_v0
+  max_new_tokens: 200
+repro:
+  out_dir: runs/repro_smol
+  base_from: model  # model.path: SmolLM2 as imported
+  seeds: [0, 1, 2]
+  shared_sft: true
+  sft_trajectories: 100
+  extra_trajectories: 16
+  extra_spread: true
+  warmup_epochs: 0  # a pretrained model reads the prompt already
+  eval_episodes_per_subset: 4
