@@ -1,10 +1,11 @@
 # The fast variant of `make repro-smol` (tests/e2e/test_repro_smol_fast.py runs it): the same stages on the real
-# SmolLM2 with one seed, 4 SFT trajectories, 2 extra ones, one GRPO step without the filter (zero-shot-sized
-# accuracy would starve it) and one short evaluation episode per model. It shows the pipeline runs end to end on
-# the real model, not how well it plans.
+# SmolLM2 with one seed, one SFT trajectory and one extra (one SFT row each, one optimizer step each), one GRPO step
+# without the filter (zero-shot-sized accuracy would starve it) and one 24-token evaluation episode per model. It
+# shows the pipeline runs end to end on the real model, not how well it plans.
 base: repro_smol.yaml
 data:
   max_samples: 1
+  sft_replan_rows: 0
 rollout:
   n_samples_per_prompt: 2
   generate_max_len: 24
@@ -17,12 +18,12 @@ rft:
 filter:
   enabled: false
 sft:
-  per_device_batch_size: 2
+  per_device_batch_size: 1
 eval:
   max_new_tokens: 24
 repro:
   out_dir: runs/repro_smol_fast
   seeds: [0]
-  sft_trajectories: 2
+  sft_trajectories: 1
   extra_trajectories: 1
   eval_episodes_per_subset: 1

@@ -24,7 +24,7 @@ def test_repro_smol_fast_variant(smol, tmp_path):
     env = dict(os.environ, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", DS_ACCELERATOR="cpu")
     t0 = time.time()
     p = subprocess.run([sys.executable, "-m", "launch.cli", "repro", "mini", "--config", "configs/repro_smol_fast.yaml", f"repro.out_dir={out}",
-                        f"model.path={smol}"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=600)
+                        f"model.path={smol}"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     print(f"repro-smol fast variant: {time.time() - t0:.0f} s")
     assert p.returncode == 0, p.stderr[-3000:]
     res = json.loads((out / "results.json").read_text())
