@@ -36,8 +36,8 @@ rft:
   train_batch_size: 16
   micro_train_batch_size: 4
   num_episodes: 10
-  max_steps: 8
-  max_generation_rounds: 6
+  max_steps: 6
+  max_generation_rounds: 4
 filter:
   enabled: true
   metric: mean_accuracy  # as repro-mini: a group trains when some sample earns accuracy and not all are perfect
@@ -63,4 +63,4 @@ repro:
   extra_trajectories: 16
   extra_spread: true
   warmup_epochs: 0  # a pretrained model reads the prompt already
-  eval_episodes_per_subset: 4
+  eval_episodes_per_subset: 2  # 12 per model: evaluation is most of the wall time with the hf engine (README)
