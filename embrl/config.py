@@ -72,6 +72,9 @@ class DataConfig:
     action_space: str = "rft225"  # rft225 | eb_alfred
     prompt_template: str = "rft"  # rft | eb_alfred | eb_habitat
     prompt_max_len: int = 3000
+    # EB-ALFRED prompts (SFT rows, eb_alfred RFT prompts, embrl_v0 evaluation): all = the paper's action list (every
+    # GPU preset); scene = a CPU option listing only the actions of the episode's own objects (ids unchanged)
+    prompt_actions: str = "all"
     overlong: str = "drop"  # drop | truncate | error
     max_samples: Optional[int] = None
     shuffle: bool = True
@@ -145,6 +148,13 @@ class LearnerConfig:
     max_norm: float = 1.0
     seed: int = 42
     share_prefix: bool = True  # run a micro-batch's common leading tokens once (embrl/learner/prefix.py)
+    # LoRA through peft (embrl/learner/lora.py), for RFT and SFT alike: 0 = off (full fine-tuning). The engines and
+    # checkpoints get the merged weights under the plain model's names.
+    lora_rank: int = 0
+    lora_alpha: float = 16.0  # the update is scaled by lora_alpha / lora_rank
+    lora_dropout: float = 0.0
+    lora_target_modules: List[str] = field(default_factory=lambda: ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj",
+                                                                    "up_proj", "down_proj"])
 
 
 @dataclass
@@ -161,6 +171,9 @@ class ResourcesConfig:
     ray_address: Optional[str] = None  # None: start a local cluster bound to 127.0.0.1
     num_cpus: Optional[int] = None  # local cluster size
     actor_num_cpus: float = 1.0  # CPU per actor when use_gpu=false
+    # torch threads per actor (OMP_NUM_THREADS); 1 keeps processes from fighting over a small machine's cores, but in
+    # synchronous mode the learner and the engines take turns, so each can have them all
+    actor_threads: int = 1
     placement_timeout_s: float = 60.0
 
 
@@ -332,12 +345,18 @@ class ReproConfig:
     # evaluation. The SFT of a from-scratch model is the costly stage on CPU.
     shared_sft: bool = False
     # start from models trained elsewhere (e.g. a longer SFT than fits one repro run): then no base/SFT is trained
-    # here and every seed shares them
+    # here and every seed shares them. base_model alone: a pretrained base that the repro's SFT starts from
     base_model: Optional[str] = None
     sft_model: Optional[str] = None
     # trajectories for SFT->SFT and SFT->RFT (default: the part of data.src alternated away from SFT); with
     # sft_model, point this at trajectories that SFT did not train on
     extra_src: Optional[str] = None
+    # tiny: each seed's base is a small model from random weights (model.tiny); model: the pretrained model at
+    # model.path (e.g. SmolLM2 from `embrl model import-gguf`), which SFT starts from
+    base_from: str = "tiny"
+    # which models to build and evaluate (an ablation of RFT needs only sft_rft; base and sft are still loaded)
+    models: List[str] = field(default_factory=lambda: ["base", "sft", "sft_sft", "sft_rft"])
+    extra_spread: bool = True  # take the extra trajectories evenly over the alternate half (every task type), not its first rows
     # rerun into the same out_dir and keep the stages that finished (SFT->SFT model, final RFT checkpoint at
     # rft.max_steps, evaluation summaries); delete a stage's directory to redo it
     reuse: bool = False
@@ -421,8 +440,9 @@ RANGES: Dict[str, Range] = {
     "learner.zero_stage": Range(0, 3), "learner.num_nodes": POS, "learner.num_gpus_per_node": POS,
     "learner.learning_rate": LR, "learner.lr_warmup_ratio": RATIO, "learner.adam_betas": RATIO,
     "learner.weight_decay": NONNEG, "learner.max_norm": Range(0, lo_open=True), "learner.seed": SEED,
+    "learner.lora_rank": NONNEG, "learner.lora_alpha": Range(0, lo_open=True), "learner.lora_dropout": RATIO,
     "reference.num_nodes": POS, "reference.num_gpus_per_node": POS,
-    "resources.num_cpus": POS, "resources.actor_num_cpus": Range(0, lo_open=True), "resources.placement_timeout_s": SECONDS,
+    "resources.num_cpus": POS, "resources.actor_num_cpus": Range(0, lo_open=True), "resources.actor_threads": POS, "resources.placement_timeout_s": SECONDS,
     "rft.rollout_batch_size": POS, "rft.train_batch_size": POS, "rft.micro_train_batch_size": POS, "rft.max_epochs": POS,
     "rft.num_episodes": POS, "rft.max_steps": POS, "rft.eps_clip_low": RATIO, "rft.eps_clip_high": NONNEG,
     "rft.init_kl_coef": NONNEG, "rft.max_generation_rounds": POS, "rft.max_staleness": NONNEG,
@@ -494,6 +514,7 @@ _CHOICES = {
     "data.overlong": ("drop", "truncate", "error"),
     "data.sft_target": ("annotated", "compact"),
     "data.protocol": ("embrl_v0", "embodiedbench"),
+    "data.prompt_actions": ("all", "scene"),
     "rollout.backend": ("mock", "hf", "vllm"),
     "rollout.sync_backend": ("nccl", "ipc", "object_store"),
     "rollout.dispatch": ("balanced", "static"),
@@ -515,6 +536,7 @@ _CHOICES = {
     "eval.domain": ("eb_alfred", "eb_habitat"),
     "eval.protocol": ("embodiedbench", "embrl_v0"),
     "repro.rft_action_space": ("rft225", "eb_alfred"),
+    "repro.base_from": ("tiny", "model"),
 }
 
 
@@ -649,6 +671,9 @@ def under(path: str, root: str) -> bool:
 def _check_data_protocol(d: DataConfig) -> None:
     if d.prompt_dir is None:
         return
+    if d.prompt_actions != "all":
+        raise ConfigError(f"'data.prompt_actions'={d.prompt_actions} shortens embrl's template; 'data.prompt_dir' renders "
+                          "EmbodiedBench's prompt with its whole action list: unset one of them")
     if d.protocol != "embodiedbench":
         raise ConfigError(f"'data.prompt_dir' ({d.prompt_dir}) renders EmbodiedBench's prompt: it needs 'data.protocol'=embodiedbench "
                           f"(got {d.protocol})")
@@ -700,6 +725,12 @@ def _check_online(cfg: EmbrlConfig) -> None:
     if cfg.filter.partial_group or cfg.rollout.stream:
         raise ConfigError("'reward.mode'=online plays whole episode groups through its env workers: 'filter.partial_group' and "
                           "'rollout.stream' are offline-only (set them to 0 / false)")
+
+
+def check_lora_zero(backend: str, stage: int, key: str) -> None:
+    if backend == "deepspeed" and stage == 3:
+        raise ConfigError(f"'learner.lora_rank' > 0 does not work with ZeRO-3 ('{key}'=3): use stage 0-2 or 'learner.backend=torch' "
+                          "(the adapters are small; ZeRO-3's partitioning buys nothing for them)")
 
 
 def validate(cfg: EmbrlConfig) -> None:
@@ -775,8 +806,13 @@ def validate(cfg: EmbrlConfig) -> None:
         path = getattr(cfg.repro, key)
         if path is not None and not os.path.exists(path):
             raise ConfigError(f"'repro.{key}' does not exist: {path}")
-    if cfg.repro.base_model is not None and cfg.repro.sft_model is None:
-        raise ConfigError("'repro.base_model' is only used with 'repro.sft_model' (the SFT trained from that base)")
+    bad = [m for m in cfg.repro.models if m not in ("base", "sft", "sft_sft", "sft_rft")]
+    if bad or not cfg.repro.models:
+        raise ConfigError(f"'repro.models' must be a non-empty list of base, sft, sft_sft, sft_rft (got {list(cfg.repro.models)})")
+    for key in ("base_model", "sft_model"):
+        path = getattr(cfg.repro, key)
+        if path is not None and not os.path.isfile(os.path.join(path, "config.json")):
+            raise ConfigError(f"'repro.{key}' must be an HF model directory (no config.json in {path})")
     if cfg.repro.warmup_epochs < 0:
         raise ConfigError(f"'repro.warmup_epochs' must be >= 0 (got {cfg.repro.warmup_epochs}; 0 = no warm-up)")
     _check_repro_habitat(cfg)
@@ -837,6 +873,13 @@ def validate(cfg: EmbrlConfig) -> None:
         raise ConfigError(f"'learner.zero_stage' must be 0..3 (got {cfg.learner.zero_stage})")
     if cfg.sft.zero_stage not in (0, 1, 2, 3):
         raise ConfigError(f"'sft.zero_stage' must be 0..3 (got {cfg.sft.zero_stage})")
+    if ln.lora_rank > 0:
+        mods = ln.lora_target_modules
+        if not isinstance(mods, (list, tuple)) or not mods or not all(isinstance(m, str) and m for m in mods):
+            raise ConfigError(f"'learner.lora_target_modules' must be a non-empty list of module names (e.g. [q_proj, v_proj]) "
+                              f"when 'learner.lora_rank' > 0 (got {mods!r})")
+        # the merged weights are computed from whole tensors, which ZeRO-3 partitions (`embrl sft` checks sft.zero_stage)
+        check_lora_zero(ln.backend, ln.zero_stage, "learner.zero_stage")
     if ro.sync_backend == "nccl" and cfg.resources.colocate_all and cfg.resources.use_gpu:
         raise ConfigError("'rollout.sync_backend=nccl' with 'resources.colocate_all=true' puts an engine and the learner on one "
                           "GPU, which NCCL refuses; use 'rollout.sync_backend=ipc' (CUDA IPC) for colocated engines")

@@ -21,7 +21,7 @@ from embrl.envs.render import render_world
 from embrl.errors import InputError
 from embrl.evaluation.eb_prompts import eb_prompt, training_prompt_files
 from embrl.filenames import safe_filename
-from embrl.prompts import eval_prompt
+from embrl.prompts import eval_prompt, prompt_action_ids
 
 
 def _sentence(text: str) -> str:
@@ -100,10 +100,10 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
         raise InputError("the SFT rows take EmbodiedBench's in-context examples from 'data.prompt_dir' ('data.n_shot'); "
                          "drop --examples")
 
-    def prompt_for(ep: Episode, space: ActionSpace, history=(), vision: bool = False) -> str:
+    def prompt_for(ep: Episode, space: ActionSpace, history=(), vision: bool = False, only=None) -> str:
         if files is not None:  # what `embrl eval` shows under eval.protocol=embodiedbench, eval.n_shot=data.n_shot
             return eb_prompt(files.system_prompt, space.actions, files.examples, ep.instruction, history, vision, cfg.data.n_shot)
-        return eval_prompt("eb_alfred", ep.instruction, space, history, examples=examples or ())
+        return eval_prompt("eb_alfred", ep.instruction, space, history, examples=examples or (), only_ids=only)
 
     for traj in tqdm(read_trajectories(src, report), desc="trajectories", disable=not progress, unit="traj"):
         rec = {"task_dir": traj.task_dir, "trial": traj.trial, "task_type": traj.task_type, "pddl_params": traj.pddl_params,
@@ -129,7 +129,8 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
                 if not os.path.exists(os.path.join(out_dir, image)):
                     render_world(env.world).save(os.path.join(out_dir, image))
                 images = [image]
-            prompt = prompt_for(ep, space, vision=bool(images))
+            only = prompt_action_ids(env, cfg.data.prompt_actions)
+            prompt = prompt_for(ep, space, vision=bool(images), only=only)
             rows.append({
                 "messages": [{"role": "user", "content": "<image>" * len(images) + prompt},
                              {"role": "assistant", "content": expert_target(ep, space, ann.get("high_descs", []), env, style=cfg.data.sft_target)}],
@@ -147,7 +148,7 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
                 if images:  # the observation where the replanning happens
                     r_images = [os.path.join("images", f"{safe_filename(traj.trial)}_{ann_idx}_replan{k}.png")]
                     render_world(renv.world).save(os.path.join(out_dir, r_images[0]))
-                prompt = prompt_for(ep, space, history, vision=bool(r_images))
+                prompt = prompt_for(ep, space, history, vision=bool(r_images), only=only)
                 rows.append({
                     "messages": [{"role": "user", "content": "<image>" * len(r_images) + prompt},
                                  {"role": "assistant", "content": expert_target(ep, space, descs, renv, start=k, style=cfg.data.sft_target)}],
