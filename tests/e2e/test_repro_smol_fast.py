@@ -30,7 +30,7 @@ def test_repro_smol_fast_variant(smol, tmp_path):
     res = json.loads((out / "results.json").read_text())
     assert set(res["models"]) == {"base", "sft", "sft_sft", "sft_rft"} and res["shared_sft"] is True
     for model in res["models"]:
-        assert res["models"][model]["all"]["episodes"] == 1 and (out / "seed0" / "eval" / model / "summary.json").is_file()
+        assert res["models"][model]["base"]["episodes"] == 1 and (out / "seed0" / "eval" / model / "summary.json").is_file()
     assert not (out / "seed0" / "base").exists()  # the pretrained base is used as it is, not rebuilt
     # SFT rows list only the scene's actions (data.prompt_actions=scene), ids unchanged, every expert action there
     row = json.loads((out / "data" / "sft_rows" / "sft.jsonl").read_text().splitlines()[0])
