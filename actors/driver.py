@@ -256,6 +256,16 @@ class RFTDriver:
         done_results.update(zip(rest, ray.get(rest)))
         return [done_results[r] for r in reward_refs]
 
+    def _draw(self, version: int, rounds: int) -> Optional[List[PromptRequest]]:
+        """The next prompt batch, or None when the round cap or the end of the data ends the fill."""
+        if rounds >= self.cfg.rft.max_generation_rounds or self.feeder.exhausted:
+            return None
+        prompts = self.feeder.next_batch(version)
+        if not prompts:
+            return None
+        self.counters["prompts_sent"] += len(prompts)
+        return prompts
+
     def fill_round(self, version: int, train_version: int) -> Dict[str, Any]:
         """Dynamic sampling: generation rounds until the buffer holds a training round (or the cap). `version` is
         the policy the engines hold; `train_version` the learner's when the round trains (one more in async mode):
@@ -267,12 +277,9 @@ class RFTDriver:
         results, rounds = [], 0
         t0 = time.time()
         while ray.get(self.buffer.fresh_samples.remote(min_version)) < need:
-            if rounds >= self.cfg.rft.max_generation_rounds or self.feeder.exhausted:
+            prompts = self._draw(version, rounds)
+            if prompts is None:
                 break
-            prompts = self.feeder.next_batch(version)
-            if not prompts:
-                break
-            self.counters["prompts_sent"] += len(prompts)
             round_results = (self.online.generate_round if self.online is not None else self.generate_round)(prompts)
             if self.cfg.filter.skip_rounds > 0:
                 self.feeder.mark_filtered([u for r in round_results for u in r["rejected_uids"]], self.cfg.filter.skip_rounds)
@@ -338,12 +345,9 @@ class RFTDriver:
                 if i in self._unsynced or fresh + rate * self._s_pending_samples >= 2 * need:
                     continue
                 if not self._s_queue:
-                    if rounds >= self.cfg.rft.max_generation_rounds or self.feeder.exhausted:
+                    prompts = self._draw(version, rounds)
+                    if prompts is None:
                         break
-                    prompts = self.feeder.next_batch(version)
-                    if not prompts:
-                        break
-                    self.counters["prompts_sent"] += len(prompts)
                     rounds += 1
                     mb = self.cfg.rollout.micro_rollout_batch_size
                     self._s_queue += [prompts[j: j + mb] for j in range(0, len(prompts), mb)]

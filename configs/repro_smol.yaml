@@ -12,6 +12,7 @@ model:
   kind: qwen2  # "text model": the Llama directory loads by its own config
   build_tiny_if_missing: false
 data:
+  protocol: embrl_v0  # the scene's own actions are embrl's template (EmbodiedBench's prompt lists them all)
   prompt_actions: scene
   prompt_max_len: 2600
   overlong: drop
@@ -54,6 +55,7 @@ sft:
 eval:
   protocol: embrl_v0
   max_new_tokens: 200
+  batch_size: 16  # SmolLM2's KV cache: repro_mini's 60 is sized for the tiny model
 repro:
   out_dir: runs/repro_smol
   base_from: model  # model.path: SmolLM2 as imported

@@ -201,3 +201,16 @@ def test_the_repro_trains_on_the_protocol_it_evaluates(tmp_path):
             repro._training_protocol(load_config(CONFIG, [f"repro.eval_splits={splits}", *over]))
     v0 = load_config(CONFIG, ["eval.protocol=embrl_v0", "data.protocol=embrl_v0"])
     assert repro._training_protocol(v0).data.prompt_dir is None
+
+
+@pytest.mark.parametrize("preset", ["repro_mini", "repro_mini_linear", "repro_mini_no_filter", "repro_fast", "repro_smol",
+                                    "repro_smol_fast", "repro_smol_linear", "repro_smol_no_filter"])
+def test_every_repro_preset_trains_on_the_protocol_it_evaluates(preset, tmp_path):
+    """A preset whose data and eval protocols disagree stops `embrl repro` before anything trains."""
+    import launch.repro as repro
+    from embrl.config import load_config
+    from tests.unit.test_eval import write_prompt_files
+
+    splits = os.path.join(write_prompt_files(tmp_path / "eb"), "eb_alfred_splits.json")
+    cfg = load_config(os.path.join(os.path.dirname(CONFIG), f"{preset}.yaml"), [f"repro.eval_splits={splits}"])
+    assert repro._training_protocol(cfg).data.protocol == cfg.eval.protocol
