@@ -96,7 +96,10 @@ class LearnerRank:
         """Names, dtypes and full shapes (ZeRO-3 partitions report their real shape as `ds_shape`)."""
         from embrl.learner.weight_sync import param_meta
 
-        return param_meta(list(self.learner.sync_params()))
+        if self.learner.lora:  # merged on each rank, no collective (LoRA with ZeRO-3 is a config error)
+            return param_meta(list(self.learner.sync_params()))
+        # only rank 0 is asked: reading ds_shape, never gathering (a gather here is collective and would hang ZeRO-3)
+        return param_meta([(n, p) for n, p in self.learner.model.named_parameters() if p.requires_grad])
 
     def broadcast_weights(self) -> str:
         """Every rank walks the parameters (gathering ZeRO-3 shards is collective); rank 0 broadcasts and returns the
