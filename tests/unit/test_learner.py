@@ -22,12 +22,12 @@ def text_model(tmp_path_factory):
     return d
 
 
-def _samples(n=12, seed=0):
+def _samples(n=12, seed=0, prompt_max=60, response_max=40):
     rng = random.Random(seed)
     out = []
     for i in range(n):
-        p = [rng.randrange(20, 2000) for _ in range(rng.randrange(5, 60))]
-        r = [rng.randrange(20, 2000) for _ in range(rng.randrange(2, 40))]
+        p = [rng.randrange(20, 2000) for _ in range(rng.randrange(5, prompt_max))]
+        r = [rng.randrange(20, 2000) for _ in range(rng.randrange(2, response_max))]
         s = Sample((0, i), f"u{i // 4}", i % 4, p, r, "", [], 0, 0, [])
         s.advantage = rng.uniform(-1, 1)
         out.append(s)

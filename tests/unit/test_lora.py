@@ -1,7 +1,6 @@
 """LoRA as a learner option (embrl/learner/lora.py): only the adapters train, the engines and checkpoints get the
 merged weights under the plain model's names (numbers equal to the learner's), resume continues exactly."""
 
-import random
 
 import pytest
 import torch
@@ -12,7 +11,6 @@ from embrl.config import ConfigError, load_config  # noqa: E402
 from embrl.learner.policy import PolicyLearner  # noqa: E402
 from embrl.learner.weight_sync import fingerprint  # noqa: E402
 from embrl.models.tiny import build_tiny_model, load_model  # noqa: E402
-from embrl.rollout.types import Sample  # noqa: E402
 from tests.conftest import SUBSET_TRAIN  # noqa: E402
 
 LORA = {"learner.lora_rank": 4, "learner.lora_alpha": 8, "learner.lora_target_modules": "[q_proj,v_proj,down_proj]"}
@@ -32,15 +30,9 @@ def _cfg(**kw):
 
 
 def _samples(n=8, seed=0):
-    rng = random.Random(seed)
-    out = []
-    for i in range(n):
-        p = [rng.randrange(20, 2000) for _ in range(rng.randrange(5, 40))]
-        r = [rng.randrange(20, 2000) for _ in range(rng.randrange(2, 20))]
-        s = Sample((0, i), f"u{i // 4}", i % 4, p, r, "", [], 0, 0, [])
-        s.advantage = rng.uniform(-1, 1)
-        out.append(s)
-    return out
+    from tests.unit.test_learner import _samples as learner_samples
+
+    return learner_samples(n, seed, prompt_max=40, response_max=20)
 
 
 def _step(lr, seed=0):
