@@ -49,7 +49,7 @@ def learner_cfg(dtype: str, backend: str = "torch", zero_stage: int = 0, bf16: b
     rollout = SimpleNamespace(temperature=0.7, top_p=0.9, top_k=-1)
     learner = SimpleNamespace(backend=backend, zero_stage=zero_stage, adam_offload=False, bf16=bf16, learning_rate=lr,
                               lr_scheduler="constant", lr_warmup_ratio=0.0, adam_betas=[0.9, 0.95], weight_decay=0.0,
-                              max_norm=1.0, share_prefix=True)
+                              max_norm=1.0, share_prefix=True, lora_rank=0)
     rft = SimpleNamespace(micro_train_batch_size=micro, train_batch_size=train_batch, max_epochs=1, loss_agg="seq-mean-token-mean",
                           length_grouping=True, eps_clip_low=0.2, eps_clip_high=0.2, init_kl_coef=0.0, kl_estimator="k3",
                           importance_correction="none", tis_cap=2.0)
