@@ -480,19 +480,22 @@ def main() -> None:
     if unknown:
         ray.shutdown()
         ap.error(f"--only: no section named {', '.join(unknown)} (sections: {', '.join(sections)})")
-    ran = []
+    ran, section_seconds = [], {}
     t0 = time.perf_counter()
     try:
         for name, fn in sections.items():
             if args.only is None or name in args.only:
                 SECTION[0] = name
+                t = time.perf_counter()
                 fn()
+                section_seconds[name] = round(time.perf_counter() - t, 1)
                 ran.append(name)
     finally:
         ray.shutdown()
     os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
     with open(args.json, "w") as f:
-        json.dump({"smoke": SMOKE, "sections": ran, "skipped": SKIPPED, "seconds": time.perf_counter() - t0, "rows": ROWS}, f, indent=2)
+        json.dump({"smoke": SMOKE, "sections": ran, "skipped": SKIPPED, "seconds": time.perf_counter() - t0,
+                   "section_seconds": section_seconds, "rows": ROWS}, f, indent=2)
 
 
 if __name__ == "__main__":
