@@ -276,6 +276,40 @@ def bench_learner(shared: str) -> None:
         row("learner", f"train tokens/s, {name}", total / dt, "tok/s")
 
 
+def bench_eval_cache(shared: str) -> None:
+    """The evaluation's greedy batch (many episodes plan at once, left-padded ~3,000-token prompts) on the hf engine's
+    static KV cache against transformers' default dynamic one, which concatenates every layer's cache at every step.
+    The same tokens either way (tests/unit/test_engine_logprobs.py); the tiny text model, one thread."""
+    import torch
+    from transformers import AutoModelForCausalLM
+
+    batch, plen, new = (4, 200, 8) if SMOKE else (60, 3000, 256)
+    model = AutoModelForCausalLM.from_pretrained(f"{shared}/tiny-text", dtype=torch.float32, attn_implementation="sdpa").eval()
+    g = torch.Generator().manual_seed(0)
+    ids = torch.randint(5, model.config.vocab_size, (batch, plen), generator=g)
+    att = torch.ones_like(ids)
+    for i in range(batch):  # left padding of up to 200 tokens, as prompts of different lengths get
+        att[i, : (i * 37) % 200 if not SMOKE else i] = 0
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    took, outs = {}, {}
+    try:
+        for impl in ("dynamic", "static", "dynamic", "static"):  # alternating; the best of two each
+            kw = {"cache_implementation": "static", "disable_compile": True} if impl == "static" else {}
+            t = time.perf_counter()
+            with torch.no_grad():
+                outs[impl] = model.generate(input_ids=ids, attention_mask=att, do_sample=False, max_new_tokens=new, min_new_tokens=new,
+                                            pad_token_id=0, **kw)
+            took[impl] = min(took.get(impl, float("inf")), time.perf_counter() - t)
+    finally:
+        torch.set_num_threads(threads)
+    same = bool(torch.equal(outs["dynamic"], outs["static"]))
+    note = f"{batch} prompts x {plen} tokens, {new} new; same tokens: {same}"
+    row("eval_cache", "greedy batch, dynamic cache", batch * new / took["dynamic"], "tok/s", note)
+    row("eval_cache", "greedy batch, static cache (the hf engine)", batch * new / took["static"], "tok/s",
+        f"{took['dynamic'] / took['static']:.2f}x dynamic")
+
+
 def bench_prefix(shared: str) -> None:
     """A GRPO round as the learner sees it: every prompt opens with the same ~1,800-token system text and action
     list, and a group's 4 samples share their whole prompt; share_prefix runs those tokens once per micro-batch."""
@@ -474,7 +508,8 @@ def main() -> None:
     print(f"  {'section':<14} {'what':<46} {'value':>12} {'unit':<12} note")
     sections = {"scoring": bench_scoring, "orchestration": lambda: bench_orchestration(shared),
                 "overhead": lambda: bench_overhead(shared), "scaling": lambda: bench_scaling(shared),
-                "filter": lambda: bench_filter_waste(shared), "learner": lambda: bench_learner(shared), "prefix": lambda: bench_prefix(shared), "sync": bench_sync,
+                "filter": lambda: bench_filter_waste(shared), "learner": lambda: bench_learner(shared), "prefix": lambda: bench_prefix(shared),
+                "eval_cache": lambda: bench_eval_cache(shared), "sync": bench_sync,
                 "async": lambda: bench_async(shared), "online": lambda: bench_online(shared), "trl": lambda: bench_trl(shared)}
     unknown = sorted(set(args.only or ()) - set(sections))
     if unknown:

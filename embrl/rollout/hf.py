@@ -115,8 +115,12 @@ class HFBackend(WeightReceiver, SleepState):
         for i, e in enumerate(enc):
             ids[i, L - len(e):] = e
             att[i, L - len(e):] = 1
+        # a static cache: the dynamic one concatenates every layer's keys and values at every step, which was 39% of an
+        # evaluation's time at 60 prompts of ~3,000 tokens (`make bench`, section eval_cache); same tokens. No
+        # compile: every call has its own batch and length, and each would recompile
         out = self.model.generate(input_ids=ids.to(self.device), attention_mask=att.to(self.device), do_sample=False,
-                                  max_new_tokens=params.max_new_tokens, pad_token_id=pad, eos_token_id=self.eos, **self._processors(params))
+                                  max_new_tokens=params.max_new_tokens, pad_token_id=pad, eos_token_id=self.eos,
+                                  cache_implementation="static", disable_compile=True, **self._processors(params))
         groups = []
         for i, r in enumerate(requests):
             groups.append(Group(r.key, r.uid, [self._decode(r, enc[i].tolist(), out[i, L:], None, engine_id, r.start + j) for j in range(r.n)]))

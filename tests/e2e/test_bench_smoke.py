@@ -13,7 +13,7 @@ import pytest
 
 from tests.conftest import ROOT
 
-SECTIONS = ["scoring", "orchestration", "overhead", "scaling", "filter", "learner", "prefix", "sync", "async", "online"]
+SECTIONS = ["scoring", "orchestration", "overhead", "scaling", "filter", "learner", "prefix", "eval_cache", "sync", "async", "online"]
 
 
 def _smoke(tmp_path, *only):
@@ -56,6 +56,7 @@ def test_every_section_prints_finite_rows(tmp_path):
         assert _value(by["scaling"], f" 1 engines, {mode}: throughput / linear") == pytest.approx(1.0)
         assert all(_value(by["scaling"], f"{n:>2} engines, {mode}: makespan / ideal") > 0.9 for n in (1, 4))
     assert len(by["scaling"]) == 9
+    assert _value(by["eval_cache"], "greedy batch, static cache (the hf engine)") > 0 and len(by["eval_cache"]) == 2
     # the async section's step/accuracy rows survive steps that generated nothing
     assert {r["what"] for r in by["async"]} >= {"seconds per step, sync", "seconds per step, async", "seconds per step, async, max_staleness=2"}
     waste = {r["what"].split(", ", 1)[1]: r["value"] for r in by["filter"] if r["what"].startswith("generated/trained samples, ")}

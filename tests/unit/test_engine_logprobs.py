@@ -67,3 +67,22 @@ def test_hf_greedy_fills_every_sample_of_the_group(penalised_model):
     assert [s.index for s in g.samples] == [0, 1, 2] and len({tuple(s.response_ids) for s in g.samples}) == 1
     groups = eng.generate([_req(n=2), _req(n=2, seed=4)], SamplingParams(0.0, 1.0, -1, 8), 0)  # the batched greedy path
     assert [len(g.samples) for g in groups] == [2, 2]
+
+
+def test_greedy_batch_with_its_static_cache_decodes_what_each_prompt_decodes_alone(tmp_path):
+    """Evaluation plans many episodes in one left-padded greedy batch on a static KV cache (the dynamic cache's
+    per-step concatenation was 39% of an evaluation); every prompt gets the tokens it gets alone, unpadded."""
+    from embrl.rollout.hf import HFBackend
+
+    d = str(tmp_path / "m")
+    build_tiny_model("qwen2", d, load_config(None).model.tiny, SUBSET_TRAIN)
+    eng = HFBackend(d, load_config(None, ["model.kind=qwen2"]).model)
+    tasks = ["Put a clean mug in the coffee machine.", "Cool an apple.", "Look at the remote control under the light of a tall lamp."]
+    reqs = [PromptRequest((0, i), f"u{i}", json.dumps([{"role": "user", "content": [{"type": "text", "text": t * (i + 1)}]}]), ["x"], 1, 0)
+            for i, t in enumerate(tasks)]
+    greedy = SamplingParams(0.0, 1.0, -1, 24)
+    batch = eng.generate(reqs, greedy, 0)
+    assert len({len(g.samples[0].prompt_ids) for g in batch}) == 3  # three lengths: the batch is padded
+    for req, g in zip(reqs, batch):
+        (alone,) = eng.generate([req], greedy, 0)
+        assert g.samples[0].response_ids == alone.samples[0].response_ids and len(alone.samples[0].response_ids) > 0
