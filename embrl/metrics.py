@@ -18,13 +18,22 @@ PAPER_TAGS = ("train/reward", "train/accuracy_rewards", "train/accuracy_rewards_
 
 class MetricsLogger:
     def __init__(self, output_dir: str, tensorboard: bool = True, jsonl: bool = True, purge_step: Optional[int] = None):
+        """purge_step: a resumed run's first step; what an earlier run logged from it on is dropped (TensorBoard's
+        purge_step, and the same rows of metrics.jsonl). None is a fresh run: the directory's earlier logs are
+        replaced, so that a rerun into the same output_dir does not append a second run's steps to the first's."""
         os.makedirs(output_dir, exist_ok=True)
         self.writer = None
         if tensorboard:
             from torch.utils.tensorboard import SummaryWriter
 
-            self.writer = SummaryWriter(os.path.join(output_dir, "tensorboard"), purge_step=purge_step)
-        self.jsonl = open(os.path.join(output_dir, "metrics.jsonl"), "a") if jsonl else None
+            self.writer = SummaryWriter(os.path.join(output_dir, "tensorboard"), purge_step=purge_step if purge_step is not None else 0)
+        self.jsonl = None
+        if jsonl:
+            path = os.path.join(output_dir, "metrics.jsonl")
+            kept = _rows_before(path, purge_step) if purge_step is not None else []
+            self.jsonl = open(path, "w")
+            self.jsonl.writelines(kept)
+            self.jsonl.flush()
 
     def log(self, step: int, metrics: Dict[str, Any]) -> None:
         if self.writer is not None:
@@ -46,3 +55,21 @@ class MetricsLogger:
 def read_jsonl_metrics(path: str) -> List[Dict[str, Any]]:
     with open(path) as f:
         return [json.loads(line) for line in f if line.strip()]
+
+
+def _rows_before(path: str, step: int) -> List[str]:
+    """The lines of a metrics.jsonl whose step is below `step` (a line that does not parse is kept: not ours to drop)."""
+    if not os.path.isfile(path):
+        return []
+    kept = []
+    with open(path) as f:
+        for line in f:
+            if not line.strip():
+                continue
+            try:
+                row_step = int(json.loads(line).get("step", -1))
+            except (ValueError, AttributeError, TypeError):
+                row_step = -1
+            if row_step < step:
+                kept.append(line if line.endswith("\n") else line + "\n")
+    return kept

@@ -120,13 +120,13 @@ def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
         check_lora_zero(lcfg.learner.backend, lcfg.learner.zero_stage, "sft.zero_stage")
     device = "cuda" if cfg.resources.use_gpu else "cpu"
     learner = PolicyLearner(model_path, lcfg, total_steps=total, device=device, freeze_language=s.freeze_language_model)
-    logger = MetricsLogger(s.output_dir, cfg.logging.tensorboard, cfg.logging.jsonl)
     first_eval = learner.sft_eval_loss(eval_set, s.per_device_batch_size) if eval_set else None
     ckpt_root = os.path.join(s.output_dir, "checkpoints")
     resume_from = ckpt.resolve_resume(s.resume, ckpt_root, "sft.resume")
     if resume_from:
         learner.load_state(resume_from)
     done = learner.step
+    logger = MetricsLogger(s.output_dir, cfg.logging.tensorboard, cfg.logging.jsonl, purge_step=done + 1 if resume_from else None)
     history, t0 = [], time.time()
     bar = tqdm(total=total, initial=done, desc="sft", disable=not (progress and cfg.logging.progress_bar), unit="step")
     step = 0

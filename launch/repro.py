@@ -70,11 +70,22 @@ def _with(cfg: EmbrlConfig, **kv) -> EmbrlConfig:
     return c
 
 
-def _finished_rft(root: str, max_steps: int):
+def _finished_rft(root: str, max_steps: int, num_episodes: int):
+    """The checkpoint of an RFT run that finished: at rft.max_steps, or earlier where its data ran out (a strict filter
+    draws prompts faster than it trains them: the run ends when the feeder has served rft.num_episodes passes)."""
     from embrl.checkpoint import list_complete
 
-    done = [path for step, path in list_complete(root) if step == max_steps]
-    return done[-1] if done else None
+    done = list_complete(root)
+    exact = [path for step, path in done if step == max_steps]
+    if exact or not done:
+        return exact[-1] if exact else None
+    path = done[-1][1]
+    try:
+        with open(os.path.join(path, "driver_state.json")) as f:
+            feeder = json.load(f)["feeder"]
+    except (OSError, ValueError, KeyError):
+        return None
+    return path if feeder.get("episode", 0) >= num_episodes else None
 
 
 def _saved_model(path: str) -> bool:
@@ -194,7 +205,7 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
                         data__dataset_dir=os.path.join(data, f"rft_{space}"), data__action_space=space,
                         data__prompt_template="rft" if space == "rft225" else "eb_alfred", logging__output_dir=os.path.join(sd, "rft"),
                         rft__seed=seed, rollout__seed=1234 + seed, learner__seed=seed, checkpoint__save_dir=os.path.join(sd, "rft", "checkpoints"))
-        done = _finished_rft(os.path.join(sd, "rft", "checkpoints"), cfg.rft.max_steps) if R.reuse else None
+        done = _finished_rft(os.path.join(sd, "rft", "checkpoints"), cfg.rft.max_steps, cfg.rft.num_episodes) if R.reuse else None
         rft = None
         if "sft_rft" in R.models:
             try:

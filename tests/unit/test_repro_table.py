@@ -214,3 +214,28 @@ def test_every_repro_preset_trains_on_the_protocol_it_evaluates(preset, tmp_path
     splits = os.path.join(write_prompt_files(tmp_path / "eb"), "eb_alfred_splits.json")
     cfg = load_config(os.path.join(os.path.dirname(CONFIG), f"{preset}.yaml"), [f"repro.eval_splits={splits}"])
     assert repro._training_protocol(cfg).data.protocol == cfg.eval.protocol
+
+
+def test_reuse_keeps_an_rft_that_ended_when_its_data_ran_out(tmp_path):
+    """A strict filter draws prompts faster than it trains them, so an RFT can finish before rft.max_steps when the
+    feeder has served rft.num_episodes passes (repro_mini under EmbodiedBench's protocol: step 20 of 30). That run is
+    finished: repro.reuse keeps it instead of training it again; a run stopped early with data left is not."""
+    from embrl import checkpoint as ckpt
+    from launch.repro import _finished_rft
+
+    root = str(tmp_path / "checkpoints")
+
+    def save(step, episode):
+        tmp = ckpt.tmp_dir(root, step)
+        with open(os.path.join(tmp, "driver_state.json"), "w") as f:
+            json.dump({"step": step, "feeder": {"episode": episode, "pos": 0}}, f)
+        return ckpt.finalize(tmp, root, step, {"step": step})
+
+    assert _finished_rft(root, 30, 40) is None  # nothing saved
+    save(10, 12)
+    assert _finished_rft(root, 30, 40) is None  # stopped (SIGTERM, a crash) with data left
+    last = save(20, 40)
+    assert _finished_rft(root, 30, 40) == last  # the data ran out: finished
+    assert _finished_rft(root, 30, 41) is None
+    at_max = save(30, 35)
+    assert _finished_rft(root, 30, 40) == at_max
