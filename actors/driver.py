@@ -704,7 +704,8 @@ class RFTDriver:
             self._count(self.drain_stream())
             self._s_carry = []
         return {"steps": self.step, "policy_version": self.version, "counters": dict(self.counters),
-                "checkpoint": final or ckpt.latest_checkpoint(self.ckpt_root), "output_dir": self.out_dir}
+                "checkpoint": final or ckpt.latest_checkpoint(self.ckpt_root), "output_dir": self.out_dir,
+                "stopped": bool(self.stop_requested)}
 
 
 def run_training(cfg: EmbrlConfig) -> Dict[str, Any]:

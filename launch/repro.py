@@ -88,6 +88,18 @@ def _finished_rft(root: str, max_steps: int, num_episodes: int):
     return path if feeder.get("episode", 0) >= num_episodes else None
 
 
+def _train_rft(rft_cfg: EmbrlConfig, seed: int) -> str:
+    from actors.driver import run_training
+
+    res = run_training(rft_cfg)
+    if res["stopped"]:
+        # SIGTERM ends the RFT stage at a checkpoint; evaluating that half-trained model as SFT->RFT would put a wrong
+        # row in the table, so the repro stops too
+        raise SystemExit(f"repro: stopped (SIGTERM) in seed {seed}'s RFT at step {res['steps']} of {rft_cfg.rft.max_steps}; "
+                         "what finished is kept: rerun with repro.reuse=true to go on (this RFT trains again)")
+    return res["checkpoint"]
+
+
 def _saved_model(path: str) -> bool:
     return os.path.isfile(os.path.join(path, "config.json"))
 
@@ -144,7 +156,7 @@ def _base_and_sft(cfg: EmbrlConfig, R: Any, data: str, sd: str, seed: int):
 
 
 def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
-    from actors.driver import FilterStarvation, run_training
+    from actors.driver import FilterStarvation
     from embrl.data.sft_expert import build_sft_expert
     from embrl.plot import plot
     from embrl.sft import run_sft
@@ -209,7 +221,7 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
         rft = None
         if "sft_rft" in R.models:
             try:
-                rft = os.path.join(done or run_training(rft_cfg)["checkpoint"], "model")
+                rft = os.path.join(done or _train_rft(rft_cfg, seed), "model")
             except FilterStarvation as e:
                 # one seed's policy giving the filter nothing is a result of the comparison, not a reason to lose the others
                 starved[seed] = {"step": e.step, "error": str(e)}

@@ -97,14 +97,14 @@ def test_repro_from_a_pretrained_sft_shares_it_across_seeds(tmp_path):
 
     shutil.rmtree(out / "seed1" / "rft")
     shutil.rmtree(out / "seed1" / "eval" / "sft_rft")
-    kept = {p: p.stat().st_mtime for p in out.glob("seed*/eval/*/summary.json")}
+    kept = {p: p.stat().st_mtime for p in [*out.glob("seed*/eval/*/summary.json"), out / "seed0" / "rft" / "metrics.jsonl"]}
     p2 = subprocess.run(p.args + ["repro.reuse=true"], cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert p2.returncode == 0, p2.stderr[-3000:]
-    assert all(path.stat().st_mtime == t for path, t in kept.items())  # those evaluations were read back, not redone
+    assert all(path.stat().st_mtime == t for path, t in kept.items())  # those evaluations and seed 0's RFT were kept, not redone
     assert (out / "seed1" / "eval" / "sft_rft" / "summary.json").is_file() and (out / "seed1" / "rft" / "metrics.jsonl").is_file()
     again = json.loads((out / "results.json").read_text())
     assert again["per_seed"]["sft_sft"] == res["per_seed"]["sft_sft"] and again["per_seed"]["base"] == res["per_seed"]["base"]
-    assert len([x for x in (out / "seed0" / "rft" / "metrics.jsonl").read_text().splitlines() if x.strip()]) == 1  # seed 0's RFT ran once
+    assert len([x for x in (out / "seed0" / "rft" / "metrics.jsonl").read_text().splitlines() if x.strip()]) == 1
 
 
 def test_a_seed_whose_filter_starves_is_reported_and_the_others_go_on(tmp_path):

@@ -239,3 +239,18 @@ def test_reuse_keeps_an_rft_that_ended_when_its_data_ran_out(tmp_path):
     assert _finished_rft(root, 30, 41) is None
     at_max = save(30, 35)
     assert _finished_rft(root, 30, 40) == at_max
+
+
+def test_a_sigterm_in_the_rft_stage_stops_the_repro(monkeypatch):
+    """SIGTERM makes an RFT run stop at a checkpoint and return; the repro must not then evaluate that half-trained
+    model as its SFT->RFT row."""
+    import actors.driver
+    from embrl.config import load_config
+    from launch.repro import _train_rft
+
+    cfg = load_config(None, ["rft.max_steps=30"])
+    monkeypatch.setattr(actors.driver, "run_training", lambda c: {"stopped": True, "steps": 3, "checkpoint": "/x/step_000003"})
+    with pytest.raises(SystemExit, match=r"stopped \(SIGTERM\) in seed 2's RFT at step 3 of 30; .*repro.reuse=true"):
+        _train_rft(cfg, 2)
+    monkeypatch.setattr(actors.driver, "run_training", lambda c: {"stopped": False, "steps": 30, "checkpoint": "/x/step_000030"})
+    assert _train_rft(cfg, 2) == "/x/step_000030"
