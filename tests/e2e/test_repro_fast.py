@@ -22,6 +22,7 @@ def test_repro_mini_fast_variant(tmp_path):
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
     assert p.returncode == 0, p.stderr[-3000:]
     res = json.loads((out / "results.json").read_text())
+    print("repro-fast stage seconds: " + ", ".join(f"{k} {v:.0f}" for k, v in res["timings_s"].items()) + f"; wall {res['wall_s']:.0f}")
     assert set(res["models"]) == {"base", "sft", "sft_sft", "sft_rft"}
     assert res["warmup_epochs"] == 40 and res["shared_sft"] is False and "(SFT per seed)" in (out / "results.md").read_text()
     # the short-context warm-up ran on the prompts' tails and SFT started from it
