@@ -58,18 +58,17 @@ def read_jsonl_metrics(path: str) -> List[Dict[str, Any]]:
 
 
 def _rows_before(path: str, step: int) -> List[str]:
-    """The lines of a metrics.jsonl whose step is below `step` (a line that does not parse is kept: not ours to drop)."""
+    """The lines of a metrics.jsonl whose step is below `step`. A line that does not parse is the torn last write of
+    a killed run (the one being resumed): it is dropped, or every later reader of the file would fail on it."""
     if not os.path.isfile(path):
         return []
     kept = []
     with open(path) as f:
         for line in f:
-            if not line.strip():
-                continue
             try:
-                row_step = int(json.loads(line).get("step", -1))
-            except (ValueError, AttributeError, TypeError):
-                row_step = -1
-            if row_step < step:
+                row = json.loads(line)
+            except ValueError:
+                continue
+            if isinstance(row, dict) and int(row.get("step", -1)) < step:
                 kept.append(line if line.endswith("\n") else line + "\n")
     return kept

@@ -26,11 +26,10 @@ def test_a_fresh_run_replaces_and_a_resumed_run_continues(tmp_path):
     assert [(r["step"], r["train/reward"]) for r in _rows(tmp_path)] == [(1, 1.0), (2, 2.0), (3, 3.0), (4, 104.0), (5, 105.0), (6, 106.0)]
 
 
-def test_a_resume_keeps_a_line_it_cannot_read(tmp_path):
-    (tmp_path / "metrics.jsonl").write_text('{"step": 1, "x": 1}\nnot json\n{"step": 2, "x": 2}')
+def test_a_resume_drops_the_killed_runs_torn_line(tmp_path):
+    (tmp_path / "metrics.jsonl").write_text('{"step": 1, "x": 1}\n{"step": 2, "x": 2}\n{"step": 3, "x"')  # killed mid-write
     _log(tmp_path, [2], purge_step=2)
-    lines = (tmp_path / "metrics.jsonl").read_text().splitlines()
-    assert lines[:2] == ['{"step": 1, "x": 1}', "not json"] and json.loads(lines[2])["step"] == 2 and len(lines) == 3
+    assert [r["step"] for r in _rows(tmp_path)] == [1, 2]  # every line reads back
 
 
 def test_tensorboard_shows_only_the_fresh_rerun(tmp_path):
