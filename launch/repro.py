@@ -77,8 +77,10 @@ def _finished_rft(root: str, max_steps: int, num_episodes: int):
 
     done = list_complete(root)
     exact = [path for step, path in done if step == max_steps]
-    if exact or not done:
-        return exact[-1] if exact else None
+    if exact:
+        return exact[-1]
+    if not done:
+        return None
     path = done[-1][1]
     try:
         with open(os.path.join(path, "driver_state.json")) as f:

@@ -1,7 +1,6 @@
 """LoRA as a learner option (embrl/learner/lora.py): only the adapters train, the engines and checkpoints get the
 merged weights under the plain model's names (numbers equal to the learner's), resume continues exactly."""
 
-
 import pytest
 import torch
 
