@@ -80,6 +80,7 @@ class RFTDriver:
         self.trained_groups: List[Dict[str, Any]] = []  # what reached the learner: uid, filter metric, policy version
         self.stop_requested = False
         self._owns_ray = False
+        self._engine_tok = None  # the mock engines' tokenizer, serialized (make_backend)
         self._pgs: Dict[str, Any] = {}
         self.timeline: List[Dict[str, Any]] = []  # generate/train intervals (wall clock): what overlapped what
         self._pool = None  # async mode: one thread that fills the next round while this one trains
@@ -107,7 +108,12 @@ class RFTDriver:
         self.buffer = BufferActor.options(num_cpus=0).remote()
         self.reward = RewardWorker.options(num_cpus=0).remote(cfg, self.buffer)
         self.engine_opts = actor_options(self.layout, self._pgs, "engine")
-        self.engines = [RolloutEngine.options(**self.engine_opts[i]).remote(cfg, self.model_path, i) for i in range(cfg.rollout.num_engines)]
+        if cfg.rollout.backend == "mock":  # serialized once here: a mock engine then starts without importing transformers
+            from embrl.rollout.mock import tokenizer_json
+
+            self._engine_tok = ray.put(tokenizer_json(self.model_path))
+        self.engines = [RolloutEngine.options(**self.engine_opts[i]).remote(cfg, self.model_path, i, self._engine_tok)
+                        for i in range(cfg.rollout.num_engines)]
         self.learner = LearnerGroup(cfg, self.model_path, self.total_steps, actor_options(self.layout, self._pgs, "actor"))
         self.reference = None
         refs = {"reward worker": self.reward.ready.remote()}
@@ -159,7 +165,7 @@ class RFTDriver:
         self.learner.check_alive()  # the node that took the engine may have taken a learner rank: that ends the run
         self.counters["engines_replaced"] += 1
         for attempt in (1, 2):
-            e = RolloutEngine.options(**self.engine_opts[i]).remote(self.cfg, self.model_path, i)
+            e = RolloutEngine.options(**self.engine_opts[i]).remote(self.cfg, self.model_path, i, self._engine_tok)
             try:
                 wait_ready({f"replacement rollout engine {i}": e.ready.remote()}, self.cfg.rollout.start_timeout_s)
                 break

@@ -4,22 +4,26 @@ from __future__ import annotations
 
 import os
 from collections import deque
-from typing import Any, Deque, Dict, List, Tuple
+from typing import Any, Deque, Dict, List, Optional, Tuple
 
 import ray
 
 from embrl.rollout.types import Group, PromptRequest, SamplingParams
 
 
-def make_backend(cfg: Any, model_path: str, engine_id: int):
+def make_backend(cfg: Any, model_path: str, engine_id: int, tokenizer: Optional[str] = None):
+    """`tokenizer`: the mock's tokenizer serialized by the driver (embrl.rollout.mock.tokenizer_json), so that a mock
+    engine never imports transformers; without it the engine loads the model's own."""
     backend = cfg.rollout.backend
     device = "cuda" if cfg.resources.use_gpu else "cpu"
     if backend == "mock":
-        from transformers import AutoTokenizer
+        from embrl.rollout.mock import MockBackend, bare_tokenizer
 
-        from embrl.rollout.mock import MockBackend
+        if tokenizer is None:
+            from transformers import AutoTokenizer
 
-        return MockBackend(cfg.rollout.mock, AutoTokenizer.from_pretrained(model_path))
+            return MockBackend(cfg.rollout.mock, AutoTokenizer.from_pretrained(model_path))
+        return MockBackend(cfg.rollout.mock, bare_tokenizer(tokenizer))
     if backend == "hf":
         from embrl.rollout.hf import HFBackend
 
@@ -33,13 +37,13 @@ def make_backend(cfg: Any, model_path: str, engine_id: int):
 
 @ray.remote
 class RolloutEngine:
-    def __init__(self, cfg: Any, model_path: str, engine_id: int):
+    def __init__(self, cfg: Any, model_path: str, engine_id: int, tokenizer: Optional[str] = None):
         import torch
 
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
         self.engine_id = engine_id
         self.events: Deque[str] = deque(maxlen=4096)
-        self.backend = make_backend(cfg, model_path, engine_id)
+        self.backend = make_backend(cfg, model_path, engine_id, tokenizer)
         r = cfg.rollout
         self.params = SamplingParams(r.temperature, r.top_p, r.top_k, r.generate_max_len)
 

@@ -14,6 +14,22 @@ from embrl.rollout.receiver import SleepState, WeightReceiver
 from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams, tensor_checksum
 
 
+def tokenizer_json(model_path: str) -> str:
+    """The policy's tokenizer as transformers builds it (v5 rebuilds some pipelines, Qwen2's among them, instead of
+    reading tokenizer.json as written), serialized: `bare_tokenizer` makes the same tokenizer without transformers."""
+    from transformers import AutoTokenizer
+
+    return AutoTokenizer.from_pretrained(model_path).backend_tokenizer.to_str()
+
+
+def bare_tokenizer(serialized: str):
+    """A `tokenizers.Tokenizer` from `tokenizer_json`: the ids of transformers' tokenizer, without importing
+    transformers, which is most of a mock engine's start (~4 s of CPU on this machine, against 0.07 s)."""
+    from tokenizers import Tokenizer
+
+    return Tokenizer.from_str(serialized)
+
+
 def text_prompt(message: str) -> str:
     """The prompt's text parts (the mock sees no image)."""
     parts = []
@@ -68,6 +84,8 @@ class MockBackend(WeightReceiver, SleepState):
     def _encode(self, text: str) -> List[int]:
         if self.tokenizer is None:
             return list(range(1, 1 + max(1, len(text) // 4)))
+        if hasattr(self.tokenizer, "encode_batch"):  # a bare `tokenizers.Tokenizer` (bare_tokenizer)
+            return self.tokenizer.encode(text, add_special_tokens=False).ids
         return self.tokenizer(text, add_special_tokens=False)["input_ids"]
 
     def generate(self, requests: List[PromptRequest], params: SamplingParams, engine_id: int) -> List[Group]:

@@ -1,3 +1,4 @@
+import json
 import subprocess
 import sys
 
@@ -5,6 +6,7 @@ import pytest
 import torch
 from PIL import Image
 
+from embrl.config import load_config
 from embrl.models.processor import chat_text, load_processor
 from embrl.models.tiny import load_model
 from tests.conftest import ROOT
@@ -213,3 +215,35 @@ def test_a_dataset_whose_prompts_all_exceed_prompt_max_len_says_so(built, tmp_pa
     cfg = load_config(None, ["data.render_observations=false", "data.prompt_max_len=100"])
     with pytest.raises(ValueError, match=r"all \d+ prompts are longer than 'data.prompt_max_len'=100 tokens .*data.overlong=truncate"):
         build_rft_dataset(SUBSET_TRAIN, str(tmp_path / "rft"), cfg, tokenizer_path=built["qwen2"], progress=False)
+
+
+def test_mock_engines_tokenizer_gives_transformers_ids_without_importing_it(built):
+    """The driver serializes the policy's tokenizer as transformers builds it, and a mock engine rebuilds it with
+    `tokenizers` alone (transformers' import is most of its start): the same ids as transformers' tokenizer on
+    prompts, plans, unicode and chat-template text (v5 rebuilds the tiny Qwen2 tokenizer's pipeline, so
+    tokenizer.json as written would give other ids), and the engine's process never imports transformers."""
+    from transformers import AutoTokenizer
+
+    from embrl.rollout.mock import MockBackend, bare_tokenizer, tokenizer_json
+    from embrl.rollout.types import PromptRequest, SamplingParams
+
+    cfg = load_config(None, [])
+    for kind in ("qwen2", "qwen2_5_vl"):
+        ref = AutoTokenizer.from_pretrained(built[kind])
+        texts = [_eval_message(), '{"executable_plan": [{"action_id": 12, "action_name": "find a Mug"}]}', "Tür, 杯子 — ok\n\n  x",
+                 ref.apply_chat_template([{"role": "user", "content": "heat a mug"}], tokenize=False, add_generation_prompt=True)]
+        ours, theirs = MockBackend(cfg.rollout.mock, bare_tokenizer(tokenizer_json(built[kind]))), MockBackend(cfg.rollout.mock, ref)
+        for t in texts:
+            assert ours._encode(t) == theirs._encode(t) == ref(t, add_special_tokens=False)["input_ids"], t
+        msg = json.dumps([{"role": "user", "content": [{"type": "text", "text": "Put a mug in the sink."}]}])
+        req = [PromptRequest((0,), "u", msg, ["find a Mug", "pick up the Mug"], 4, 7)]
+        a, b = (m.generate(req, SamplingParams(1.0, 1.0, -1, 64), 0)[0].samples for m in (ours, theirs))
+        assert [(s.prompt_ids, s.response_ids) for s in a] == [(s.prompt_ids, s.response_ids) for s in b]
+    path = built["qwen2"]
+    code = ("import sys; from embrl.rollout.mock import tokenizer_json; tok = tokenizer_json(sys.argv[1])\n"
+            "for m in [m for m in sys.modules if m.startswith('transformers')]: del sys.modules[m]\n"
+            "from actors.rollout_actor import make_backend; from embrl.config import load_config\n"
+            "cfg = load_config(None, ['rollout.backend=mock'])\n"
+            "b = make_backend(cfg, sys.argv[1], 0, tok); print('transformers' in sys.modules, len(b._encode('find a Mug')) > 0)")
+    p = subprocess.run([sys.executable, "-c", code, path], cwd=ROOT, capture_output=True, text=True)
+    assert p.returncode == 0 and p.stdout.split() == ["False", "True"], p.stderr[-2000:]
