@@ -54,14 +54,15 @@ def test_repro_mini_fast_variant(tmp_path):
     rft = [json.loads(x) for x in (out / "seed0" / "rft" / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rft] == list(range(1, 21)) and all("train/accuracy_rewards_original" in r for r in rft)
     # GRPO with the real reward learns: the last 5 steps' mean reward is above the first 5 steps' (measured on 2 cores
-    # for seeds 0, 1, 2: about 0.12 -> 0.24); the 8 prompts recur every 2 steps, so both windows see the same prompts
+    # for seeds 0, 1, 2: 0.09 -> 0.22, 0.15 -> 0.45, 0.12 -> 0.35); the 8 prompts recur every 2 steps, so both windows
+    # see the same prompts
     first, last = (sum(r["train/reward"] for r in part) / 5 for part in (rft[:5], rft[-5:]))
     assert last > first + 0.05, [round(r["train/reward"], 3) for r in rft]
     assert sum(r["train/format_rewards"] for r in rft[-5:]) > sum(r["train/format_rewards"] for r in rft[:5])
 
 
-# EmbodiedBench's prompt files are not shipped: these runs train and evaluate under embrl_v0
-V0 = ["eval.protocol=embrl_v0", "data.protocol=embrl_v0"]
+# EmbodiedBench's prompt files are not shipped: these runs train and evaluate under embrl_v0, in the CPU prompt
+V0 = ["eval.protocol=embrl_v0", "data.protocol=embrl_v0", "data.prompt_actions=scene"]
 
 
 def test_repro_from_a_pretrained_sft_shares_it_across_seeds(tmp_path):
