@@ -318,7 +318,10 @@ class EvalConfig:
     # eval.splits. Only a model policy reads it.
     prompt_dir: Optional[str] = None
     n_shot: int = 10  # in-context examples in the prompt (long_horizon takes its own file's)
-    guided_json: bool = False  # decode under EmbodiedBench's plan JSON schema (hf engine, xgrammar)
+    guided_json: bool = False  # decode under EmbodiedBench's plan JSON schema (hf: xgrammar; vllm: its structured outputs)
+    # the model policy's engine: hf (transformers, one process) | vllm (vLLM's offline engine in this process, with
+    # rollout.enable_prefix_caching: a replan's prompt is the previous one plus a history line)
+    backend: str = "hf"
     # episodes planned together: one batched generate per round (the episodes of a batch run in lockstep; a CPU
     # model's per-token cost hardly grows with the batch)
     batch_size: int = 16
@@ -535,6 +538,7 @@ _CHOICES = {
     "eval.policy": ("model", "expert", "random"),
     "eval.domain": ("eb_alfred", "eb_habitat"),
     "eval.protocol": ("embodiedbench", "embrl_v0"),
+    "eval.backend": ("hf", "vllm"),
     "repro.rft_action_space": ("rft225", "eb_alfred"),
     "repro.base_from": ("tiny", "model"),
 }

@@ -24,12 +24,26 @@ def make_policy(cfg: Any):
     if e.policy == "random":
         return RandomPolicy(e.seed), False
     from embrl.models.tiny import model_kind
-    from embrl.rollout.hf import HFBackend
 
-    backend = HFBackend(cfg.model.path, cfg.model, "cuda" if cfg.resources.use_gpu else "cpu")
+    if e.backend == "vllm":
+        from embrl.rollout.vllm_backend import VLLMBackend
+
+        # an episode's prompt grows with its history: the model's own context bounds it, not data.prompt_max_len; every
+        # replan repeats the previous prompt, and no weight changes during an evaluation: prefix caching always pays
+        backend = VLLMBackend(cfg.model.path, cfg, max_model_len=cfg.rollout.max_model_len or model_context(cfg.model.path), prefix_caching=True)
+    else:
+        from embrl.rollout.hf import HFBackend
+
+        backend = HFBackend(cfg.model.path, cfg.model, "cuda" if cfg.resources.use_gpu else "cpu")
     params = SamplingParams(e.temperature, 1.0, -1, e.max_new_tokens, PLAN_SCHEMA if e.guided_json else None)
     vl = model_kind(cfg.model.path) != "qwen2"
     return ModelPolicy(lambda reqs, p: backend.generate(reqs, p, 0), params, e.seed), vl
+
+
+def model_context(path: str) -> int:
+    with open(os.path.join(path, "config.json")) as f:
+        conf = json.load(f)
+    return int(conf.get("max_position_embeddings") or conf.get("text_config", {}).get("max_position_embeddings"))
 
 
 def failure_cause(rec: Dict[str, Any], policy: str = "model") -> str:

@@ -7,6 +7,18 @@ import json
 from typing import Any, Dict, List, Optional
 
 
+# keys in the schema's order (as EmbodiedBench's guide), no free whitespace: a small model could spend its budget on it
+GRAMMAR_OPTIONS = dict(any_whitespace=False, strict_mode=True)
+
+
+def schema_grammar(schema: dict) -> str:
+    """The schema as the EBNF grammar both engines decode under (vLLM takes it as a `grammar` request, so its JSON
+    options, which differ in separators, never apply)."""
+    import xgrammar as xgr
+
+    return str(xgr.Grammar.from_json_schema(json.dumps(schema), **GRAMMAR_OPTIONS))
+
+
 class GuidedJSON:
     def __init__(self, tokenizer: Any, vocab_size: int, stop_token_ids: List[int]):
         import xgrammar as xgr
@@ -22,8 +34,7 @@ class GuidedJSON:
             return None
         key = json.dumps(schema, sort_keys=True)
         if key not in self._compiled:
-            # keys in the schema's order (as EmbodiedBench's guide), no free whitespace: a small model could spend its budget on it
-            self._compiled[key] = self._compiler.compile_json_schema(schema, any_whitespace=False, strict_mode=True)
+            self._compiled[key] = self._compiler.compile_json_schema(schema, **GRAMMAR_OPTIONS)
         from xgrammar.contrib.hf import LogitsProcessor
 
         return LogitsProcessor(self._compiled[key])

@@ -114,3 +114,36 @@ def test_vllm_logprobs_are_the_sampling_distributions_like_the_hf_engines(setup)
             logits = m(input_ids=ids).logits[0, len(s.prompt_ids) - 1: ids.shape[1] - 1]
         want = processed_logprobs(logits, torch.tensor(s.response_ids), 0.7, 0.9, -1)
         assert torch.tensor(s.engine_logprobs, dtype=torch.float64) == pytest.approx(want, abs=1e-3)
+
+
+
+def _eval_cfg(path, tmp, backend, *extra):
+    from tests.conftest import SUBSET_VALID
+
+    return load_config(os.path.join(CONFIGS, "test_cpu.yaml"), [
+        f"model.path={path}", "eval.policy=model", f"eval.src={SUBSET_VALID}", "eval.max_episodes=3", "eval.protocol=embrl_v0",
+        "eval.max_new_tokens=24", f"eval.out={tmp}/{backend}", f"eval.backend={backend}", *extra])
+
+
+def _records(out):
+    import glob
+
+    return [json.load(open(p)) for p in sorted(glob.glob(os.path.join(out, "episodes", "*", "*.json")))]
+
+
+@pytest.mark.parametrize("guided", [False, True])
+def test_eval_through_vllm_plans_what_the_hf_engine_plans(setup, tmp_path, guided):
+    """`embrl eval eval.backend=vllm`: vLLM's engine (prefix caching on, the model's own context) behind the same
+    policy gives the hf engine's greedy plans, episode for episode, free and under the plan schema (vLLM's
+    structured outputs against the hf engine's xgrammar processor)."""
+    from embrl.evaluation.runner import evaluate
+
+    path = setup[0]
+    res = {b: evaluate(_eval_cfg(path, tmp_path, b, f"eval.guided_json={str(guided).lower()}")) for b in ("hf", "vllm")}
+    hf, vl = _records(tmp_path / "hf"), _records(tmp_path / "vllm")
+    assert len(hf) == len(vl) == 3
+    for a, b in zip(hf, vl):
+        for k in ("task", "trajectory", "last_output", "format_rewards", "num_steps", "planner_steps", "task_success", "task_progress"):
+            assert a[k] == b[k], (a["task"], k)
+    assert all(r["last_output"].startswith('{"visual_state_description": "') for r in vl) == guided
+    assert res["vllm"]["summary"] == res["hf"]["summary"]
