@@ -37,7 +37,9 @@ def make_policy(cfg: Any):
         backend = HFBackend(cfg.model.path, cfg.model, "cuda" if cfg.resources.use_gpu else "cpu")
     params = SamplingParams(e.temperature, 1.0, -1, e.max_new_tokens, PLAN_SCHEMA if e.guided_json else None)
     vl = model_kind(cfg.model.path) != "qwen2"
-    return ModelPolicy(lambda reqs, p: backend.generate(reqs, p, 0), params, e.seed), vl
+    policy = ModelPolicy(lambda reqs, p: backend.generate(reqs, p, 0), params, e.seed)
+    policy.close = getattr(backend, "shutdown", lambda: None)
+    return policy, vl
 
 
 def model_context(path: str) -> int:
@@ -92,13 +94,23 @@ def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: Option
         raise ConfigError(f"'data.prompt_actions={cfg.data.prompt_actions}' shortens embrl's own prompt; 'eval.protocol=embodiedbench' "
                           "shows EmbodiedBench's with every action: use 'eval.protocol=embrl_v0' or 'data.prompt_actions=all'")
     tasks = [] if habitat else load_tasks(e.src, e.splits, list(e.subsets), e.max_episodes)
-    if habitat:
-        habitat_eps, habitat_examples = load_habitat_tasks(e.habitat_src, list(e.subsets), e.max_episodes, e.habitat_seed)
+    habitat_eps, habitat_examples = load_habitat_tasks(e.habitat_src, list(e.subsets), e.max_episodes, e.habitat_seed) if habitat else ([], [])
     needs_prompt = not habitat and e.protocol == "embodiedbench" and (
         e.policy == "model" if policy is None else getattr(policy, "name", "") == "model")
     files = prompt_files(cfg) if needs_prompt else None  # before any model loads
-    if policy is None:
+    own = policy is None
+    if own:
         policy, with_image = make_policy(cfg)
+    try:
+        return _evaluate(cfg, policy, with_image, batch_size, tasks, habitat_eps, habitat_examples, files)
+    finally:
+        if own:
+            getattr(policy, "close", lambda: None)()
+
+
+def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tasks, habitat_eps, habitat_examples,
+              files: Optional[PromptFiles]) -> Dict[str, Any]:
+    e = cfg.eval
     os.makedirs(e.out, exist_ok=True)
     image_dir = os.path.join(e.out, "images") if with_image else None
     if image_dir:
@@ -117,7 +129,7 @@ def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: Option
         env = ep.make_env(e.max_env_steps, e.max_invalid_actions, render=with_image)
         states.append(EpisodeState(f"{t.subset}/{t.index}", t.subset, ep, env, image_dir, examples, with_image, protocol=e.protocol,
                                    prompt_fn=_eb_prompt_fn(files, e.n_shot) if files else None, prompt_actions=cfg.data.prompt_actions))
-    if habitat:
+    if habitat_eps:
         examples[:] = habitat_examples
         for name, i, ep in habitat_eps:
             env = ep.make_env(e.max_env_steps, e.max_invalid_actions, render=with_image)
