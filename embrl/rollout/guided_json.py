@@ -6,7 +6,6 @@ from __future__ import annotations
 import json
 from typing import Any, Dict, List, Optional
 
-
 # keys in the schema's order (as EmbodiedBench's guide), no free whitespace: a small model could spend its budget on it
 GRAMMAR_OPTIONS = dict(any_whitespace=False, strict_mode=True)
 
