@@ -13,17 +13,13 @@ from embrl.rollout.types import Group, PromptRequest, SamplingParams
 
 def make_backend(cfg: Any, model_path: str, engine_id: int, tokenizer: Optional[str] = None):
     """`tokenizer`: the mock's tokenizer serialized by the driver (embrl.rollout.mock.tokenizer_json), so that a mock
-    engine never imports transformers; without it the engine loads the model's own."""
+    engine never imports transformers; without it the engine serializes the model's own."""
     backend = cfg.rollout.backend
     device = "cuda" if cfg.resources.use_gpu else "cpu"
     if backend == "mock":
-        from embrl.rollout.mock import MockBackend, bare_tokenizer
+        from embrl.rollout.mock import MockBackend, bare_tokenizer, tokenizer_json
 
-        if tokenizer is None:
-            from transformers import AutoTokenizer
-
-            return MockBackend(cfg.rollout.mock, AutoTokenizer.from_pretrained(model_path))
-        return MockBackend(cfg.rollout.mock, bare_tokenizer(tokenizer))
+        return MockBackend(cfg.rollout.mock, bare_tokenizer(tokenizer if tokenizer is not None else tokenizer_json(model_path)))
     if backend == "hf":
         from embrl.rollout.hf import HFBackend
 

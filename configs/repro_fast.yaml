@@ -1,8 +1,8 @@
 # The fast variant of `make repro-mini` (about 3 minutes on 2 cores; tests/e2e/test_repro_fast.py runs it): the
 # same model and stages, one seed, on 60 SFT trajectories and 8 recurring RFT prompts, 20 GRPO steps without the
 # filter, and short evaluations, in the CPU prompt (data.prompt_actions=scene). 20 steps raise the training reward
-# (format, mostly) from 0.09-0.15 to 0.22-0.45 (seeds 0-2; README). EB-Habitat's columns: 2 episodes of each of the six sets generated from the shipped
-# hand-written families (EmbodiedBench's are not shipped; `make repro-mini` uses them from ../shared).
+# (format, mostly) from 0.09-0.15 to 0.22-0.45 (seeds 0-2; README). EB-Habitat's columns: 2 episodes of each of the
+# six sets generated from the shipped hand-written families (EmbodiedBench's are not shipped; `make repro-mini` uses them from ../shared).
 base: repro_mini.yaml
 data:
   protocol: embrl_v0  # EmbodiedBench's prompt files are not shipped: the fast variant (CI) trains and evaluates on embrl's

@@ -319,8 +319,8 @@ class EvalConfig:
     prompt_dir: Optional[str] = None
     n_shot: int = 10  # in-context examples in the prompt (long_horizon takes its own file's)
     guided_json: bool = False  # decode under EmbodiedBench's plan JSON schema (hf: xgrammar; vllm: its structured outputs)
-    # the model policy's engine: hf (transformers, one process) | vllm (vLLM's offline engine in this process, with
-    # rollout.enable_prefix_caching: a replan's prompt is the previous one plus a history line)
+    # the model policy's engine: hf (transformers) | vllm (vLLM's offline engine in this process, prefix caching always
+    # on: a replan's prompt is the previous one plus a history line)
     backend: str = "hf"
     # episodes planned together: one batched generate per round (the episodes of a batch run in lockstep; a CPU
     # model's per-token cost hardly grows with the batch)

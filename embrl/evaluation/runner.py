@@ -38,7 +38,7 @@ def make_policy(cfg: Any):
     params = SamplingParams(e.temperature, 1.0, -1, e.max_new_tokens, PLAN_SCHEMA if e.guided_json else None)
     vl = model_kind(cfg.model.path) != "qwen2"
     policy = ModelPolicy(lambda reqs, p: backend.generate(reqs, p, 0), params, e.seed)
-    policy.close = getattr(backend, "shutdown", lambda: None)
+    policy.engine = backend
     return policy, vl
 
 
@@ -105,7 +105,7 @@ def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: Option
         return _evaluate(cfg, policy, with_image, batch_size, tasks, habitat_eps, habitat_examples, files)
     finally:
         if own:
-            getattr(policy, "close", lambda: None)()
+            getattr(getattr(policy, "engine", None), "shutdown", lambda: None)()
 
 
 def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tasks, habitat_eps, habitat_examples,

@@ -52,7 +52,8 @@ class MockBackend(WeightReceiver, SleepState):
 
     def __init__(self, mock_cfg: Any, tokenizer=None, action_space=None):
         self.cfg = mock_cfg
-        self.tokenizer = tokenizer
+        # transformers' tokenizer or a bare `tokenizers.Tokenizer` (bare_tokenizer): encoded through the latter either way
+        self.tokenizer = getattr(tokenizer, "backend_tokenizer", tokenizer)
         self.space = action_space or rft225()
         self.version = 0
         self._weights: Dict[str, Any] = {}
@@ -84,9 +85,7 @@ class MockBackend(WeightReceiver, SleepState):
     def _encode(self, text: str) -> List[int]:
         if self.tokenizer is None:
             return list(range(1, 1 + max(1, len(text) // 4)))
-        if hasattr(self.tokenizer, "encode_batch"):  # a bare `tokenizers.Tokenizer` (bare_tokenizer)
-            return self.tokenizer.encode(text, add_special_tokens=False).ids
-        return self.tokenizer(text, add_special_tokens=False)["input_ids"]
+        return self.tokenizer.encode(text, add_special_tokens=False).ids
 
     def generate(self, requests: List[PromptRequest], params: SamplingParams, engine_id: int) -> List[Group]:
         self._check_awake()

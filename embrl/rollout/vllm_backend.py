@@ -112,10 +112,9 @@ class VLLMBackend(SleepState):
         starts an engine for each."""
         import gc
 
-        llm = self.__dict__.pop("llm", None)
-        if llm is not None:
-            llm.llm_engine.engine_core.shutdown()
-            del llm
+        if getattr(self, "llm", None) is not None:
+            self.llm.llm_engine.engine_core.shutdown()
+            self.llm = None
             gc.collect()
 
     # ------------------------------------------------------------------ sleep mode

@@ -116,7 +116,6 @@ def test_vllm_logprobs_are_the_sampling_distributions_like_the_hf_engines(setup)
         assert torch.tensor(s.engine_logprobs, dtype=torch.float64) == pytest.approx(want, abs=1e-3)
 
 
-
 def _eval_cfg(path, tmp, backend, *extra):
     from tests.conftest import SUBSET_VALID
 
@@ -132,14 +131,25 @@ def _records(out):
 
 
 @pytest.mark.parametrize("guided", [False, True])
-def test_eval_through_vllm_plans_what_the_hf_engine_plans(setup, tmp_path, guided):
+def test_eval_through_vllm_plans_what_the_hf_engine_plans(setup, tmp_path, guided, monkeypatch):
     """`embrl eval eval.backend=vllm`: vLLM's engine (prefix caching on, the model's own context) behind the same
     policy gives the hf engine's greedy plans, episode for episode, free and under the plan schema (vLLM's
     structured outputs against the hf engine's xgrammar processor)."""
+    from embrl.evaluation import runner
     from embrl.evaluation.runner import evaluate
 
+    engines = []
+    make = runner.make_policy
+
+    def recording(cfg):
+        policy, vl = make(cfg)
+        engines.append(type(policy.engine).__name__)
+        return policy, vl
+
+    monkeypatch.setattr(runner, "make_policy", recording)
     path = setup[0]
     res = {b: evaluate(_eval_cfg(path, tmp_path, b, f"eval.guided_json={str(guided).lower()}")) for b in ("hf", "vllm")}
+    assert engines == ["HFBackend", "VLLMBackend"]  # each run planned through the engine it names
     hf, vl = _records(tmp_path / "hf"), _records(tmp_path / "vllm")
     assert len(hf) == len(vl) == 3
     for a, b in zip(hf, vl):
