@@ -12,7 +12,7 @@ export TOKENIZERS_PARALLELISM = false
 # the venv's tools (ninja for DeepSpeed's JIT-built CPU Adam, ray) reach every subprocess and Ray actor
 export PATH := $(abspath $(BIN)):$(PATH)
 
-.PHONY: setup test test-fast dry-run lint bench repro-mini repro-fast repro-smol repro-smol-fast clean gpu-check
+.PHONY: setup test test-fast dry-run lint bench repro-mini repro-online repro-fast repro-smol repro-smol-fast clean gpu-check
 
 setup: $(STAMP)
 
@@ -75,6 +75,11 @@ repro-mini: setup
 	@echo "repro-mini: evaluating on $(if $(findstring eval_splits,$(REPRO_EVAL)),EB-ALFRED's six subsets ($(EB_SPLITS)) under EmbodiedBench's protocol,the shipped valid_seen subset under embrl_v0 ($(EB_SPLITS) or its prompt files not found))"
 	@echo "repro-mini: $(if $(REPRO_HAB),and on EB-Habitat's six sets ($(HABITAT_SRC)),no EB-Habitat columns ($(HABITAT_SRC) not found))"
 	$(BIN)/embrl repro mini $(REPRO_EVAL) $(REPRO_HAB) $(ARGS)
+
+# repro-mini plus SFT->RFT online (reward.mode=online) at each seed's offline generation cost (configs/repro_mini_online.yaml);
+# `ARGS='repro.out_dir=DIR repro.reuse=true'` on a copy of a repro-mini directory reuses its base/SFT/SFT->SFT stages
+repro-online: setup
+	$(BIN)/embrl repro mini --config configs/repro_mini_online.yaml $(REPRO_EVAL) $(REPRO_HAB) $(ARGS)
 
 # the same pipeline in about 3 minutes (configs/repro_fast.yaml; the e2e test runs it); its EB-Habitat columns come
 # from the shipped hand-written families in tests/fixtures/habitat

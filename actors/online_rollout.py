@@ -13,6 +13,7 @@ import ray
 
 from actors.env_worker import EnvWorker
 from actors.placement import wait_ready
+from embrl.evaluation.eb_prompts import training_prompt_files
 from embrl.online import episode_stats, load_habitat_episodes, load_task_records
 from embrl.rollout.types import PromptRequest, Sample
 
@@ -30,7 +31,10 @@ def online_rows(cfg: Any) -> Tuple[List[Dict[str, Any]], Dict[str, Any]]:
     if skipped:
         print(f"online: {len(skipped)} of {len(rows) + len(skipped)} trajectories of {src} left out (their episode does not "
               f"build), e.g. {skipped[0]}", flush=True)
-    return rows, {"episodes": episodes, "template": "eb_alfred", "examples": []}
+    # data.prompt_dir: EmbodiedBench's prompt, as the SFT rows, the offline RFT prompts and `embrl eval` show it
+    files = training_prompt_files(cfg.data)
+    return rows, {"episodes": episodes, "template": "eb_alfred", "examples": [],
+                  "eb_prompt": (files, cfg.data.n_shot) if files is not None else None, "prompt_actions": cfg.data.prompt_actions}
 
 
 class OnlineRollout:

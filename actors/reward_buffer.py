@@ -9,6 +9,7 @@ from typing import Any, Dict, List
 import ray
 
 from embrl.buffer import GroupBuffer
+from embrl.multiturn import trained_values
 from embrl.reward_filter import GroupScorer
 from embrl.rollout.types import Group
 
@@ -63,6 +64,8 @@ class RewardWorker:
             "groups": len(batch.accepted) + len(batch.rejected),  # decided here (a partly drawn group counts once, when decided)
             "kept": len(batch.accepted),
             "samples": sum(len(g.samples) for g in groups),  # scored here: every generated sample once
+            # the tokens the engines sampled for them (a trajectory's planner turns, not the environment's feedback)
+            "generated_tokens": sum(len(trained_values(s, s.response_ids)) for g in groups for s in g.samples),
             "continued": [list(k) for k in batch.continued],
             "early_dropped": batch.early_dropped,
             "kept_by_version": sorted(Counter(g.policy_version for g in batch.accepted for _ in g.samples).items()),

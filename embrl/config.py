@@ -185,6 +185,9 @@ class RFTConfig:
     max_epochs: int = 1
     num_episodes: int = 10  # max_episodes
     max_steps: Optional[int] = None  # cap on RFT steps (the paper trained 1000)
+    # cap on the tokens the engines sample (every generated sample, filtered or not; a trajectory's planner turns):
+    # training stops after the step that reaches it, so two runs can be compared at equal generation cost
+    max_generated_tokens: Optional[int] = None
     advantage_estimator: str = "group_norm"  # group_norm | dr_grpo
     eps_clip_low: float = 0.2
     eps_clip_high: float = 0.2
@@ -359,6 +362,11 @@ class ReproConfig:
     base_from: str = "tiny"
     # which models to build and evaluate (an ablation of RFT needs only sft_rft; base and sft are still loaded)
     models: List[str] = field(default_factory=lambda: ["base", "sft", "sft_sft", "sft_rft"])
+    # sft_rft_online in `models`: RFT from the same SFT model on the same extra trajectories with the environment in
+    # the loop (reward.mode=online), stopped at the tokens the seed's offline SFT->RFT generated (rft.max_generated_tokens;
+    # null budget when sft_rft is not run: rft.max_steps decides). These dotted overrides apply to that stage only
+    # (e.g. "reward.progress_weight=1.0", "filter.enabled=false")
+    online_overrides: List[str] = field(default_factory=list)
     extra_spread: bool = True  # take the extra trajectories evenly over the alternate half (every task type), not its first rows
     # rerun into the same out_dir and keep the stages that finished (SFT->SFT model, final RFT checkpoint at
     # rft.max_steps, evaluation summaries); delete a stage's directory to redo it
@@ -447,7 +455,7 @@ RANGES: Dict[str, Range] = {
     "reference.num_nodes": POS, "reference.num_gpus_per_node": POS,
     "resources.num_cpus": POS, "resources.actor_num_cpus": Range(0, lo_open=True), "resources.actor_threads": POS, "resources.placement_timeout_s": SECONDS,
     "rft.rollout_batch_size": POS, "rft.train_batch_size": POS, "rft.micro_train_batch_size": POS, "rft.max_epochs": POS,
-    "rft.num_episodes": POS, "rft.max_steps": POS, "rft.eps_clip_low": RATIO, "rft.eps_clip_high": NONNEG,
+    "rft.num_episodes": POS, "rft.max_steps": POS, "rft.max_generated_tokens": POS, "rft.eps_clip_low": RATIO, "rft.eps_clip_high": NONNEG,
     "rft.init_kl_coef": NONNEG, "rft.max_generation_rounds": POS, "rft.max_staleness": NONNEG,
     "rft.tis_cap": Range(0, lo_open=True), "rft.seed": SEED,
     "reward.format_weights": Range(0, 0.5), "reward.single_step_penalty": Range(0, 1),
@@ -616,6 +624,20 @@ def _merge_one(cfg: DictConfig, layer: DictConfig, where: str) -> DictConfig:
         raise ConfigError(f"bad value for config key '{key}' ({where}): {msg}") from e
 
 
+REPRO_MODELS = ("base", "sft", "sft_sft", "sft_rft", "sft_rft_online")
+
+
+def with_overrides(cfg: EmbrlConfig, overrides: List[str], where: str) -> EmbrlConfig:
+    """cfg with dotted `key=value` overrides applied (named `where` in errors), validated again."""
+    layer = _parse_overrides(list(overrides))
+    schema = OmegaConf.structured(EmbrlConfig)
+    _check_keys(layer, schema, where)
+    merged = _merge_one(OmegaConf.merge(schema, OmegaConf.structured(cfg)), layer, where)
+    obj = OmegaConf.to_object(merged)
+    validate(obj)
+    return obj
+
+
 def load_config(path: Optional[str] = None, overrides: Optional[List[str]] = None) -> EmbrlConfig:
     """Schema defaults <- YAML preset (with its `base` chain) <- dotted overrides, then validate."""
     schema = OmegaConf.structured(EmbrlConfig)
@@ -721,6 +743,9 @@ def _check_online(cfg: EmbrlConfig) -> None:
     elif not os.path.exists(src):
         raise ConfigError(f"'reward.mode'=online runs episodes of the ALFRED trajectories in 'online.src' (null: 'data.src'); "
                           f"not found: {src}")
+    elif cfg.data.protocol == "embodiedbench" and cfg.data.prompt_dir and cfg.online.protocol != "embodiedbench":
+        raise ConfigError("'data.prompt_dir' gives the episodes EmbodiedBench's prompt, whose ids are its per-scene ones: set "
+                          f"'online.protocol'=embodiedbench (got {cfg.online.protocol}) or unset 'data.prompt_dir'")
     if cfg.reward.reward_file:
         raise ConfigError("'reward.reward_file' scores single responses (the offline reward); with 'reward.mode'=online the "
                           "episode's outcome is the reward: unset one of them")
@@ -810,9 +835,9 @@ def validate(cfg: EmbrlConfig) -> None:
         path = getattr(cfg.repro, key)
         if path is not None and not os.path.exists(path):
             raise ConfigError(f"'repro.{key}' does not exist: {path}")
-    bad = [m for m in cfg.repro.models if m not in ("base", "sft", "sft_sft", "sft_rft")]
+    bad = [m for m in cfg.repro.models if m not in REPRO_MODELS]
     if bad or not cfg.repro.models:
-        raise ConfigError(f"'repro.models' must be a non-empty list of base, sft, sft_sft, sft_rft (got {list(cfg.repro.models)})")
+        raise ConfigError(f"'repro.models' must be a non-empty list of {', '.join(REPRO_MODELS)} (got {list(cfg.repro.models)})")
     for key in ("base_model", "sft_model"):
         path = getattr(cfg.repro, key)
         if path is not None and not os.path.isfile(os.path.join(path, "config.json")):

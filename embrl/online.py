@@ -98,11 +98,20 @@ def feedback_text(new_steps: Sequence[Dict[str, Any]], first_index: int) -> str:
     return "\n".join(lines)
 
 
+def _eb_first_prompt(files: Any, n_shot: int) -> Callable[[EpisodeState], str]:
+    from embrl.evaluation.eb_prompts import eb_prompt
+
+    def build(st: EpisodeState) -> str:
+        return eb_prompt(files.system_prompt, st.env.action_space.actions, files.examples, st.episode.instruction, st.history, False, n_shot)
+    return build
+
+
 class EpisodeRunner:
     """Plays groups of built episodes (EB-ALFRED or EB-Habitat; every env is a fresh copy of the episode's scene).
     `proc` is the policy's processor or tokenizer; `template` and `examples` make the domain's prompt."""
 
-    def __init__(self, proc: Any, episodes: Dict[str, Any], limits: Limits, template: str = "eb_alfred", examples: Sequence[str] = ()):
+    def __init__(self, proc: Any, episodes: Dict[str, Any], limits: Limits, template: str = "eb_alfred", examples: Sequence[str] = (),
+                 eb_prompt: Optional[Tuple[Any, int]] = None, prompt_actions: str = "all"):
         from embrl.models.processor import tokenizer_of
 
         self.proc = proc
@@ -110,6 +119,10 @@ class EpisodeRunner:
         self.episodes = episodes
         self.limits = limits
         self.template, self.examples = template, list(examples)
+        # (EmbodiedBench's prompt files, n_shot): the first prompt is EmbodiedBench's, character for character the SFT
+        # rows' (data.prompt_dir); None: embrl's template
+        self.prompt_fn = _eb_first_prompt(*eb_prompt) if eb_prompt is not None else None
+        self.prompt_actions = prompt_actions  # data.prompt_actions of embrl's template (scene: the scene's own actions)
 
     def episode(self, uid: str):
         if uid not in self.episodes:
@@ -136,7 +149,9 @@ class EpisodeRunner:
         lim = self.limits
         ep = self.episode(req.uid)
         states = [EpisodeState(f"{req.uid}#{i}", "train", ep, ep.make_env(lim.max_env_steps, lim.max_invalid, render=False), None,
-                               self.examples, with_image=False, template=self.template, protocol=lim.protocol) for i in range(req.n)]
+                               self.examples, with_image=False, template=self.template, protocol=lim.protocol, prompt_fn=self.prompt_fn,
+                               prompt_actions=self.prompt_actions)
+                  for i in range(req.n)]
         stats = {"generate_seconds": 0.0, "env_seconds": 0.0, "turns": 0, "generated_tokens": 0, "episodes": req.n, "dropped": 0}
         prompt = self._prompt_ids(states[0])  # the same first prompt for the whole group
         if prompt is None:

@@ -70,9 +70,10 @@ def _with(cfg: EmbrlConfig, **kv) -> EmbrlConfig:
     return c
 
 
-def _finished_rft(root: str, max_steps: int, num_episodes: int):
+def _finished_rft(root: str, max_steps: int, num_episodes: int, token_budget=None):
     """The checkpoint of an RFT run that finished: at rft.max_steps, or earlier where its data ran out (a strict filter
-    draws prompts faster than it trains them: the run ends when the feeder has served rft.num_episodes passes)."""
+    draws prompts faster than it trains them: the run ends when the feeder has served rft.num_episodes passes) or
+    where its generation reached `token_budget` (rft.max_generated_tokens)."""
     from embrl.checkpoint import list_complete
 
     done = list_complete(root)
@@ -84,10 +85,31 @@ def _finished_rft(root: str, max_steps: int, num_episodes: int):
     path = done[-1][1]
     try:
         with open(os.path.join(path, "driver_state.json")) as f:
-            feeder = json.load(f)["feeder"]
-    except (OSError, ValueError, KeyError):
+            st = json.load(f)
+    except (OSError, ValueError):
         return None
-    return path if feeder.get("episode", 0) >= num_episodes else None
+    spent = token_budget is not None and st.get("counters", {}).get("tokens_generated", 0) >= token_budget
+    return path if spent or st.get("feeder", {}).get("episode", 0) >= num_episodes else None
+
+
+def _generated_tokens(ckpt_path: str) -> int:
+    """The tokens an RFT run generated up to this checkpoint (every sample, kept or filtered out)."""
+    with open(os.path.join(ckpt_path, "driver_state.json")) as f:
+        counters = json.load(f)["counters"]
+    if "tokens_generated" not in counters:
+        raise ConfigError(f"{ckpt_path}: this RFT checkpoint predates the generated-token count, so SFT->RFT online cannot be "
+                          "given the same budget: delete that seed's rft/ directory and rerun with repro.reuse=true")
+    return int(counters["tokens_generated"])
+
+
+def _online_cfg(rft_cfg: EmbrlConfig, cfg: EmbrlConfig, extra_src: str, sd: str, budget) -> EmbrlConfig:
+    """SFT->RFT online: the offline stage's settings, the same trajectories as whole episodes, its own output."""
+    from embrl.config import with_overrides
+
+    c = _with(rft_cfg, reward__mode="online", online__src=extra_src, online__protocol=cfg.data.protocol,
+              logging__output_dir=os.path.join(sd, "rft_online"), checkpoint__save_dir=os.path.join(sd, "rft_online", "checkpoints"),
+              rft__max_generated_tokens=budget)
+    return with_overrides(c, cfg.repro.online_overrides, "repro.online_overrides")
 
 
 def _train_rft(rft_cfg: EmbrlConfig, seed: int) -> str:
@@ -175,6 +197,8 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
 
         load_habitat_tasks(R.habitat_src, [], n_habitat, cfg.eval.habitat_seed)
     pretrained_base(cfg)  # before anything trains
+    if "sft_rft_online" in R.models:  # the online stage's config (its overrides, online keys) too
+        _online_cfg(cfg, cfg, cfg.data.src, R.out_dir, None)
     root = R.out_dir
     t0 = time.time()
     data = os.path.join(root, "data")
@@ -194,6 +218,8 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
                                                    eval__max_episodes=n_habitat)))
     timings: Dict[str, float] = {}
     rft_logs, rft_labels, starved = [], [], {}
+    online: Dict[int, Dict[str, Any]] = {}  # SFT->RFT online per seed: its token budget and what it generated
+    starved_online: Dict[int, Dict[str, Any]] = {}
     shared = None
     one_sft = R.shared_sft or R.sft_model is not None  # one base + SFT model for every seed
     for seed in R.seeds:
@@ -226,13 +252,33 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
                 rft = os.path.join(done or _train_rft(rft_cfg, seed), "model")
             except FilterStarvation as e:
                 # one seed's policy giving the filter nothing is a result of the comparison, not a reason to lose the others
-                starved[seed] = {"step": e.step, "error": str(e)}
+                starved[seed] = {"step": e.step, "error": str(e), "generated_tokens": e.generated_tokens}
                 print(f"repro: seed {seed}: SFT->RFT starved at step {e.step}, so this seed has no SFT->RFT model: {e}", flush=True)
         if rft is not None or (seed in starved and starved[seed]["step"] > 1):
             rft_logs.append(os.path.join(sd, "rft"))
             rft_labels.append(f"seed {seed}" + (" (starved)" if rft is None else ""))
         timings["rft"] = timings.get("rft", 0) + time.time() - t
-        for name, path in (("base", base), ("sft", sft), ("sft_sft", sft_sft), ("sft_rft", rft)):
+        t = time.time()
+        rft_online = None
+        if "sft_rft_online" in R.models:
+            # the same generation cost as this seed's offline SFT->RFT (a starved one spent its tokens too)
+            if rft is not None:
+                budget = _generated_tokens(os.path.dirname(rft))
+            else:
+                budget = starved[seed]["generated_tokens"] if seed in starved else None
+            ocfg = _online_cfg(rft_cfg, cfg, srcs["extra"], sd, budget)
+            done = _finished_rft(ocfg.checkpoint.save_dir, ocfg.rft.max_steps, ocfg.rft.num_episodes, budget) if R.reuse else None
+            try:
+                rft_online = os.path.join(done or _train_rft(ocfg, seed), "model")
+                online[seed] = {"token_budget": budget, "generated_tokens": _generated_tokens(os.path.dirname(rft_online))}
+            except FilterStarvation as e:
+                starved_online[seed] = {"step": e.step, "error": str(e), "generated_tokens": e.generated_tokens}
+                print(f"repro: seed {seed}: SFT->RFT online starved at step {e.step}, so this seed has no online model: {e}", flush=True)
+            if rft_online is not None or (seed in starved_online and starved_online[seed]["step"] > 1):
+                rft_logs.append(os.path.join(sd, "rft_online"))
+                rft_labels.append(f"seed {seed} online" + (" (starved)" if rft_online is None else ""))
+        timings["rft_online"] = timings.get("rft_online", 0) + time.time() - t
+        for name, path in (("base", base), ("sft", sft), ("sft_sft", sft_sft), ("sft_rft", rft), ("sft_rft_online", rft_online)):
             if path is None or name not in R.models:
                 continue
             for sub, res, kv in evals:
@@ -245,6 +291,8 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
            "shared_sft": one_sft, "warmup_epochs": R.warmup_epochs,
            "sft_model": R.sft_model, "base_model": R.base_model, "extra_src": R.extra_src,
            "extra_trajectories": _count_rows(srcs["extra"]), "starved": starved}
+    if "sft_rft_online" in R.models:
+        out["online"] = {"per_seed": online, "starved": starved_online, "overrides": list(R.online_overrides)}
     if R.habitat_src:
         out["domains"] = dict(DOMAINS)
         out["habitat"] = {"models": aggregate(habitat), "per_seed": habitat, "src": R.habitat_src, "episodes_per_subset": n_habitat,
@@ -330,11 +378,24 @@ def _detail(table) -> list:
     return lines
 
 
+def _online_lines(online) -> list:
+    if not online:
+        return []
+    per = ", ".join(f"seed {s} {v['generated_tokens']:,}" + (f" (budget {v['token_budget']:,})" if v["token_budget"] is not None else "")
+                    for s, v in online["per_seed"].items())
+    lines = [f"SFT->RFT online (reward.mode=online; overrides: {' '.join(online['overrides']) or 'none'}): generated tokens "
+             f"{per or '-'}; budget = the seed's offline SFT->RFT generation"]
+    if online["starved"]:
+        lines.append("SFT->RFT online starved in " + ", ".join(f"seed {s} at step {v['step']}" for s, v in online["starved"].items()))
+    return lines
+
+
 def markdown(table, out) -> str:
     sft = "one SFT model for all seeds" if out.get("shared_sft") else "SFT per seed"
     lines = [f"seeds: {out['seeds']} ({sft}); RFT action space: {out['rft_action_space']}; eval: {out['eval_splits'] or out['eval_src']}",
              *(["SFT->RFT starved (FilterStarvation, no model; its row averages the other seeds) in "
-                + ", ".join(f"seed {s} at step {v['step']}" for s, v in out["starved"].items())] if out.get("starved") else []), ""]
+                + ", ".join(f"seed {s} at step {v['step']}" for s, v in out["starved"].items())] if out.get("starved") else []),
+             *_online_lines(out.get("online")), ""]
     hab = out.get("habitat")
     if not hab:
         return "\n".join(lines + _detail(table))

@@ -130,3 +130,37 @@ def test_a_seed_whose_filter_starves_is_reported_and_the_others_go_on(tmp_path):
     assert set(res["models"]) == {"base", "sft", "sft_sft"} and not (out / "seed0" / "eval" / "sft_rft").exists()
     assert "SFT->RFT starved (FilterStarvation, no model; its row averages the other seeds) in seed 0 at step 1" in (out / "results.md").read_text()
     assert "seed 0: SFT->RFT starved at step 1" in p.stdout
+
+
+def test_online_rft_beside_offline_at_the_same_generated_tokens(tmp_path):
+    """configs/repro_mini_online.yaml (sizes shrunk): SFT->RFT online starts from the same SFT model as SFT->RFT and
+    stops at the first step whose generation reaches the tokens the offline stage generated (here a random-weight
+    "SFT" whose offline filter starves: the tokens it burned are the budget); both are evaluated into the table."""
+    from embrl.config import load_config
+    from embrl.models.tiny import build_tiny_model
+
+    cfg = load_config(os.path.join(ROOT, "configs", "repro_mini_online.yaml"), ["model.tiny.hidden_size=64", "model.tiny.num_hidden_layers=1"])
+    base = build_tiny_model("qwen2", str(tmp_path / "base"), cfg.model.tiny, corpus_src=os.path.join(ROOT, cfg.data.src))
+    out = tmp_path / "repro"
+    env = dict(os.environ, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", DS_ACCELERATOR="cpu")
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "repro", "mini", "--config", "configs/repro_mini_online.yaml", f"repro.out_dir={out}",
+                        *V0, "repro.seeds=[0]", f"repro.base_model={base}", f"repro.sft_model={base}", "repro.extra_trajectories=2",
+                        "repro.models=[sft,sft_rft,sft_rft_online]", "sft.num_train_epochs=1", "rft.max_steps=4", "rft.rollout_batch_size=2",
+                        "rft.train_batch_size=8", "rft.max_generation_rounds=2", "rollout.generate_max_len=16", "online.max_invalid_actions=2",
+                        "repro.eval_episodes_per_subset=1", "eval.max_new_tokens=16"],
+                       cwd=ROOT, env=env, capture_output=True, text=True, timeout=900)
+    assert p.returncode == 0, p.stderr[-3000:]
+    res = json.loads((out / "results.json").read_text())
+    budget = res["starved"]["0"]["generated_tokens"]
+    assert budget > 0 and res["online"]["per_seed"]["0"]["token_budget"] == budget
+    assert set(res["models"]) == {"sft", "sft_rft_online"}  # offline starved: no SFT->RFT row
+    assert res["online"]["overrides"] == list(cfg.repro.online_overrides) and not res["online"]["starved"]
+    steps = [json.loads(x) for x in (out / "seed0" / "rft_online" / "metrics.jsonl").read_text().splitlines()]
+    spent = [r["rollout/generated_tokens"] for r in steps]
+    # cumulative, stopped at the first step that reached the budget (or at rft.max_steps)
+    assert spent == sorted(spent) and spent[-1] == res["online"]["per_seed"]["0"]["generated_tokens"]
+    assert all(x < budget for x in spent[:-1]) and (spent[-1] >= budget or len(spent) == 4)
+    assert all("online/success_rate_original" in r for r in steps) and all(r["filter/pass_rate"] == 1.0 for r in steps)  # filter.enabled=false
+    assert (out / "seed0" / "eval" / "sft_rft_online" / "summary.json").is_file()
+    md = (out / "results.md").read_text()
+    assert "| sft_rft_online | base |" in md and "SFT->RFT online (reward.mode=online; overrides: reward.progress_weight=1.0" in md

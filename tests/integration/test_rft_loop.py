@@ -67,6 +67,16 @@ def test_reference_and_kl_when_beta_positive(ray_cluster, shared_models, tmp_pat
     assert [h["filter/groups_scored"] for h in s["history"]] == [8, 0, 8]
     assert ["train/accuracy_rewards_original" in h for h in s["history"]] == [True, False, True]
     assert ["filter/pass_rate" in h for h in s["history"]] == [True, False, True]
+    # every generated token counted once: steps 1 and 2 trained exactly round 1's 32 samples
+    spent = [h["rollout/generated_tokens"] for h in s["history"]]
+    assert spent[0] == spent[1] == round(16 * (s["history"][0]["train/response_length"] + s["history"][1]["train/response_length"]))
+    assert spent[2] > spent[1] and s["counters"]["tokens_generated"] == spent[2] and not s["budget_spent"]
+
+    # rft.max_generated_tokens one over round 1's: the run goes on through step 2 (served from the buffer) and stops
+    # after step 3, whose round reached it
+    b = _run(mock_cfg(tmp_path / "budget", shared_models, "rft.max_steps=6", "filter.enabled=false", f"rft.max_generated_tokens={spent[0] + 1}"))
+    assert b["steps"] == 3 and b["budget_spent"] and [h["rollout/generated_tokens"] for h in b["history"]][:2] == spent[:2]
+    assert b["counters"]["tokens_generated"] >= spent[0] + 1
 
 
 def test_filter_starvation_is_a_clear_error(ray_cluster, shared_models, tmp_path):
@@ -78,6 +88,7 @@ def test_filter_starvation_is_a_clear_error(ray_cluster, shared_models, tmp_path
         with pytest.raises(FilterStarvation, match="kept 0 of 16 prompt groups in 2 generation rounds") as err:
             d.run()
         assert err.value.step == 1  # the step that found nothing to train on
+        assert err.value.generated_tokens == d.counters["tokens_generated"] > 0  # what the starved run spent
     finally:
         d.shutdown()
 

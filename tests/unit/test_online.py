@@ -144,6 +144,41 @@ def test_online_config_rules():
             load_config(None, ["reward.mode=online", "rollout.n_samples_per_prompt=4", *over])
 
 
+def test_online_first_prompt_is_the_sft_rows_under_embodiedbench_prompt_files(tok, tmp_path):
+    """data.prompt_dir (EmbodiedBench's prompt files): an online episode starts from the prompt the SFT rows trained
+    on and `embrl eval` shows, character for character, encoded through the policy's chat template; without them
+    it is embrl's template. online.protocol must then be embodiedbench (its per-scene ids)."""
+    import json
+
+    from actors.online_rollout import online_rows
+    from embrl.data.sft_expert import build_sft_rows
+    from embrl.models.processor import chat_text
+    from embrl.prompts import user_message
+    from tests.unit.test_eval import write_prompt_files
+
+    p = write_prompt_files(tmp_path / "p", examples=[f"Human instruction: ex{i}.\nOutput: {{}}" for i in range(3)])
+    over = ["reward.mode=online", f"data.src={SUBSET_TRAIN}", "online.max_tasks=3", "data.protocol=embodiedbench", f"data.prompt_dir={p}",
+            "data.n_shot=2", "data.render_observations=false"]
+    cfg = load_config(None, over)
+    rows, tasks = online_rows(cfg)
+    sft = {r["task_id"]: r["messages"][0]["content"] for r in build_sft_rows(SUBSET_TRAIN, str(tmp_path / "sft"), cfg, progress=False)[0]
+           if "replan_from" not in r}
+    runner = EpisodeRunner(tok, tasks["episodes"], Limits(prompt_max_len=20000), tasks["template"], tasks["examples"], tasks["eb_prompt"],
+                           tasks["prompt_actions"])
+    firsts = []
+    for row in rows:
+        _, gen = _mock(tok, accuracy=0.0, per_prompt_spread=0.0, format_error_rate=1.0)
+        seen = []
+        runner.run_group(PromptRequest((0, 0), row["id"], "", [], 1, 5), lambda reqs: (seen.append(reqs[0].prompt_ids), gen(reqs))[1])
+        want = tok(chat_text(tok, json.loads(json.dumps(user_message(sft[row["id"]], None))), vl=False), add_special_tokens=False)["input_ids"]
+        assert seen[0] == want and sft[row["id"]].count("## Task Execution Example ") == 2
+        firsts.append(seen[0])
+    plain = EpisodeRunner(tok, tasks["episodes"], Limits(prompt_max_len=20000))
+    assert plain._prompt_ids(_state(plain, rows[0]["id"])) != firsts[0]  # embrl's template is other text
+    with pytest.raises(ConfigError, match="'online.protocol'=embodiedbench"):
+        load_config(None, over + ["online.protocol=embrl_v0"])
+
+
 def _runner(tok, **limits):
     _, recs, _ = load_task_records(SUBSET_TRAIN, 2, "embodiedbench")
     return EpisodeRunner(tok, recs, Limits(**limits)), sorted(recs)

@@ -203,7 +203,7 @@ def test_the_repro_trains_on_the_protocol_it_evaluates(tmp_path):
     assert repro._training_protocol(v0).data.prompt_dir is None
 
 
-@pytest.mark.parametrize("preset", ["repro_mini", "repro_mini_linear", "repro_mini_no_filter", "repro_fast", "repro_smol",
+@pytest.mark.parametrize("preset", ["repro_mini", "repro_mini_linear", "repro_mini_no_filter", "repro_mini_online", "repro_fast", "repro_smol",
                                     "repro_smol_fast", "repro_smol_linear", "repro_smol_no_filter"])
 def test_every_repro_preset_trains_on_the_protocol_it_evaluates(preset, tmp_path):
     """A preset whose data and eval protocols disagree stops `embrl repro` before anything trains."""
@@ -239,6 +239,42 @@ def test_reuse_keeps_an_rft_that_ended_when_its_data_ran_out(tmp_path):
     assert _finished_rft(root, 30, 41) is None
     at_max = save(30, 35)
     assert _finished_rft(root, 30, 40) == at_max
+
+
+def test_online_stage_reuse_and_budget_follow_the_generated_tokens(tmp_path):
+    """SFT->RFT online's budget is what the offline checkpoint counted; a checkpoint from before the count is refused
+    by name; an online run whose generation reached the budget is finished (kept by repro.reuse), one below it is not.
+    The stage's config is the offline one with reward.mode=online on the same trajectories, then the overrides."""
+    from embrl import checkpoint as ckpt
+    from embrl.config import ConfigError, load_config
+    from launch.repro import _finished_rft, _generated_tokens, _online_cfg
+
+    root = str(tmp_path / "checkpoints")
+
+    def save(step, counters):
+        tmp = ckpt.tmp_dir(root, step)
+        with open(os.path.join(tmp, "driver_state.json"), "w") as f:
+            json.dump({"step": step, "feeder": {"episode": 1, "pos": 0}, "counters": counters}, f)
+        return ckpt.finalize(tmp, root, step, {"step": step})
+
+    old = save(3, {"samples_generated": 64})
+    with pytest.raises(ConfigError, match="predates the generated-token count.*delete that seed's rft/"):
+        _generated_tokens(old)
+    below = save(4, {"tokens_generated": 9_999})
+    assert _generated_tokens(below) == 9_999 and _finished_rft(root, 30, 40, 10_000) is None
+    spent = save(5, {"tokens_generated": 10_250})
+    assert _finished_rft(root, 30, 40, 10_000) == spent and _finished_rft(root, 30, 40) is None
+    cfg = load_config(os.path.join(os.path.dirname(CONFIG), "repro_mini_online.yaml"), ["eval.protocol=embrl_v0", "data.protocol=embrl_v0"])
+    o = _online_cfg(cfg, cfg, "data/alfred/alfred_subset_train.jsonl", str(tmp_path / "seed0"), 10_000)
+    assert (o.reward.mode, o.online.src, o.online.protocol, o.rft.max_generated_tokens) == ("online", "data/alfred/alfred_subset_train.jsonl", "embrl_v0", 10_000)
+    assert (o.reward.progress_weight, o.reward.turn_format_weight, o.filter.enabled, o.data.overlong) == (1.0, 1.0, False, "truncate")
+    assert o.logging.output_dir == str(tmp_path / "seed0" / "rft_online") and cfg.reward.mode == "offline"
+    for bad, match in ((["repro.online_overrides=[reward.nope=1]"], "unknown config key 'reward.nope' \\(repro.online_overrides\\)"),
+                       (["repro.online_overrides=[reward.progress_weight=3]"], "'reward.progress_weight' is 3.0"),
+                       (["repro.models=[sft,sft_rft_onlin]"], "'repro.models' must be a non-empty list of .*sft_rft_online")):
+        with pytest.raises(ConfigError, match=match):
+            c = load_config(CONFIG, bad)
+            _online_cfg(c, c, c.data.src, str(tmp_path), None)
 
 
 def test_a_sigterm_in_the_rft_stage_stops_the_repro(monkeypatch):
