@@ -437,7 +437,8 @@ class RFTDriver:
                 f"'filter.lower'/'filter.upper' (now {cfg.filter.lower}/{cfg.filter.upper}), change 'filter.metric', "
                 f"start from a better policy (SFT), or set filter.enabled=false", step=self.step + 1,
                 generated_tokens=self.counters["tokens_generated"])
-        if cfg.rft.async_rollout and self.step + 1 < self.total_steps:  # also when stopping: the checkpoint keeps it
+        # also when stopping: the checkpoint keeps it; not past a spent generation budget
+        if cfg.rft.async_rollout and self.step + 1 < self.total_steps and not self.budget_spent():
             self._start_prefetch()
         samples = [s for g in groups for s in g.samples]
         if self._sleep_engines():  # generation is over until the update: the colocated learner takes the memory

@@ -93,8 +93,9 @@ class OnlineRollout:
                 continue
             stats, group = out["stats"], out["group"]
             self.acc.update({k: stats[k] for k in STAT_KEYS})
-            if group is None:
+            if group is None:  # its turns never reach the reward worker, which counts everyone else's tokens
                 d.counters["groups_dropped_overlong"] += 1
+                d.counters["tokens_generated"] += stats["generated_tokens"]
                 continue
             self.generated += [s.episode for s in group.samples]
             d.counters["groups_generated"] += 1

@@ -625,6 +625,27 @@ def _merge_one(cfg: DictConfig, layer: DictConfig, where: str) -> DictConfig:
 
 
 REPRO_MODELS = ("base", "sft", "sft_sft", "sft_rft", "sft_rft_online")
+# what the repro sets for its online stage: an override of these would change what is compared (or where it is written)
+_ONLINE_OWNED = ("reward.mode", "rft.max_generated_tokens", "online.src", "online.protocol", "model.", "logging.output_dir", "checkpoint.",
+                 "data.src", "data.protocol", "data.prompt_dir", "data.n_shot", "repro.")
+
+
+def _check_online_overrides(cfg: "EmbrlConfig") -> None:
+    R = cfg.repro
+    if "sft_rft_online" not in R.models:
+        if R.online_overrides:
+            raise ConfigError("'repro.online_overrides' applies to the sft_rft_online stage, which 'repro.models' does not run "
+                              f"({list(R.models)}): add sft_rft_online or drop the overrides")
+        return
+    if R.rft_action_space != "eb_alfred":
+        raise ConfigError("sft_rft_online plays EB-ALFRED episodes in the evaluation's vocabulary: set 'repro.rft_action_space'=eb_alfred "
+                          f"(got {R.rft_action_space}) so that the offline SFT->RFT beside it is comparable")
+    layer = _parse_overrides(list(R.online_overrides))
+    _check_keys(layer, OmegaConf.structured(EmbrlConfig), "repro.online_overrides")
+    for key in (k.split("=", 1)[0].strip() for k in R.online_overrides):
+        if any(key == o or (o.endswith(".") and key.startswith(o)) for o in _ONLINE_OWNED):
+            raise ConfigError(f"'repro.online_overrides' may not set '{key}': the repro sets it for the online stage (the same SFT "
+                              "model, trajectories, protocol and budget as the offline stage, its own output directory)")
 
 
 def with_overrides(cfg: EmbrlConfig, overrides: List[str], where: str) -> EmbrlConfig:
@@ -845,6 +866,7 @@ def validate(cfg: EmbrlConfig) -> None:
     if cfg.repro.warmup_epochs < 0:
         raise ConfigError(f"'repro.warmup_epochs' must be >= 0 (got {cfg.repro.warmup_epochs}; 0 = no warm-up)")
     _check_repro_habitat(cfg)
+    _check_online_overrides(cfg)
     if r.init_kl_coef < 0:
         raise ConfigError(f"'rft.init_kl_coef' must be >= 0 (got {r.init_kl_coef})")
     if ro.temperature < 0 or not 0 < ro.top_p <= 1:

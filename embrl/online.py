@@ -98,14 +98,6 @@ def feedback_text(new_steps: Sequence[Dict[str, Any]], first_index: int) -> str:
     return "\n".join(lines)
 
 
-def _eb_first_prompt(files: Any, n_shot: int) -> Callable[[EpisodeState], str]:
-    from embrl.evaluation.eb_prompts import eb_prompt
-
-    def build(st: EpisodeState) -> str:
-        return eb_prompt(files.system_prompt, st.env.action_space.actions, files.examples, st.episode.instruction, st.history, False, n_shot)
-    return build
-
-
 class EpisodeRunner:
     """Plays groups of built episodes (EB-ALFRED or EB-Habitat; every env is a fresh copy of the episode's scene).
     `proc` is the policy's processor or tokenizer; `template` and `examples` make the domain's prompt."""
@@ -121,7 +113,11 @@ class EpisodeRunner:
         self.template, self.examples = template, list(examples)
         # (EmbodiedBench's prompt files, n_shot): the first prompt is EmbodiedBench's, character for character the SFT
         # rows' (data.prompt_dir); None: embrl's template
-        self.prompt_fn = _eb_first_prompt(*eb_prompt) if eb_prompt is not None else None
+        self.prompt_fn = None
+        if eb_prompt is not None:  # `embrl eval`'s own builder: a "train" episode takes the files' examples, as SFT rows do
+            from embrl.evaluation.runner import _eb_prompt_fn
+
+            self.prompt_fn = _eb_prompt_fn(*eb_prompt)
         self.prompt_actions = prompt_actions  # data.prompt_actions of embrl's template (scene: the scene's own actions)
 
     def episode(self, uid: str):

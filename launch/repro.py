@@ -95,11 +95,32 @@ def _finished_rft(root: str, max_steps: int, num_episodes: int, token_budget=Non
 def _generated_tokens(ckpt_path: str) -> int:
     """The tokens an RFT run generated up to this checkpoint (every sample, kept or filtered out)."""
     with open(os.path.join(ckpt_path, "driver_state.json")) as f:
-        counters = json.load(f)["counters"]
-    if "tokens_generated" not in counters:
+        st = json.load(f)
+    if "tokens_generated" not in st["counters"]:
         raise ConfigError(f"{ckpt_path}: this RFT checkpoint predates the generated-token count, so SFT->RFT online cannot be "
                           "given the same budget: delete that seed's rft/ directory and rerun with repro.reuse=true")
-    return int(counters["tokens_generated"])
+    # generated and scored before the checkpoint, counted when a next step takes them (rollout.stream, async_rollout)
+    later = list(st.get("stream_carry") or []) + list((st.get("prefetched") or {}).get("results") or [])
+    return int(st["counters"]["tokens_generated"]) + sum(int(r.get("generated_tokens", 0)) for r in later)
+
+
+def _rft_cfg(cfg: EmbrlConfig, sft: str, extra_src: str, data: str, sd: str, seed: int) -> EmbrlConfig:
+    space = cfg.repro.rft_action_space
+    return _with(cfg, model__path=sft, model__build_tiny_if_missing=False, data__src=extra_src,
+                 data__dataset_dir=os.path.join(data, f"rft_{space}"), data__action_space=space,
+                 data__prompt_template="rft" if space == "rft225" else "eb_alfred", logging__output_dir=os.path.join(sd, "rft"),
+                 rft__seed=seed, rollout__seed=1234 + seed, learner__seed=seed, checkpoint__save_dir=os.path.join(sd, "rft", "checkpoints"))
+
+
+def _check_online_stage(cfg: EmbrlConfig, root: str) -> None:
+    """Before anything trains: the online stage's config as each seed will build it, and (repro.reuse) that every kept
+    offline SFT->RFT checkpoint counted its generated tokens, the online budget."""
+    for seed in cfg.repro.seeds:
+        sd = os.path.join(root, f"seed{seed}")
+        _online_cfg(_rft_cfg(cfg, cfg.model.path, cfg.data.src, os.path.join(root, "data"), sd, seed), cfg, cfg.data.src, sd, None)
+        done = _finished_rft(os.path.join(sd, "rft", "checkpoints"), cfg.rft.max_steps, cfg.rft.num_episodes) if cfg.repro.reuse else None
+        if done and "sft_rft" in cfg.repro.models:
+            _generated_tokens(done)
 
 
 def _online_cfg(rft_cfg: EmbrlConfig, cfg: EmbrlConfig, extra_src: str, sd: str, budget) -> EmbrlConfig:
@@ -198,7 +219,7 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
         load_habitat_tasks(R.habitat_src, [], n_habitat, cfg.eval.habitat_seed)
     pretrained_base(cfg)  # before anything trains
     if "sft_rft_online" in R.models:  # the online stage's config (its overrides, online keys) too
-        _online_cfg(cfg, cfg, cfg.data.src, R.out_dir, None)
+        _check_online_stage(cfg, R.out_dir)
     root = R.out_dir
     t0 = time.time()
     data = os.path.join(root, "data")
@@ -240,11 +261,7 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
                                     sft__seed=seed, sft__warmup_ratio=0.0), progress=False)["model"]
         timings["sft_sft"] = timings.get("sft_sft", 0) + time.time() - t
         t = time.time()
-        space = R.rft_action_space
-        rft_cfg = _with(cfg, model__path=sft, model__build_tiny_if_missing=False, data__src=srcs["extra"],
-                        data__dataset_dir=os.path.join(data, f"rft_{space}"), data__action_space=space,
-                        data__prompt_template="rft" if space == "rft225" else "eb_alfred", logging__output_dir=os.path.join(sd, "rft"),
-                        rft__seed=seed, rollout__seed=1234 + seed, learner__seed=seed, checkpoint__save_dir=os.path.join(sd, "rft", "checkpoints"))
+        rft_cfg = _rft_cfg(cfg, sft, srcs["extra"], data, sd, seed)
         done = _finished_rft(os.path.join(sd, "rft", "checkpoints"), cfg.rft.max_steps, cfg.rft.num_episodes) if R.reuse else None
         rft = None
         if "sft_rft" in R.models:
@@ -381,10 +398,10 @@ def _detail(table) -> list:
 def _online_lines(online) -> list:
     if not online:
         return []
-    per = ", ".join(f"seed {s} {v['generated_tokens']:,}" + (f" (budget {v['token_budget']:,})" if v["token_budget"] is not None else "")
+    per = ", ".join(f"seed {s} {v['generated_tokens']:,}" + (f" (budget {v['token_budget']:,}: the seed's offline SFT->RFT generation)"
+                                                             if v["token_budget"] is not None else " (no budget: rft.max_steps)")
                     for s, v in online["per_seed"].items())
-    lines = [f"SFT->RFT online (reward.mode=online; overrides: {' '.join(online['overrides']) or 'none'}): generated tokens "
-             f"{per or '-'}; budget = the seed's offline SFT->RFT generation"]
+    lines = [f"SFT->RFT online (reward.mode=online; overrides: {' '.join(online['overrides']) or 'none'}): generated tokens {per or '-'}"]
     if online["starved"]:
         lines.append("SFT->RFT online starved in " + ", ".join(f"seed {s} at step {v['step']}" for s, v in online["starved"].items()))
     return lines

@@ -159,7 +159,7 @@ def test_online_rft_beside_offline_at_the_same_generated_tokens(tmp_path):
     spent = [r["rollout/generated_tokens"] for r in steps]
     # cumulative, stopped at the first step that reached the budget (or at rft.max_steps)
     assert spent == sorted(spent) and spent[-1] == res["online"]["per_seed"]["0"]["generated_tokens"]
-    assert all(x < budget for x in spent[:-1]) and (spent[-1] >= budget or len(spent) == 4)
+    assert len(spent) < 4 and spent[-1] >= budget and all(x < budget for x in spent[:-1])
     assert all("online/success_rate_original" in r for r in steps) and all(r["filter/pass_rate"] == 1.0 for r in steps)  # filter.enabled=false
     assert (out / "seed0" / "eval" / "sft_rft_online" / "summary.json").is_file()
     md = (out / "results.md").read_text()

@@ -41,6 +41,16 @@ def test_async_overlaps_generation_with_training_and_keeps_exact_accounting(ray_
     assert all(h["buffer/staleness_max"] <= 1 for h in s["history"])
 
 
+def test_async_generates_nothing_past_a_spent_generation_budget(ray_cluster, shared_models, tmp_path):
+    """rft.max_generated_tokens in async mode: the round that spends the budget trains, and no next round is prefetched
+    (it would be generation the count never sees)."""
+    s = _run(mock_cfg(tmp_path, shared_models, *ASYNC, "rft.max_generated_tokens=1"), keep_buffer=True)
+    assert s["steps"] == 1 and s["budget_spent"]
+    assert len([t for t in s["timeline"] if t["phase"] == "generate"]) == 1
+    assert s["counters"]["tokens_generated"] == s["history"][-1]["rollout/generated_tokens"] > 0
+    _accounting(s)
+
+
 def test_staleness_bound_drops_leftover_groups(ray_cluster, shared_models, tmp_path):
     # a wide-open filter and rounds larger than the training batch leave groups behind; one policy version later
     # they are too old for max_staleness=1 and must be dropped, counted, never trained

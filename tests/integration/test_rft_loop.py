@@ -107,6 +107,8 @@ def test_resume_reproduces_the_uninterrupted_run(ray_cluster, shared_models, tmp
         for k in keys:
             assert (k in x) == (k in y) and x.get(k, 0.0) == pytest.approx(y.get(k, 0.0), rel=1e-6, abs=1e-9), k
     assert full["after"] == resumed["after"]  # bit-identical weights at the end
+    # the generated-token count survives the checkpoint: what the resumed run adds brings it to the uninterrupted total
+    assert resumed["counters"]["tokens_generated"] == full["counters"]["tokens_generated"] > first["counters"]["tokens_generated"] > 0
 
 
 def test_checkpoint_is_atomic_and_loads_with_transformers(ray_cluster, shared_models, tmp_path):

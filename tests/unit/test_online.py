@@ -177,6 +177,20 @@ def test_online_first_prompt_is_the_sft_rows_under_embodiedbench_prompt_files(to
     assert plain._prompt_ids(_state(plain, rows[0]["id"])) != firsts[0]  # embrl's template is other text
     with pytest.raises(ConfigError, match="'online.protocol'=embodiedbench"):
         load_config(None, over + ["online.protocol=embrl_v0"])
+    # embrl's template with data.prompt_actions=scene (the CPU prompt): the scene's own actions, as in the SFT rows
+    v0 = load_config(None, ["reward.mode=online", f"data.src={SUBSET_TRAIN}", "online.max_tasks=3", "online.protocol=embrl_v0",
+                            "data.prompt_actions=scene", "data.render_observations=false"])
+    rows, tasks = online_rows(v0)
+    sft = {r["task_id"]: r["messages"][0]["content"] for r in build_sft_rows(SUBSET_TRAIN, str(tmp_path / "sft_v0"), v0, progress=False)[0]
+           if "replan_from" not in r}
+    runner = EpisodeRunner(tok, tasks["episodes"], Limits(protocol="embrl_v0", prompt_max_len=20000), tasks["template"], tasks["examples"],
+                           tasks["eb_prompt"], tasks["prompt_actions"])
+    full = EpisodeRunner(tok, tasks["episodes"], Limits(protocol="embrl_v0", prompt_max_len=20000))
+    for row in rows:
+        st = _state(runner, row["id"])
+        want = tok(chat_text(tok, json.loads(json.dumps(user_message(sft[row["id"]], None))), vl=False), add_special_tokens=False)["input_ids"]
+        got = runner._prompt_ids(st)
+        assert got == want and len(got) < len(full._prompt_ids(_state(full, row["id"])))  # fewer actions than the full list
 
 
 def _runner(tok, **limits):
@@ -244,7 +258,8 @@ def _state(runner, uid):
     from embrl.evaluation.protocol import EpisodeState
 
     ep = runner.episode(uid)
-    return EpisodeState("k", "train", ep, ep.make_env(render=False), None, with_image=False, protocol="embodiedbench")
+    return EpisodeState("k", "train", ep, ep.make_env(render=False), None, with_image=False, protocol=runner.limits.protocol,
+                        prompt_fn=runner.prompt_fn, prompt_actions=runner.prompt_actions)
 
 
 def test_online_trajectories_survive_the_checkpointed_buffer_and_the_feeder_resumes():

@@ -3,10 +3,13 @@ pooled "all" row included)."""
 
 import json
 import os
+import subprocess
+import sys
 
 import pytest
 
 from launch.repro import aggregate, markdown
+from tests.conftest import ROOT
 
 CONFIG = os.path.join(os.path.dirname(__file__), "..", "..", "configs", "repro_mini.yaml")
 
@@ -269,12 +272,41 @@ def test_online_stage_reuse_and_budget_follow_the_generated_tokens(tmp_path):
     assert (o.reward.mode, o.online.src, o.online.protocol, o.rft.max_generated_tokens) == ("online", "data/alfred/alfred_subset_train.jsonl", "embrl_v0", 10_000)
     assert (o.reward.progress_weight, o.reward.turn_format_weight, o.filter.enabled, o.data.overlong) == (1.0, 1.0, False, "truncate")
     assert o.logging.output_dir == str(tmp_path / "seed0" / "rft_online") and cfg.reward.mode == "offline"
+    online = os.path.join(os.path.dirname(CONFIG), "repro_mini_online.yaml")
     for bad, match in ((["repro.online_overrides=[reward.nope=1]"], "unknown config key 'reward.nope' \\(repro.online_overrides\\)"),
                        (["repro.online_overrides=[reward.progress_weight=3]"], "'reward.progress_weight' is 3.0"),
+                       (["repro.online_overrides=[reward.mode=offline]"], "may not set 'reward.mode'"),
+                       (["repro.online_overrides=[checkpoint.save_dir=/x]"], "may not set 'checkpoint.save_dir'"),
+                       (["repro.models=[sft,sft_rft]"], "'repro.online_overrides' applies to the sft_rft_online stage"),
+                       (["repro.rft_action_space=rft225"], "'repro.rft_action_space'=eb_alfred"),
                        (["repro.models=[sft,sft_rft_onlin]"], "'repro.models' must be a non-empty list of .*sft_rft_online")):
         with pytest.raises(ConfigError, match=match):
-            c = load_config(CONFIG, bad)
+            c = load_config(online, bad)
             _online_cfg(c, c, c.data.src, str(tmp_path), None)
+    # from the command line: exit 2 before anything is written
+    out = tmp_path / "never"
+    p = subprocess.run([sys.executable, "-m", "launch.cli", "repro", "mini", "--config", online, f"repro.out_dir={out}",
+                        "repro.online_overrides=[rft.max_generated_tokens=5]"], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert p.returncode == 2 and "may not set 'rft.max_generated_tokens'" in p.stderr and not out.exists()
+
+
+def test_a_kept_offline_checkpoint_without_the_token_count_stops_the_online_repro_before_training(tmp_path):
+    """repro.reuse on a repro-mini directory from before the count: refused up front, naming the checkpoint."""
+    from embrl import checkpoint as ckpt
+    from embrl.config import ConfigError, load_config
+    from launch.repro import _check_online_stage
+
+    root = tmp_path / "repro"
+    tmp = ckpt.tmp_dir(str(root / "seed1" / "rft" / "checkpoints"), 30)
+    with open(os.path.join(tmp, "driver_state.json"), "w") as f:
+        json.dump({"step": 30, "feeder": {"episode": 3}, "counters": {"samples_generated": 10}}, f)
+    ckpt.finalize(tmp, str(root / "seed1" / "rft" / "checkpoints"), 30, {"step": 30})
+    cfg = load_config(os.path.join(os.path.dirname(CONFIG), "repro_mini_online.yaml"),
+                      ["eval.protocol=embrl_v0", "data.protocol=embrl_v0", f"repro.out_dir={root}", "repro.reuse=true"])
+    with pytest.raises(ConfigError, match="seed1/rft/checkpoints/step_000030: this RFT checkpoint predates the generated-token count"):
+        _check_online_stage(cfg, str(root))
+    _check_online_stage(load_config(os.path.join(os.path.dirname(CONFIG), "repro_mini_online.yaml"),
+                                    ["eval.protocol=embrl_v0", "data.protocol=embrl_v0", f"repro.out_dir={root}"]), str(root))  # no reuse: retrained
 
 
 def test_a_sigterm_in_the_rft_stage_stops_the_repro(monkeypatch):
