@@ -78,6 +78,7 @@ repro-mini: setup
 
 # repro-mini plus SFT->RFT online (reward.mode=online) at each seed's offline generation cost (configs/repro_mini_online.yaml);
 # `ARGS='repro.out_dir=DIR repro.reuse=true'` on a copy of a repro-mini directory reuses its base/SFT/SFT->SFT stages
+# (delete its seed*/rft and seed*/eval*/sft_rft first if it predates the generated-token count: the repro says so)
 repro-online: setup
 	$(BIN)/embrl repro mini --config configs/repro_mini_online.yaml $(REPRO_EVAL) $(REPRO_HAB) $(ARGS)
 
