@@ -640,23 +640,32 @@ def _check_online_overrides(cfg: "EmbrlConfig") -> None:
     if R.rft_action_space != "eb_alfred":
         raise ConfigError("sft_rft_online plays EB-ALFRED episodes in the evaluation's vocabulary: set 'repro.rft_action_space'=eb_alfred "
                           f"(got {R.rft_action_space}) so that the offline SFT->RFT beside it is comparable")
-    layer = _parse_overrides(list(R.online_overrides))
-    _check_keys(layer, OmegaConf.structured(EmbrlConfig), "repro.online_overrides")
+    _check_keys(_parse_overrides(list(R.online_overrides)), OmegaConf.structured(EmbrlConfig), "repro.online_overrides")
     for key in (k.split("=", 1)[0].strip() for k in R.online_overrides):
         if any(key == o or (o.endswith(".") and key.startswith(o)) for o in _ONLINE_OWNED):
             raise ConfigError(f"'repro.online_overrides' may not set '{key}': the repro sets it for the online stage (the same SFT "
                               "model, trajectories, protocol and budget as the offline stage, its own output directory)")
 
 
-def with_overrides(cfg: EmbrlConfig, overrides: List[str], where: str) -> EmbrlConfig:
-    """cfg with dotted `key=value` overrides applied (named `where` in errors), validated again."""
+def _overlay(cfg: DictConfig, overrides: List[str], where: str) -> DictConfig:
     layer = _parse_overrides(list(overrides))
-    schema = OmegaConf.structured(EmbrlConfig)
-    _check_keys(layer, schema, where)
-    merged = _merge_one(OmegaConf.merge(schema, OmegaConf.structured(cfg)), layer, where)
-    obj = OmegaConf.to_object(merged)
+    _check_keys(layer, OmegaConf.structured(EmbrlConfig), where)
+    return _merge_one(cfg, layer, where)
+
+
+def _validated(cfg: DictConfig) -> EmbrlConfig:
+    try:
+        obj = OmegaConf.to_object(cfg)
+    except OmegaConfBaseException as e:  # e.g. an interpolation ${...} that names no key
+        key = getattr(e, "full_key", None) or "?"
+        raise ConfigError(f"bad value for config key '{key}': {str(e).splitlines()[0]}") from e
     validate(obj)
     return obj
+
+
+def with_overrides(cfg: EmbrlConfig, overrides: List[str], where: str) -> EmbrlConfig:
+    """cfg with dotted `key=value` overrides applied (named `where` in errors), validated again."""
+    return _validated(_overlay(OmegaConf.structured(cfg), overrides, where))
 
 
 def load_config(path: Optional[str] = None, overrides: Optional[List[str]] = None) -> EmbrlConfig:
@@ -668,16 +677,8 @@ def load_config(path: Optional[str] = None, overrides: Optional[List[str]] = Non
         _check_keys(layer, schema, path)
         cfg = _merge_one(cfg, layer, path)
     if overrides:
-        layer = _parse_overrides(overrides)
-        _check_keys(layer, schema, "command line")
-        cfg = _merge_one(cfg, layer, "command line")
-    try:
-        obj = OmegaConf.to_object(cfg)
-    except OmegaConfBaseException as e:  # e.g. an interpolation ${...} that names no key
-        key = getattr(e, "full_key", None) or "?"
-        raise ConfigError(f"bad value for config key '{key}': {str(e).splitlines()[0]}") from e
-    validate(obj)
-    return obj
+        cfg = _overlay(cfg, overrides, "command line")
+    return _validated(cfg)
 
 
 def to_yaml(cfg: EmbrlConfig) -> str:

@@ -145,6 +145,24 @@ def _train_rft(rft_cfg: EmbrlConfig, seed: int) -> str:
     return res["checkpoint"]
 
 
+def _rft_stage(rcfg: EmbrlConfig, seed: int, done, starved: Dict[int, Any], what: str, label: str, logs: list, labels: list):
+    """An RFT stage's model (a kept checkpoint's, or trained now), or None when its filter starved: one seed's policy
+    giving the filter nothing is a result of the comparison, not a reason to lose the others. Its log joins the
+    curves when it trained at least one step."""
+    from actors.driver import FilterStarvation
+
+    path = None
+    try:
+        path = os.path.join(done or _train_rft(rcfg, seed), "model")
+    except FilterStarvation as e:
+        starved[seed] = {"step": e.step, "error": str(e), "generated_tokens": e.generated_tokens}
+        print(f"repro: seed {seed}: {what} starved at step {e.step}, so this seed has no {what} model: {e}", flush=True)
+    if path is not None or starved[seed]["step"] > 1:
+        logs.append(rcfg.logging.output_dir)
+        labels.append(label + (" (starved)" if path is None else ""))
+    return path
+
+
 def _saved_model(path: str) -> bool:
     return os.path.isfile(os.path.join(path, "config.json"))
 
@@ -201,7 +219,6 @@ def _base_and_sft(cfg: EmbrlConfig, R: Any, data: str, sd: str, seed: int):
 
 
 def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
-    from actors.driver import FilterStarvation
     from embrl.data.sft_expert import build_sft_expert
     from embrl.plot import plot
     from embrl.sft import run_sft
@@ -265,15 +282,7 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
         done = _finished_rft(os.path.join(sd, "rft", "checkpoints"), cfg.rft.max_steps, cfg.rft.num_episodes) if R.reuse else None
         rft = None
         if "sft_rft" in R.models:
-            try:
-                rft = os.path.join(done or _train_rft(rft_cfg, seed), "model")
-            except FilterStarvation as e:
-                # one seed's policy giving the filter nothing is a result of the comparison, not a reason to lose the others
-                starved[seed] = {"step": e.step, "error": str(e), "generated_tokens": e.generated_tokens}
-                print(f"repro: seed {seed}: SFT->RFT starved at step {e.step}, so this seed has no SFT->RFT model: {e}", flush=True)
-        if rft is not None or (seed in starved and starved[seed]["step"] > 1):
-            rft_logs.append(os.path.join(sd, "rft"))
-            rft_labels.append(f"seed {seed}" + (" (starved)" if rft is None else ""))
+            rft = _rft_stage(rft_cfg, seed, done, starved, "SFT->RFT", f"seed {seed}", rft_logs, rft_labels)
         timings["rft"] = timings.get("rft", 0) + time.time() - t
         t = time.time()
         rft_online = None
@@ -285,15 +294,9 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
                 budget = starved[seed]["generated_tokens"] if seed in starved else None
             ocfg = _online_cfg(rft_cfg, cfg, srcs["extra"], sd, budget)
             done = _finished_rft(ocfg.checkpoint.save_dir, ocfg.rft.max_steps, ocfg.rft.num_episodes, budget) if R.reuse else None
-            try:
-                rft_online = os.path.join(done or _train_rft(ocfg, seed), "model")
+            rft_online = _rft_stage(ocfg, seed, done, starved_online, "SFT->RFT online", f"seed {seed} online", rft_logs, rft_labels)
+            if rft_online is not None:
                 online[seed] = {"token_budget": budget, "generated_tokens": _generated_tokens(os.path.dirname(rft_online))}
-            except FilterStarvation as e:
-                starved_online[seed] = {"step": e.step, "error": str(e), "generated_tokens": e.generated_tokens}
-                print(f"repro: seed {seed}: SFT->RFT online starved at step {e.step}, so this seed has no online model: {e}", flush=True)
-            if rft_online is not None or (seed in starved_online and starved_online[seed]["step"] > 1):
-                rft_logs.append(os.path.join(sd, "rft_online"))
-                rft_labels.append(f"seed {seed} online" + (" (starved)" if rft_online is None else ""))
         timings["rft_online"] = timings.get("rft_online", 0) + time.time() - t
         for name, path in (("base", base), ("sft", sft), ("sft_sft", sft_sft), ("sft_rft", rft), ("sft_rft_online", rft_online)):
             if path is None or name not in R.models:
