@@ -446,11 +446,15 @@ class RFTDriver:
         t = time.time()
         mb = cfg.rollout.micro_rollout_batch_size
         ref_ref = self.reference.logprobs.remote(samples, mb) if self.reference is not None else None
-        old = self.learner.logprobs(samples, cfg.rft.micro_train_batch_size)
+        # auto: one epoch takes the old log-probs from its own training forward (the time/logprobs phase is then the
+        # reference model's alone)
+        old = None if self.old_from_train() else self.learner.logprobs(samples, cfg.rft.micro_train_batch_size)
         ref = ray.get(ref_ref) if ref_ref is not None else None
         logprob_s = time.time() - t
         t = time.time()
         train_stats = self.learner.train_round(samples, old, ref, cfg.rft.micro_train_batch_size)
+        if old is None:
+            old = train_stats.pop("old_logps")
         train_s = time.time() - t
         self.timeline.append({"phase": "train", "version": self.version, "start": t, "end": t + train_s})
         wait_s = self._finish_prefetch()
@@ -472,6 +476,9 @@ class RFTDriver:
             m.update(self.online.metrics(samples))
         m.update(getattr(self, "_sync_check", {}))
         return m
+
+    def old_from_train(self) -> bool:
+        return self.cfg.rft.old_logprobs == "auto" and self.cfg.rft.max_epochs == 1
 
     def _count(self, results: List[Dict[str, Any]]) -> None:
         self.counters["groups_scored"] += sum(r["groups"] for r in results)

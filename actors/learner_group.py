@@ -220,17 +220,30 @@ class LearnerGroup:
                 out[i] = lp
         return out  # type: ignore[return-value]
 
-    def train_round(self, samples: List[Sample], old: List[List[float]], ref: Optional[List[List[float]]],
-                    micro_batch_size: int) -> Dict[str, float]:
+    def train_round(self, samples: List[Sample], old: Optional[List[List[float]]], ref: Optional[List[List[float]]],
+                    micro_batch_size: int) -> Dict[str, Any]:
+        """`old` None: the ranks take the old log-probs from their training forward (one epoch) and the result carries
+        them, in the samples' order, under "old_logps"."""
         from embrl.learner.stats import combine_ranks
 
         shards = self.shard(samples)
         lent = [r >= len(samples) for r in range(self.world_size)]
         n_mb = self._num_micro(shards, micro_batch_size)
         num_tokens = sum(trained_tokens(s) for s in samples)  # token-mean's global denominator
-        refs = [rank.train_round.remote([samples[i] for i in idx], [old[i] for i in idx], [ref[i] for i in idx] if ref is not None else None,
+        refs = [rank.train_round.remote([samples[i] for i in idx], [old[i] for i in idx] if old is not None else None,
+                                        [ref[i] for i in idx] if ref is not None else None,
                                         len(samples), num_tokens, n_mb, lent[r]) for r, (rank, idx) in enumerate(zip(self.ranks, shards))]
-        return combine_ranks(self._get(refs))
+        results = self._get(refs)
+        own = [r.pop("old_logps", None) for r in results]
+        out: Dict[str, Any] = combine_ranks(results)
+        if old is None:
+            got: List[Optional[List[float]]] = [None] * len(samples)
+            for r, (idx, lps) in enumerate(zip(shards, own)):
+                if not lent[r]:
+                    for i, lp in zip(idx, lps):
+                        got[i] = lp
+            out["old_logps"] = got
+        return out
 
 
 @ray.remote

@@ -201,6 +201,10 @@ class RFTConfig:
     max_staleness: int = 1  # groups more than this many policy versions behind the learner are dropped, not trained
     importance_correction: str = "none"  # none | tis: tokens weighted by min(pi_learner_old / pi_engine, tis_cap)
     tis_cap: float = 2.0
+    # auto: with one epoch per round the old log-probs are the training forward's own, detached (every micro-batch
+    # runs before the optimizer step, so it is the same policy; a forward per sample saved); pass: a separate
+    # forward before training, as with several epochs, where it is needed
+    old_logprobs: str = "auto"  # auto | pass
     seed: int = 42
 
 
@@ -535,6 +539,7 @@ _CHOICES = {
     "rft.kl_estimator": ("k1", "k2", "k3"),
     "rft.loss_agg": ("seq-mean-token-mean", "token-mean"),
     "rft.importance_correction": ("none", "tis"),
+    "rft.old_logprobs": ("auto", "pass"),
     "reward.accuracy_curve": ("progressive", "linear"),
     "reward.mode": ("offline", "online"),
     "online.protocol": ("embodiedbench", "embrl_v0"),

@@ -178,10 +178,14 @@ class PolicyLearner(LogProbModel):
         finally:
             self.model.train(was)
 
-    def train_round(self, samples: Sequence[Sample], old_logps: Sequence[Sequence[float]], ref_logps: Optional[Sequence[Sequence[float]]],
+    def train_round(self, samples: Sequence[Sample], old_logps: Optional[Sequence[Sequence[float]]], ref_logps: Optional[Sequence[Sequence[float]]],
                     num_seqs_global: int, num_tokens_global: int, num_micro_global: Optional[int] = None,
-                    weightless: bool = False) -> Dict[str, float]:
+                    weightless: bool = False) -> Dict[str, Any]:
         """One optimizer step per epoch over this rank's shard of the round (GRPO, eq. 11 with eq. 6's reward).
+
+        `old_logps` None (one epoch only): every micro-batch of the epoch runs before its optimizer step, so the
+        policy that scores it is the one a separate old-log-prob pass would have run; its detached log-probs are the
+        old ones (ratio 1, the same gradient) and come back per sample under "old_logps", one forward saved.
 
         Returns additive sums (embrl/learner/stats.py) so the group can combine ranks exactly. `num_micro_global`
         is the most micro-batches any rank has: under ZeRO-3 every forward gathers parameters collectively, so a
@@ -198,6 +202,12 @@ class PolicyLearner(LogProbModel):
             else:
                 idx.sort(key=lambda i: len(samples[i].prompt_ids) + len(samples[i].response_ids))
         grad_norm = 0.0
+        own: Optional[List[Optional[List[float]]]] = None
+        if old_logps is None:
+            if r.max_epochs != 1:
+                raise ValueError(f"old log-probs from the training forward need one epoch; 'rft.max_epochs'={r.max_epochs} needs the "
+                                 f"separate pass (rft.old_logprobs=pass)")
+            own = [None] * len(samples)
         for _ in range(r.max_epochs):
             mbs = list(micro_batches(idx, r.micro_train_batch_size))
             total = max(len(mbs), num_micro_global or 0)
@@ -209,7 +219,13 @@ class PolicyLearner(LogProbModel):
                 T = batch["input_ids"].shape[1]
                 logits = forward_logits(self._module(), batch, self.device, start, self.share_prefix)
                 logp = token_logprobs(logits, batch["input_ids"][:, start + 1:].to(self.device), self.temperature)
-                old = to_padded([old_logps[i] for i in mb_idx], mb, T, start).to(self.device)
+                if own is None:
+                    old = to_padded([old_logps[i] for i in mb_idx], mb, T, start).to(self.device)
+                else:
+                    old = logp.detach()
+                    if not pad:
+                        for i, lp in zip(mb_idx, response_logps(old.cpu(), batch, mb, start)):
+                            own[i] = lp
                 ref = to_padded([ref_logps[i] for i in mb_idx], mb, T, start).to(self.device) if ref_logps is not None else None
                 adv = torch.tensor([s.advantage for s in mb], dtype=torch.float32, device=self.device)
                 mask = batch["response_mask"][:, start:].to(self.device)
@@ -229,6 +245,8 @@ class PolicyLearner(LogProbModel):
         acc["grad_norm"] = grad_norm  # the last epoch's
         acc["actor_lr"] = self.scheduler.get_last_lr()[0] if hasattr(self.scheduler, "get_last_lr") else self.cfg.learner.learning_rate
         acc["train_seconds"] = time.time() - t0
+        if own is not None:
+            acc["old_logps"] = own
         self.step += 1
         return acc
 

@@ -7,9 +7,11 @@ from typing import Any, Dict, List
 
 import torch
 
+from embrl.models.attention import use_cpu_gqa_sdpa
 from embrl.models.processor import VLProcessor, chat_text, load_processor, tokenizer_of
 from embrl.models.tiny import load_model
 from embrl.rollout.receiver import SleepState, WeightReceiver
+from embrl.rollout.sampler import sample_requests
 from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams, sampling_seed, tensor_checksum
 
 
@@ -34,6 +36,8 @@ class HFBackend(WeightReceiver, SleepState):
         self.proc = load_processor(model_path, model_cfg)
         self.tok = tokenizer_of(self.proc)
         self.device = device
+        if not isinstance(self.proc, VLProcessor):
+            use_cpu_gqa_sdpa(self.model)  # the decode batches are left-padded: masked attention without copying K/V per head
         self.version = 0
         # sampling uses exactly the configured parameters: a checkpoint's generation_config (Qwen instruct ones carry a
         # repetition_penalty, top_k, ...) would otherwise shape a distribution the learner never models
@@ -57,8 +61,12 @@ class HFBackend(WeightReceiver, SleepState):
     @torch.no_grad()
     def generate(self, requests: List[PromptRequest], params: SamplingParams, engine_id: int) -> List[Group]:
         self._check_awake()
-        if params.temperature == 0 and not isinstance(self.proc, VLProcessor) and len(requests) > 1 and all(r.prompt_ids is None for r in requests):
+        text = not isinstance(self.proc, VLProcessor)
+        if params.temperature == 0 and text and len(requests) > 1 and all(r.prompt_ids is None for r in requests):
             return self._generate_greedy_batch(requests, params, engine_id)
+        if params.temperature > 0 and text and params.json_schema is None and requests:
+            return self._sample_batch(requests, params, engine_id)
+        # one request at a time: images (VL) and guided decoding (a logits processor keeps per-row parser state)
         groups = []
         for req in requests:
             if req.prompt_ids is not None:  # an online turn: its exact token context (text only)
@@ -104,6 +112,17 @@ class HFBackend(WeightReceiver, SleepState):
         lp = lp_rows[torch.arange(length), seq[:length]].tolist() if lp_rows is not None else []
         text = self.tok.decode(ids, skip_special_tokens=True)
         return Sample(req.key, req.uid, index, prompt_ids, ids, text, lp, self.version, engine_id, list(req.label), req.images, finish)
+
+    def _sample_batch(self, requests: List[PromptRequest], params: SamplingParams, engine_id: int) -> List[Group]:
+        """Every text request of the call in one decode loop (embrl/rollout/sampler.py), each drawing from its own seed."""
+        prompts = [list(r.prompt_ids) if r.prompt_ids is not None else prompt_inputs(self.proc, r.message)["input_ids"][0].tolist()
+                   for r in requests]
+        drawn = sample_requests(self.model, prompts, [r.n for r in requests], [sampling_seed(r) for r in requests], params.temperature,
+                                params.top_p, params.top_k, params.max_new_tokens, self.eos, self.tok.pad_token_id, self.share_prompt,
+                                self.device)
+        return [Group(r.key, r.uid, [Sample(r.key, r.uid, r.start + i, p, d.ids, self.tok.decode(d.ids, skip_special_tokens=True), d.logprobs,
+                                            self.version, engine_id, list(r.label), r.images, d.finish) for i, d in enumerate(ds)])
+                for r, p, ds in zip(requests, prompts, drawn)]
 
     def _generate_greedy_batch(self, requests: List[PromptRequest], params: SamplingParams, engine_id: int) -> List[Group]:
         """Greedy text prompts in one left-padded batch (evaluation: many episodes plan at once)."""

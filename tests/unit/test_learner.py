@@ -10,6 +10,7 @@ import torch
 from embrl.config import load_config
 from embrl.data.feeder import PromptFeeder
 from embrl.learner.policy import PolicyLearner
+from embrl.learner.stats import finalize
 from embrl.models.tiny import build_tiny_model
 from embrl.rollout.types import Sample
 from tests.conftest import SUBSET_TRAIN
@@ -63,6 +64,38 @@ def test_old_logprobs_are_the_learners_own_and_independent_of_batching(text_mode
     four = lr.logprobs(samples, 4)
     for x, y, s in zip(one, four, samples):
         assert len(x) == len(s.response_ids) and x == pytest.approx(y, abs=1e-5)
+
+
+@pytest.mark.parametrize("loss_agg", ["seq-mean-token-mean", "token-mean"])
+def test_old_logprobs_from_the_training_forward_give_the_separate_passs_update(text_model, loss_agg):
+    samples = _samples(12, 2)
+    for s in samples:
+        s.engine_logprobs = [-1.0] * len(s.response_ids)  # TIS reads the old log-probs too
+    results = []
+    for from_train in (False, True):
+        torch.manual_seed(0)
+        lr = PolicyLearner(text_model, _cfg(**{"rft.loss_agg": loss_agg, "rft.importance_correction": "tis"}))
+        lr.optimizer = torch.optim.SGD([p for p in lr.model.parameters() if p.requires_grad], lr=1.0)
+        passed = lr.logprobs(samples, 4)
+        stats = lr.train_round(samples, None if from_train else passed, None, len(samples), sum(len(s.response_ids) for s in samples))
+        results.append((passed, stats, {n: p.detach().clone() for n, p in lr.model.named_parameters()}))
+    (passed, a, wa), (_, b, wb) = results
+    assert "old_logps" not in a
+    got = b.pop("old_logps")  # in the samples' order, each response's tokens
+    a, b = finalize(a), finalize(b)
+    for x, y in zip(got, passed):
+        assert x == pytest.approx(y, abs=1e-5)
+    assert b["ratio_mean"] == 1.0 and b["clip_fraction"] == 0.0 and b["approx_kl"] == 0.0
+    assert a["policy_loss"] == pytest.approx(b["policy_loss"], abs=1e-6)
+    assert a["is_weight_mean"] == pytest.approx(b["is_weight_mean"], rel=1e-5)
+    assert a["grad_norm"] == pytest.approx(b["grad_norm"], rel=1e-5) and a["grad_norm"] > 0
+    assert all(torch.allclose(wa[k], wb[k], atol=1e-6) for k in wa)
+
+
+def test_old_logprobs_from_the_training_forward_refuse_several_epochs(text_model):
+    lr = PolicyLearner(text_model, _cfg(**{"rft.max_epochs": 2}))
+    with pytest.raises(ValueError, match="rft.max_epochs"):
+        lr.train_round(_samples(4), None, None, 4, 40)
 
 
 def test_feeder_skips_filtered_prompts_for_the_configured_episodes():
