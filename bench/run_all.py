@@ -283,6 +283,8 @@ def bench_eval_cache(shared: str) -> None:
     import torch
     from transformers import AutoModelForCausalLM
 
+    from embrl.models.attention import register as register_cpu_attention
+
     batch, plen, new = (4, 200, 8) if SMOKE else (60, 3000, 256)
     model = AutoModelForCausalLM.from_pretrained(f"{shared}/tiny-text", dtype=torch.float32, attn_implementation="sdpa").eval()
     g = torch.Generator().manual_seed(0)
@@ -294,8 +296,9 @@ def bench_eval_cache(shared: str) -> None:
     torch.set_num_threads(1)
     took, outs = {}, {}
     try:
-        for impl in ("dynamic", "static", "dynamic", "static"):  # alternating; the best of two each
-            kw = {"cache_implementation": "static", "disable_compile": True} if impl == "static" else {}
+        for impl in ("dynamic", "static", "static, grouped-head") * 2:  # alternating; the best of two each
+            kw = {"cache_implementation": "static", "disable_compile": True} if impl != "dynamic" else {}
+            model.set_attn_implementation(register_cpu_attention() if impl == "static, grouped-head" else "sdpa")
             t = time.perf_counter()
             with torch.no_grad():
                 outs[impl] = model.generate(input_ids=ids, attention_mask=att, do_sample=False, max_new_tokens=new, min_new_tokens=new,
@@ -303,11 +306,57 @@ def bench_eval_cache(shared: str) -> None:
             took[impl] = min(took.get(impl, float("inf")), time.perf_counter() - t)
     finally:
         torch.set_num_threads(threads)
-    same = bool(torch.equal(outs["dynamic"], outs["static"]))
+    same = bool(torch.equal(outs["dynamic"], outs["static"])) and bool(torch.equal(outs["static"], outs["static, grouped-head"]))
     note = f"{batch} prompts x {plen} tokens, {new} new; same tokens: {same}"
     row("eval_cache", "greedy batch, dynamic cache", batch * new / took["dynamic"], "tok/s", note)
-    row("eval_cache", "greedy batch, static cache (the hf engine)", batch * new / took["static"], "tok/s",
-        f"{took['dynamic'] / took['static']:.2f}x dynamic")
+    row("eval_cache", "greedy batch, static cache", batch * new / took["static"], "tok/s", f"{took['dynamic'] / took['static']:.2f}x dynamic")
+    row("eval_cache", "greedy batch, static + grouped-head (the hf engine)", batch * new / took["static, grouped-head"], "tok/s",
+        f"{took['dynamic'] / took['static, grouped-head']:.2f}x dynamic")
+
+
+def bench_engine(shared: str) -> None:
+    """The hf engine sampling one call's requests: one decode loop per request (the engine's former structure) against
+    one loop for all of them, with transformers' sdpa (K/V copied to every head under the padding mask) and with the
+    grouped-head CPU attention the engine now uses. The TRL short configuration's call (16 prompts x 8, ~110-token
+    prompts, 64 new) and the long one's (2 prompts x 4 of the ~3,000-token RFT prompts, 32 new), 2 threads."""
+    import torch
+    from datasets import load_from_disk
+
+    from bench.trl_compare import short_rows
+    from embrl.config import load_config
+    from embrl.rollout.hf import HFBackend
+    from embrl.rollout.types import PromptRequest, SamplingParams
+
+    base = load_from_disk(f"{shared}/rft-text/hf").to_list()[:16]
+    cases = {"short": (short_rows(base), 16 if not SMOKE else 2, 8 if not SMOKE else 2, 64 if not SMOKE else 8, 1),
+             "long": (base, 2, 4 if not SMOKE else 2, 32 if not SMOKE else 8, 8 if not SMOKE else 1)}
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    eng = HFBackend(f"{shared}/tiny-text", load_config(None, ["model.kind=qwen2"]).model)
+    try:
+        for name, (rows, prompts, n, new, calls) in cases.items():
+            params = SamplingParams(1.0, 1.0, -1, new)
+            batches = [[PromptRequest((c, i), f"u{c}-{i}", rows[(c * prompts + i) % len(rows)]["message"], [], n, 100 + c * prompts + i)
+                        for i in range(prompts)] for c in range(calls)]
+            took: Dict[str, float] = {}
+            for _ in range(2):  # alternated; the best of two each
+                for arm in ("per request", "one call, sdpa", "one call, grouped-head"):
+                    eng.model.set_attn_implementation("sdpa" if arm == "one call, sdpa" else "embrl_cpu_sdpa")
+                    t = time.perf_counter()
+                    for reqs in batches:
+                        if arm == "per request":
+                            for r in reqs:
+                                eng.generate([r], params, 0)
+                        else:
+                            eng.generate(reqs, params, 0)
+                    took[arm] = min(took.get(arm, float("inf")), time.perf_counter() - t)
+            samples = calls * prompts * n
+            for arm, sec in took.items():
+                row("engine", f"{name}: {arm}, samples/s", samples / sec, "samples/s",
+                    f"{took['per request'] / sec:.2f}x per request" if arm != "per request" else f"{calls} calls of {prompts} prompts x {n}, {new} new")
+    finally:
+        eng.model.set_attn_implementation("embrl_cpu_sdpa")
+        torch.set_num_threads(threads)
 
 
 def bench_prefix(shared: str) -> None:
@@ -509,7 +558,7 @@ def main() -> None:
     sections = {"scoring": bench_scoring, "orchestration": lambda: bench_orchestration(shared),
                 "overhead": lambda: bench_overhead(shared), "scaling": lambda: bench_scaling(shared),
                 "filter": lambda: bench_filter_waste(shared), "learner": lambda: bench_learner(shared), "prefix": lambda: bench_prefix(shared),
-                "eval_cache": lambda: bench_eval_cache(shared), "sync": bench_sync,
+                "eval_cache": lambda: bench_eval_cache(shared), "engine": lambda: bench_engine(shared), "sync": bench_sync,
                 "async": lambda: bench_async(shared), "online": lambda: bench_online(shared), "trl": lambda: bench_trl(shared)}
     unknown = sorted(set(args.only or ()) - set(sections))
     if unknown:

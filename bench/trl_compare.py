@@ -110,8 +110,8 @@ def _trl_run(case: TRLCase, model_dir: str, ds, reward: Callable) -> tuple:
     return case.steps * case.batch / wall, phases
 
 
-def _embrl_run(case: TRLCase, driver_fn: Callable, dataset_dir: str, async_mode: bool) -> tuple:
-    d = driver_fn(tempfile.mkdtemp(), "rollout.backend=hf", "rollout.num_engines=1", f"rft.rollout_batch_size={case.prompts}",
+def _embrl_run(case: TRLCase, driver_fn: Callable, dataset_dir: str, async_mode: bool, *extra: str) -> tuple:
+    d = driver_fn(tempfile.mkdtemp(), *extra, "rollout.backend=hf", "rollout.num_engines=1", f"rft.rollout_batch_size={case.prompts}",
                   f"rft.train_batch_size={case.batch}", f"rollout.n_samples_per_prompt={case.group}", f"rollout.micro_rollout_batch_size={case.rollout_micro}",
                   f"rft.micro_train_batch_size={case.micro}", f"rollout.generate_max_len={case.max_len}", "rollout.temperature=1.0",
                   "filter.enabled=false", f"rft.max_steps={case.steps}", "learner.learning_rate=1e-5", f"data.max_samples={case.prompts * case.steps}",
@@ -162,31 +162,32 @@ def bench_trl(shared: str, driver_fn: Callable, reinit_ray: Callable, row: Calla
         chats = [[{"role": "user", "content": text_prompt(r["message"])}] for r in rows]
         ds = Dataset.from_list([{"prompt": c, "label": list(r["label"])} for c, r in zip(chats, rows)])
         ptoks = statistics.mean(len(tok.apply_chat_template(c, add_generation_prompt=True, tokenize=True, return_dict=True)["input_ids"]) for c in chats)
-        sps: Dict[str, List[float]] = {"trl": [], "sync": [], "async": []}
-        phases: Dict[str, List[Dict[str, float]]] = {"trl": [], "sync": []}
+        sps: Dict[str, List[float]] = {"trl": [], "sync": [], "sync, old-logprob pass": [], "async": []}
+        phases: Dict[str, List[Dict[str, float]]] = {"trl": [], "sync": [], "sync, old-logprob pass": []}
         for _ in range(case.runs):  # alternated, so a slow spell of the machine hits every side
             s, p = _trl_run(case, model_dir, ds, plan_reward)
             sps["trl"].append(s)
             phases["trl"].append(p)
-            for mode, threads in (("sync", 2), ("async", 1)):
+            for mode, threads in (("sync", 2), ("sync, old-logprob pass", 2), ("async", 1)):
                 reinit_ray(threads)  # sync: each phase has both cores; async: engine and learner run at once, one core each
-                s, p = _embrl_run(case, driver_fn, short_dir if case.short else f"{shared}/rft-text", mode == "async")
+                extra = ("rft.old_logprobs=pass",) if "pass" in mode else ()
+                s, p = _embrl_run(case, driver_fn, short_dir if case.short else f"{shared}/rft-text", mode == "async", *extra)
                 sps[mode].append(s)
-                if mode == "sync":
-                    phases["sync"].append(p)
+                if mode in phases:
+                    phases[mode].append(p)
             reinit_ray(1)
         sec = f"trl {case.name}"
         med = {k: statistics.median(v) for k, v in sps.items()}
         shape = f"{ptoks:.0f}-token prompts, group {case.group}, {case.batch}/step, {case.max_len} new, {case.steps} steps"
         row(sec, f"TRL {trl.__version__} GRPOTrainer, samples/s", med["trl"], "samples/s",
             f"median of {case.runs}: {' '.join(f'{x:.2f}' for x in sps['trl'])}; {shape}")
-        for mode in ("sync", "async"):
+        for mode in ("sync", "sync, old-logprob pass", "async"):
             row(sec, f"embrl ({mode}), samples/s", med[mode], "samples/s", f"median of {case.runs}: {' '.join(f'{x:.2f}' for x in sps[mode])}")
             row(sec, f"embrl ({mode}) / TRL, medians", med[mode] / med["trl"], "ratio", "same model, data, group, batch, steps")
-        for who, names in (("trl", TRL_PHASES), ("sync", EMBRL_PHASES)):
+        for who, names in (("trl", TRL_PHASES), ("sync", EMBRL_PHASES), ("sync, old-logprob pass", EMBRL_PHASES)):
             p = _median_phases(phases[who])
-            label = "TRL" if who == "trl" else "embrl sync"
+            label = "TRL" if who == "trl" else f"embrl {who}"
             for k in names:
-                note = "inside generate" if (who == "sync" and k == "score") else ""
+                note = "inside generate" if (who != "trl" and k == "score") else ""
                 row(sec, f"{label} s/step: {k}", p[k], "s", note)
     return None

@@ -13,7 +13,7 @@ import pytest
 
 from tests.conftest import ROOT
 
-SECTIONS = ["scoring", "orchestration", "overhead", "scaling", "filter", "learner", "prefix", "eval_cache", "sync", "async", "online"]
+SECTIONS = ["scoring", "orchestration", "overhead", "scaling", "filter", "learner", "prefix", "eval_cache", "engine", "sync", "async", "online"]
 
 
 def _smoke(tmp_path, *only):
@@ -56,7 +56,11 @@ def test_every_section_prints_finite_rows(tmp_path):
         assert _value(by["scaling"], f" 1 engines, {mode}: throughput / linear") == pytest.approx(1.0)
         assert all(_value(by["scaling"], f"{n:>2} engines, {mode}: makespan / ideal") > 0.9 for n in (1, 4))
     assert len(by["scaling"]) == 9
-    assert _value(by["eval_cache"], "greedy batch, static cache (the hf engine)") > 0 and len(by["eval_cache"]) == 2
+    assert _value(by["eval_cache"], "greedy batch, static + grouped-head (the hf engine)") > 0 and len(by["eval_cache"]) == 3
+    assert "same tokens: True" in by["eval_cache"][0]["note"]
+    # the engine's three arms on both prompt lengths, each against one request per call
+    assert {r["what"] for r in by["engine"]} == {f"{c}: {a}, samples/s" for c in ("short", "long")
+                                                 for a in ("per request", "one call, sdpa", "one call, grouped-head")}
     # the async section's step/accuracy rows survive steps that generated nothing
     assert {r["what"] for r in by["async"]} >= {"seconds per step, sync", "seconds per step, async", "seconds per step, async, max_staleness=2"}
     waste = {r["what"].split(", ", 1)[1]: r["value"] for r in by["filter"] if r["what"].startswith("generated/trained samples, ")}
@@ -85,6 +89,9 @@ def test_trl_section(tmp_path):
         phases = {r["what"].split(": ")[1]: r["value"] for r in rows if r["what"].startswith("embrl sync s/step: ")}
         assert set(phases) == {"generate", "score", "logprobs", "train", "sync", "driver"} and all(v >= 0 for v in phases.values())
         assert phases["score"] <= phases["generate"]  # scoring is a part of the generation phase
+        passed = {r["what"].split(": ")[1]: r["value"] for r in rows if r["what"].startswith("embrl sync, old-logprob pass s/step: ")}
+        assert passed["logprobs"] > phases["logprobs"]  # the pass is a forward; auto takes them from training's
+        assert _value(rows, "embrl (sync, old-logprob pass) / TRL, medians") > 0
         trl_phases = {r["what"].split(": ")[1]: r["value"] for r in rows if r["what"].startswith("TRL s/step: ")}
         assert set(trl_phases) == {"generate", "score", "prepare", "train", "other"}
         assert trl_phases["generate"] > 0 and trl_phases["train"] > 0
