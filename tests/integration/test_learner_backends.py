@@ -57,3 +57,49 @@ def test_zero3_ranks_with_unequal_shards_run_equal_forwards(ray_cluster, shared_
 
 UNEQUAL = ["rollout.n_samples_per_prompt=3", "rft.rollout_batch_size=1", "rft.train_batch_size=6", "rft.micro_train_batch_size=1",
            "rollout.micro_rollout_batch_size=1", "rft.max_generation_rounds=1"]
+
+
+def test_old_logprobs_from_the_training_forward_come_back_in_the_samples_order_from_every_rank(ray_cluster, shared_models, tmp_path):
+    """rft.old_logprobs=auto on 2 ranks: each rank's training forward gives its shard's old log-probs; the group puts
+    them back in the round's order, equal to the separate pass's, with unequal shards (5 samples, micro-batch 2: rank 1
+    repeats a micro-batch with weight 0) and a lent rank (1 sample)."""
+    import random
+
+    from embrl.rollout.types import Sample
+
+    rng = random.Random(0)
+
+    def samples(n):
+        out = []
+        for i in range(n):
+            s = Sample((0, i), f"u{i // 2}", i % 2, [rng.randrange(20, 2000) for _ in range(rng.randrange(5, 40))],
+                       [rng.randrange(20, 2000) for _ in range(rng.randrange(2, 30))], "", [], 0, 0, [])
+            s.advantage = rng.uniform(-1, 1)
+            out.append(s)
+        return out
+
+    d = RFTDriver(mock_cfg(tmp_path, shared_models, "learner.num_gpus_per_node=2", "filter.enabled=false"))
+    d.start()
+    try:
+        assert d.old_from_train()
+        for n in (5, 1):
+            ss = samples(n)
+            passed = d.learner.logprobs(ss, 2)
+            stats = d.learner.train_round(ss, None, None, 2)
+            got = stats.pop("old_logps")
+            assert len(got) == n and all(len(g) == len(s.response_ids) for g, s in zip(got, ss))
+            for g, p in zip(got, passed):
+                assert g == pytest.approx(p, abs=1e-5)
+            assert stats["ratio_mean"] == 1.0 and stats["grad_norm"] > 0
+    finally:
+        d.shutdown()
+
+
+def test_a_run_with_the_old_logprob_pass_trains_what_auto_trains(ray_cluster, shared_models, tmp_path):
+    auto, _ = _history(tmp_path / "auto", shared_models)
+    passed, _ = _history(tmp_path / "pass", shared_models, "rft.old_logprobs=pass")
+    for a, b in zip(auto, passed):
+        assert a["train/reward"] == b["train/reward"]  # the same samples
+        for k in ("train/grad_norm", "train/policy_loss", "rollout/logprob_mismatch", "train/entropy"):
+            assert a[k] == pytest.approx(b[k], rel=1e-4, abs=1e-6), k
+        assert a["train/ratio_mean"] == 1.0 and b["train/ratio_mean"] == pytest.approx(1.0, abs=1e-5)
