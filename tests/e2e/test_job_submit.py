@@ -21,7 +21,7 @@ def _free_port():
 
 
 def test_submit_dry_run_as_a_ray_job(tmp_path):
-    bindir = os.path.dirname(sys.executable)
+    bindir = os.path.dirname(os.path.abspath(sys.executable))  # a relative interpreter path would not resolve in the job
     env = dict(os.environ, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", PATH=f"{bindir}:{os.environ.get('PATH', '')}", RAY_USAGE_STATS_ENABLED="0")
     port, dash = _free_port(), _free_port()
     start = subprocess.run([os.path.join(bindir, "ray"), "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),

@@ -54,7 +54,7 @@ class Cluster:
         # then "copied" to the worker as the README says, without touching this machine's own ~/.ray
         self.home = os.path.join(tmp, "home")
         os.makedirs(self.home)
-        bindir = os.path.dirname(sys.executable)
+        bindir = os.path.dirname(os.path.abspath(sys.executable))
         drop = ("RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER", "RAY_ADDRESS", "RAY_AUTH_TOKEN", "RAY_AUTH_TOKEN_PATH", "RAY_AUTH_MODE")
         self.env = {k: v for k, v in os.environ.items() if k not in drop}
         self.env.update(PATH=f"{bindir}:{os.environ.get('PATH', '')}", HOME=self.home, RAY_USAGE_STATS_ENABLED="0",
