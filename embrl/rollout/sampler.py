@@ -99,6 +99,8 @@ def sample_requests(model, prompts: Sequence[List[int]], ns: Sequence[int], seed
     mask = (torch.arange(width, device=device).unsqueeze(0) >= (width - lens).unsqueeze(-1)).long()
     if share:  # the pending input (the prompt's last token) has a column too
         mask = torch.cat([mask, torch.ones((len(lens), 1), dtype=mask.dtype, device=device)], -1)
+    # no row padded (one prompt, or prompts of one length): no mask, so attention keeps its unmasked kernel
+    padded = bool((lens != width).any())
     gens = [torch.Generator().manual_seed(int(s) & 0xFFFF_FFFF_FFFF_FFFF) for s in seeds]
     B = len(expand)
     active = torch.arange(B, device=device)  # the rows still generating, in order
@@ -108,8 +110,8 @@ def sample_requests(model, prompts: Sequence[List[int]], ns: Sequence[int], seed
     eos_t = torch.tensor(list(eos) or [-1], device=device)
     for t in range(max_new_tokens):
         if logits is None:
-            logits = model(input_ids=cur, attention_mask=mask, position_ids=lengths[active].unsqueeze(-1), past_key_values=cache,
-                           use_cache=True).logits[:, -1]
+            logits = model(input_ids=cur, attention_mask=mask if padded else None, position_ids=lengths[active].unsqueeze(-1),
+                           past_key_values=cache, use_cache=True).logits[:, -1]
             lengths[active] += 1
         # every request draws n uniforms per step whatever has finished: its stream depends on it alone
         u = torch.cat([torch.rand(n, generator=g) for n, g in zip(ns, gens)]).to(device)[active]
