@@ -16,6 +16,7 @@ import argparse
 import json
 import os
 import random
+import shutil
 import sys
 import tempfile
 import time
@@ -576,6 +577,7 @@ def main() -> None:
                 ran.append(name)
     finally:
         ray.shutdown()
+        shutil.rmtree(shared, ignore_errors=True)  # the tiny model and datasets built for this run
     os.makedirs(os.path.dirname(os.path.abspath(args.json)), exist_ok=True)
     with open(args.json, "w") as f:
         json.dump({"smoke": SMOKE, "sections": ran, "skipped": SKIPPED, "seconds": time.perf_counter() - t0,
