@@ -214,11 +214,16 @@ class LearnerGroup:
         shards = self.shard(samples)
         n_mb = self._num_micro(shards, micro_batch_size)
         refs = [rank.logprobs.remote([samples[i] for i in idx], micro_batch_size, n_mb) for rank, idx in zip(self.ranks, shards)]
-        out: List[Optional[List[float]]] = [None] * len(samples)
-        for idx, res in zip(shards, self._get(refs)):
-            for i, lp in zip(idx, res):
-                out[i] = lp
-        return out  # type: ignore[return-value]
+        return self._unshard(shards, self._get(refs), len(samples))
+
+    def _unshard(self, shards: List[List[int]], per_rank: List[Any], n: int) -> List[Any]:
+        """Per-rank lists (in each shard's order) back in the round's order; a lent rank's (None) is skipped."""
+        out: List[Any] = [None] * n
+        for r, (idx, res) in enumerate(zip(shards, per_rank)):
+            if r < n and res is not None:  # rank r >= n was lent sample 0
+                for i, v in zip(idx, res):
+                    out[i] = v
+        return out
 
     def train_round(self, samples: List[Sample], old: Optional[List[List[float]]], ref: Optional[List[List[float]]],
                     micro_batch_size: int) -> Dict[str, Any]:
@@ -237,12 +242,7 @@ class LearnerGroup:
         own = [r.pop("old_logps", None) for r in results]
         out: Dict[str, Any] = combine_ranks(results)
         if old is None:
-            got: List[Optional[List[float]]] = [None] * len(samples)
-            for r, (idx, lps) in enumerate(zip(shards, own)):
-                if not lent[r]:
-                    for i, lp in zip(idx, lps):
-                        got[i] = lp
-            out["old_logps"] = got
+            out["old_logps"] = self._unshard(shards, own, len(samples))
         return out
 
 

@@ -339,25 +339,32 @@ def bench_engine(shared: str) -> None:
             params = SamplingParams(1.0, 1.0, -1, new)
             batches = [[PromptRequest((c, i), f"u{c}-{i}", rows[(c * prompts + i) % len(rows)]["message"], [], n, 100 + c * prompts + i)
                         for i in range(prompts)] for c in range(calls)]
-            took: Dict[str, float] = {}
-            for _ in range(2):  # alternated; the best of two each
-                for arm in ("per request", "one call, sdpa", "one call, grouped-head"):
-                    eng.model.set_attn_implementation("sdpa" if arm == "one call, sdpa" else "embrl_cpu_sdpa")
-                    t = time.perf_counter()
-                    for reqs in batches:
-                        if arm == "per request":
-                            for r in reqs:
-                                eng.generate([r], params, 0)
-                        else:
-                            eng.generate(reqs, params, 0)
-                    took[arm] = min(took.get(arm, float("inf")), time.perf_counter() - t)
+            took = time_engine_arms(eng, batches, params, ("per request", "one call, sdpa", "one call, grouped-head"))
             samples = calls * prompts * n
             for arm, sec in took.items():
                 row("engine", f"{name}: {arm}, samples/s", samples / sec, "samples/s",
                     f"{took['per request'] / sec:.2f}x per request" if arm != "per request" else f"{calls} calls of {prompts} prompts x {n}, {new} new")
     finally:
-        eng.model.set_attn_implementation("embrl_cpu_sdpa")
         torch.set_num_threads(threads)
+
+
+def time_engine_arms(eng, batches, params, arms) -> Dict[str, float]:
+    """Seconds per arm to sample every call of `batches` (lists of requests) on the hf engine, the best of two runs
+    alternated: "per request" calls the engine once per request, "one call, ..." once per call; "sdpa" in an arm's
+    name runs transformers' sdpa, the others the engine's grouped-head attention."""
+    from embrl.models.attention import NAME as CPU_ATTENTION
+
+    took: Dict[str, float] = {}
+    for _ in range(2):
+        for arm in arms:
+            eng.model.set_attn_implementation("sdpa" if "sdpa" in arm else CPU_ATTENTION)
+            t = time.perf_counter()
+            for reqs in batches:
+                for call in ([[r] for r in reqs] if arm == "per request" else [reqs]):
+                    eng.generate(call, params, 0)
+            took[arm] = min(took.get(arm, float("inf")), time.perf_counter() - t)
+    eng.model.set_attn_implementation(CPU_ATTENTION)
+    return took
 
 
 def bench_prefix(shared: str) -> None:

@@ -3,16 +3,16 @@ before, against one loop for the call (grouped-head attention on CPU, the engine
 data re-tokenized by SmolLM2 (about 2,900 tokens), 2 prompts x 4 samples, 32 new tokens, 2 threads, best of two.
 
     embrl model import-gguf --out runs/smol
-    python bench/smol_engine.py runs/smol [dataset_dir]
+    python -m bench.smol_engine runs/smol [dataset_dir]   # from the repository root
 """
 
 from __future__ import annotations
 
 import sys
-import time
 
 import torch
 
+from bench.run_all import time_engine_arms
 from embrl.config import load_config
 from embrl.data.rft_dataset import load_rft_dataset
 from embrl.rollout.hf import HFBackend, prompt_inputs
@@ -26,16 +26,7 @@ def main(model_dir: str, dataset_dir: str) -> None:
     reqs = [PromptRequest((i,), f"u{i}", r["message"], [], 4, 100 + i) for i, r in enumerate(rows)]
     plen = [len(prompt_inputs(eng.proc, r.message)["input_ids"][0]) for r in reqs]
     params = SamplingParams(1.0, 1.0, -1, 32)
-    took = {}
-    for _ in range(2):
-        for arm in ("per request", "one call"):
-            t = time.perf_counter()
-            if arm == "per request":
-                for r in reqs:
-                    eng.generate([r], params, 0)
-            else:
-                eng.generate(reqs, params, 0)
-            took[arm] = min(took.get(arm, float("inf")), time.perf_counter() - t)
+    took = time_engine_arms(eng, [reqs], params, ("per request", "one call"))
     print(f"SmolLM2 hf engine, prompts {plen} tokens, 2 x 4 samples x 32 new: per request {took['per request']:.1f} s, "
           f"one call {took['one call']:.1f} s ({took['per request'] / took['one call']:.2f}x)")
 

@@ -108,10 +108,13 @@ class HFBackend(WeightReceiver, SleepState):
             if t in self.eos:
                 length, finish = j + 1, "stop"
                 break
-        ids = ids[:length]
         lp = lp_rows[torch.arange(length), seq[:length]].tolist() if lp_rows is not None else []
-        text = self.tok.decode(ids, skip_special_tokens=True)
-        return Sample(req.key, req.uid, index, prompt_ids, ids, text, lp, self.version, engine_id, list(req.label), req.images, finish)
+        return self._sample(req, index, prompt_ids, ids[:length], lp, finish, engine_id)
+
+    def _sample(self, req: PromptRequest, index: int, prompt_ids: List[int], ids: List[int], lp: List[float], finish: str,
+                engine_id: int) -> Sample:
+        return Sample(req.key, req.uid, index, prompt_ids, ids, self.tok.decode(ids, skip_special_tokens=True), lp, self.version, engine_id,
+                      list(req.label), req.images, finish)
 
     def _sample_batch(self, requests: List[PromptRequest], params: SamplingParams, engine_id: int) -> List[Group]:
         """Every text request of the call in one decode loop (embrl/rollout/sampler.py), each drawing from its own seed."""
@@ -120,8 +123,7 @@ class HFBackend(WeightReceiver, SleepState):
         drawn = sample_requests(self.model, prompts, [r.n for r in requests], [sampling_seed(r) for r in requests], params.temperature,
                                 params.top_p, params.top_k, params.max_new_tokens, self.eos, self.tok.pad_token_id, self.share_prompt,
                                 self.device)
-        return [Group(r.key, r.uid, [Sample(r.key, r.uid, r.start + i, p, d.ids, self.tok.decode(d.ids, skip_special_tokens=True), d.logprobs,
-                                            self.version, engine_id, list(r.label), r.images, d.finish) for i, d in enumerate(ds)])
+        return [Group(r.key, r.uid, [self._sample(r, r.start + i, p, d.ids, d.logprobs, d.finish, engine_id) for i, d in enumerate(ds)])
                 for r, p, ds in zip(requests, prompts, drawn)]
 
     def _generate_greedy_batch(self, requests: List[PromptRequest], params: SamplingParams, engine_id: int) -> List[Group]:

@@ -16,25 +16,14 @@ from typing import List, Sequence
 
 import torch
 
+from embrl.rollout.processed import processed_log_softmax
+
 
 @dataclass
 class Drawn:
     ids: List[int]  # generated tokens, up to and including the stop token
     logprobs: List[float]
     finish: str  # "stop" or "length"
-
-
-def processed_logits(logits: torch.Tensor, temperature: float, top_p: float, top_k: int) -> torch.Tensor:
-    """[B, V] logits -> log-probs of the distribution a token is drawn from (masked tokens at -inf)."""
-    z = logits.float() / temperature
-    if top_k > 0:
-        kth = torch.topk(z, min(top_k, z.shape[-1]), dim=-1).values[..., -1:]
-        z = z.masked_fill(z < kth, float("-inf"))
-    if top_p < 1.0:
-        sp, order = torch.sort(torch.softmax(z, -1), -1, descending=True)
-        drop = torch.zeros_like(z, dtype=torch.bool).scatter(-1, order, (sp.cumsum(-1) - sp) >= top_p)
-        z = z.masked_fill(drop, float("-inf"))
-    return torch.log_softmax(z, -1)
 
 
 def _draw(logp: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
@@ -86,12 +75,12 @@ def sample_requests(model, prompts: Sequence[List[int]], ns: Sequence[int], seed
         parts.append(res.past_key_values)
         if not share:
             first.append(res.logits[:, -1])
-    expand = torch.repeat_interleave(torch.arange(P), torch.tensor(list(ns)))
+    expand = torch.repeat_interleave(torch.arange(P), torch.tensor(list(ns))).to(device)  # row -> its prompt
     cache, lens = _merge_left_padded(parts, ns if not share else [1] * P, device)
     if share:
-        cache.reorder_cache(expand.to(device))
-        lens = lens[expand.to(device)]
-        cur, logits = torch.tensor([p[-1] for p in prompts], device=device)[expand.to(device)].unsqueeze(-1), None
+        cache.reorder_cache(expand)
+        lens = lens[expand]
+        cur, logits = torch.tensor([p[-1] for p in prompts], device=device)[expand].unsqueeze(-1), None
     else:
         logits = torch.cat(first)
     width = cache.get_seq_length()
@@ -115,7 +104,7 @@ def sample_requests(model, prompts: Sequence[List[int]], ns: Sequence[int], seed
             lengths[active] += 1
         # every request draws n uniforms per step whatever has finished: its stream depends on it alone
         u = torch.cat([torch.rand(n, generator=g) for n, g in zip(ns, gens)]).to(device)[active]
-        lp = processed_logits(logits, temperature, top_p, top_k)
+        lp = processed_log_softmax(logits.float(), temperature, top_p, top_k)
         tok = _draw(lp, u)
         tokens[active, t] = tok
         logps[active, t] = lp.gather(-1, tok.unsqueeze(-1)).squeeze(-1)

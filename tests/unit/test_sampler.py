@@ -8,8 +8,8 @@ import torch
 
 from embrl.config import load_config
 from embrl.models.tiny import build_tiny_model
-from embrl.rollout.processed import processed_logprobs
-from embrl.rollout.sampler import _draw, processed_logits, sample_requests
+from embrl.rollout.processed import processed_log_softmax, processed_logprobs
+from embrl.rollout.sampler import _draw, sample_requests
 from embrl.rollout.types import PromptRequest, SamplingParams
 from tests.conftest import SUBSET_TRAIN
 
@@ -72,7 +72,7 @@ def test_rows_that_stop_leave_the_batch_and_the_rest_decode_unchanged(engine):
 def test_draws_come_from_the_processed_distribution(temperature, top_p, top_k):
     g = torch.Generator().manual_seed(0)
     logits = torch.randn(1, 50, generator=g) * 2
-    lp = processed_logits(logits, temperature, top_p, top_k)
+    lp = processed_log_softmax(logits, temperature, top_p, top_k)
     ref = processed_logprobs(logits.expand(50, -1), torch.arange(50), temperature, top_p, top_k)
     assert lp[0].double().exp() == pytest.approx(ref.exp(), abs=1e-6)
     n = 40_000
