@@ -30,6 +30,7 @@ from embrl.data.feeder import PromptFeeder
 from embrl.learner.weight_sync import check_synced, fingerprint, ipc_owner
 from embrl.metrics import MetricsLogger, mean
 from embrl.multiturn import trained_values
+from embrl.prompt_history import PromptHistory
 from embrl.rollout.types import Group, PromptRequest
 
 
@@ -78,6 +79,8 @@ class RFTDriver:
         self.version = 0
         self.counters = Counter()  # prompts_sent, groups_scored, groups_kept, groups_trained, samples_generated, samples_trained
         self.history: List[Dict[str, Any]] = []
+        # filter.partial_rule=history: each prompt's earlier metric values, for the reward worker's continuation decision
+        self.prompt_history = PromptHistory(cfg.filter.history_decay, cfg.filter.metric) if cfg.filter.partial_rule == "history" else None
         self.trained_groups: List[Dict[str, Any]] = []  # what reached the learner: uid, filter metric, policy version
         self.stop_requested = False
         self._owns_ray = False
@@ -201,6 +204,9 @@ class RFTDriver:
         full = {p.key: p for p in prompts} if k else {}
         if k:
             prompts = [dataclasses.replace(p, n=k) for p in prompts]
+        min_pass = self.cfg.filter.partial_min_pass
+        if min_pass is None and self.prompt_history is not None:  # auto: fixed for the round (the history changes at its end)
+            min_pass = self.prompt_history.min_pass(n_full, k)
         queue = [prompts[i: i + mb] for i in range(0, len(prompts), mb)]
         n = len(self.engines)
         # static: chunk j belongs to engine j % n (the baseline); balanced: the next chunk goes to the first free engine
@@ -255,12 +261,20 @@ class RFTDriver:
             free.append(i)
             self.counters["groups_generated"] += sum(1 for g in groups if g.samples[0].index == 0)
             self.counters["samples_generated"] += sum(len(g.samples) for g in groups)
-            ref = self.reward.process.remote(groups)
+            if self.prompt_history is not None:  # only first parts are decided early
+                ref = self.reward.process.remote(groups, self.prompt_history.for_uids([g.uid for g in groups if g.samples[0].index == 0]),
+                                                 min_pass)
+            else:
+                ref = self.reward.process.remote(groups)
             reward_refs.append(ref)
             if k:
                 pending.append(ref)
         rest = [r for r in reward_refs if r not in done_results]
         done_results.update(zip(rest, ray.get(rest)))
+        if self.prompt_history is not None:  # recorded once the round is decided: a prompt comes once per round
+            for r in reward_refs:
+                for uid, accuracies, kept in done_results[r]["decided"]:
+                    self.prompt_history.record(uid, accuracies, kept)
         return [done_results[r] for r in reward_refs]
 
     def _draw(self, version: int, rounds: int) -> Optional[List[PromptRequest]]:
@@ -662,29 +676,37 @@ class RFTDriver:
         self.drain_stream()  # every micro-batch drawn is in the buffer: the feeder's position and the buffer agree
         tmp = ckpt.tmp_dir(self.ckpt_root, self.step)
         self.learner.call_all("save", tmp, self.model_path)
-        state = {
-            "step": self.step, "version": self.version, "feeder": self.feeder.state_dict(), "counters": dict(self.counters),
-            "buffer": ray.get(self.buffer.state_dict.remote()), "python_rng": list(random.getstate()[1]), "config": to_dict(self.cfg),
-            "prefetched": self._prefetched,  # async mode: the next round's generation statistics (its groups are in the buffer)
-            "stream_carry": self._s_carry,  # rollout.stream: scored after the last fill; the next one reports them
-        }
         with open(os.path.join(tmp, "driver_state.json"), "w") as f:
-            json.dump(state, f)
+            json.dump(self.driver_state(), f)
         final = ckpt.finalize(tmp, self.ckpt_root, self.step, {"step": self.step, "version": self.version})
         ckpt.prune(self.ckpt_root, self.cfg.checkpoint.max_keep)
         return final
 
+    def driver_state(self) -> Dict[str, Any]:
+        """What a checkpoint holds besides the learner's weights and optimizer (driver_state.json)."""
+        return {
+            "step": self.step, "version": self.version, "feeder": self.feeder.state_dict(), "counters": dict(self.counters),
+            "buffer": ray.get(self.buffer.state_dict.remote()), "python_rng": list(random.getstate()[1]), "config": to_dict(self.cfg),
+            "prefetched": self._prefetched,  # async mode: the next round's generation statistics (its groups are in the buffer)
+            "stream_carry": self._s_carry,  # rollout.stream: scored after the last fill; the next one reports them
+            "prompt_history": self.prompt_history.state_dict() if self.prompt_history is not None else None,
+        }
+
     def restore(self, path: str) -> None:
         with open(os.path.join(path, "driver_state.json")) as f:
-            st = json.load(f)
+            self.load_driver_state(json.load(f))
+        self.learner.call_all("load_state", path)
+        self.sync_weights()
+
+    def load_driver_state(self, st: Dict[str, Any]) -> None:
         self.step, self.version = st["step"], st["version"]
         self.feeder.load_state_dict(st["feeder"])
         self.counters = Counter(st["counters"])
         self._prefetched = st.get("prefetched")
         self._s_carry = st.get("stream_carry", [])
+        if self.prompt_history is not None and st.get("prompt_history"):
+            self.prompt_history.load_state_dict(st["prompt_history"])
         ray.get(self.buffer.load_state_dict.remote(st["buffer"]))
-        self.learner.call_all("load_state", path)
-        self.sync_weights()
 
     # ------------------------------------------------------------------ the loop
     def budget_spent(self) -> bool:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import time
 from collections import Counter
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Optional
 
 import ray
 
@@ -52,13 +52,14 @@ class RewardWorker:
     def ready(self) -> bool:
         return True
 
-    def process(self, groups: List[Group]) -> Dict[str, Any]:
+    def process(self, groups: List[Group], histories: Optional[Dict[str, Dict[float, float]]] = None,
+                min_pass: Optional[float] = None) -> Dict[str, Any]:
         """Scores, filters, advantages; accepted groups go straight into the buffer. Returns statistics only."""
         t0 = time.time()
-        batch = self.scorer.process(groups)
+        batch = self.scorer.process(groups, histories, min_pass)
         if batch.accepted:
             ray.get(self.buffer.add.remote(batch.accepted))
-        return {
+        out = {
             "stats": batch.sample_stats(),
             "reasons": dict(batch.reasons),
             "groups": len(batch.accepted) + len(batch.rejected),  # decided here (a partly drawn group counts once, when decided)
@@ -75,3 +76,6 @@ class RewardWorker:
             "versions": sorted({g.policy_version for g in groups}),
             "score_seconds": time.time() - t0,
         }
+        if self.scorer.filter.partial_rule == "history":  # what the driver's prompt history records
+            out["decided"] = [[g.uid, [s.accuracy_reward for s in g.samples], g.kept] for g in batch.accepted + batch.rejected]
+        return out

@@ -201,49 +201,66 @@ def _scaling_loop(shared: str, actors, rounds: int) -> None:
 def bench_filter_waste(shared: str) -> None:
     """A mock curriculum where many prompts are too easy or too hard (the mock policy, whose accuracy grows with its
     version): generated per trained sample for the same steps, paper behaviour (every prompt every episode, whole
-    groups) against filter.skip_rounds=2 and filter.partial_group. The learner is left out (bench/sleep_engines.py's
-    lean loop: a step takes a round and moves the engines one version on), since the mock learns by version alone:
-    every arm's policy is the same at each step, and "progress" is the original accuracy of what each step generated."""
+    groups) against filter.skip_rounds=2 and filter.partial_group's rules. The learner is left out
+    (bench/sleep_engines.py's lean loop: a step takes a round and moves the engines one version on), since the mock
+    learns by version alone: every arm's policy is the same at each step (equal progress by construction), and "acc"
+    is the original accuracy of what the second half of the steps generated. Three seeds per arm (the prompt order
+    and the samples): one run's ratio moves by +-0.2 with them."""
 
     from bench.sleep_engines import lean_actors, lean_driver, lean_train, shutdown_lean
     from embrl.config import load_config
 
+    history = ("filter.partial_group=2", "filter.partial_rule=history")
+    auto = ("filter.partial_min_pass=null",)  # the threshold from the run's cost of a kept group
+    history1 = ("filter.partial_group=1", "filter.partial_rule=history", *auto)
     arms = [("paper (whole groups)", ()), ("skip_rounds=2", ("filter.skip_rounds=2",)),
             ("partial_group=2, feasible", ("filter.partial_group=2",)),
-            ("partial_group=2, prefix", ("filter.partial_group=2", "filter.partial_rule=prefix"))]
+            ("partial_group=2, prefix", ("filter.partial_group=2", "filter.partial_rule=prefix")),
+            ("partial_group=2, history", history)]
     if not SMOKE:
-        arms += [("partial_group=3, prefix", ("filter.partial_group=3", "filter.partial_rule=prefix")),
-                 ("partial_group=2, prefix + skip_rounds=2", ("filter.partial_group=2", "filter.partial_rule=prefix", "filter.skip_rounds=2")),
+        arms += [("partial_group=2, history, auto", (*history, *auto)),
+                 ("partial_group=1, history, auto", history1),
+                 ("partial_group=2, history, auto + skip_rounds=2", (*history, *auto, "filter.skip_rounds=2")),
+                 ("partial_group=1, history, auto + skip_rounds=2", (*history1, "filter.skip_rounds=2")),
                  # bounds that 2 of 4 samples can rule out: there the exact rule saves, and the same groups train
                  ("bounds [0.75, 1], whole groups", ("filter.lower=0.75", "filter.upper=1.0")),
                  ("bounds [0.75, 1], partial_group=2, feasible", ("filter.lower=0.75", "filter.upper=1.0", "filter.partial_group=2"))]
-    steps = 4 if SMOKE else 24
+    steps, seeds = (4, 1) if SMOKE else (24, 3)
     out = {}
     for name, over in arms:
-        cfg = load_config(os.path.join(ROOT, "configs", "test_cpu.yaml"), [
-            f"model.path={shared}/tiny-text", f"data.dataset_dir={shared}/rft-text", f"logging.output_dir={tempfile.mkdtemp()}",
-            f"data.src={ROOT}/data/alfred/alfred_subset_train.jsonl", "data.max_samples=48", "rft.num_episodes=50",
-            "rollout.n_samples_per_prompt=4", "rft.rollout_batch_size=8", "rft.train_batch_size=16", "rft.micro_train_batch_size=4",
-            "rollout.mock.accuracy=0.5", "rollout.mock.per_prompt_spread=0.6", "rollout.mock.learn_rate=0.01", "filter.lower=0.25",
-            "filter.upper=0.75", "rft.max_generation_rounds=20", *over])  # an arm's bounds override the curriculum's
-        actors = lean_actors(cfg, "policy")
-        try:
-            d = lean_driver(cfg, 2, actors)
-            hist = lean_train(d, steps)
-            c = d.counters
-            # steps served from the buffer alone generated nothing and have no "original" mean: skipped, never read as 0
-            gen = [h["accuracy_original"] for h in hist if h["accuracy_original"] is not None]
-            late = gen[len(gen) // 2:]
-            out[name] = (c["samples_generated"] / c["samples_trained"] if c["samples_trained"] else float("nan"),
-                         sum(late) / len(late) if late else float("nan"), len(hist), c["groups_early_dropped"], c["samples_trained"])
-        finally:
-            shutdown_lean(actors)
-    paper = out[arms[0][0]][0]
+        runs = []
+        for seed in range(seeds):
+            cfg = load_config(os.path.join(ROOT, "configs", "test_cpu.yaml"), [
+                f"model.path={shared}/tiny-text", f"data.dataset_dir={shared}/rft-text", f"logging.output_dir={tempfile.mkdtemp()}",
+                f"data.src={ROOT}/data/alfred/alfred_subset_train.jsonl", "data.max_samples=48", "rft.num_episodes=50",
+                "rollout.n_samples_per_prompt=4", "rft.rollout_batch_size=8", "rft.train_batch_size=16", "rft.micro_train_batch_size=4",
+                "rollout.mock.accuracy=0.5", "rollout.mock.per_prompt_spread=0.6", "rollout.mock.learn_rate=0.01", "filter.lower=0.25",
+                "filter.upper=0.75", "rft.max_generation_rounds=20", f"rollout.seed={1234 + seed}", f"data.seed={42 + seed}",
+                *over])  # an arm's bounds override the curriculum's
+            actors = lean_actors(cfg, "policy")
+            try:
+                d = lean_driver(cfg, 2, actors)
+                hist = lean_train(d, steps)
+                c = d.counters
+                # steps served from the buffer alone generated nothing and have no "original" mean: skipped, never read as 0
+                gen = [h["accuracy_original"] for h in hist if h["accuracy_original"] is not None]
+                late = gen[len(gen) // 2:]
+                runs.append((c["samples_generated"] / c["samples_trained"] if c["samples_trained"] else float("nan"),
+                             sum(late) / len(late) if late else float("nan"), len(hist), c["groups_early_dropped"], c["samples_trained"]))
+            finally:
+                shutdown_lean(actors)
+        out[name] = runs
+    mean = lambda xs: sum(xs) / len(xs)  # noqa: E731
+    paper = mean([r[0] for r in out[arms[0][0]]])
     for name, _ in arms:
-        ratio, acc, done, early, trained = out[name]
+        runs = out[name]
+        ratio = mean([r[0] for r in runs])
         row("filter waste", f"generated/trained samples, {name}", ratio, "ratio",
-            f"paper / this {paper / ratio:.2f}; acc, 2nd half {acc:.3f}; {done} steps, {trained} trained, {early} groups stopped early")
-    row("filter waste", "reduction of generation per trained sample, skip_rounds=2", paper / out["skip_rounds=2"][0], "x", "same steps")
+            f"paper / this {paper / ratio:.2f}; per seed {' '.join(f'{r[0]:.2f}' for r in runs)}; acc, 2nd half {mean([r[1] for r in runs]):.3f}; "
+            f"{sum(r[2] for r in runs)} steps, {sum(r[4] for r in runs)} trained, {sum(r[3] for r in runs)} groups stopped early")
+    for name in ("partial_group=2, history", "partial_group=1, history, auto")[: 1 if SMOKE else 2]:
+        row("filter waste", f"reduction of generation per trained sample, {name}", paper / mean([r[0] for r in out[name]]), "x",
+            "same steps, mean of the seeds")
 
 
 def bench_learner(shared: str) -> None:

@@ -234,6 +234,10 @@ class FilterConfig:
     # >0: draw this many of a group's n samples first and the rest only if the group can still pass (0 = the paper)
     partial_group: int = 0
     partial_rule: str = "feasible"  # feasible (never drops a group the filter would keep) | prefix (the k pass on their own)
+    # | history (feasible, and predicted to pass with probability >= partial_min_pass from the prompt's earlier groups)
+    # or null (auto): (n - k) / the samples generated per kept group so far (finishing pays when P x that cost > n - k)
+    partial_min_pass: Optional[float] = 0.25
+    history_decay: float = 0.5  # partial_rule=history: what a prompt's earlier group weighs each time a newer one is recorded
 
 
 @dataclass
@@ -467,6 +471,7 @@ RANGES: Dict[str, Range] = {
     "online.num_env_workers": POS, "online.env_num_cpus": Range(0, lo_open=True), "online.max_tasks": POS, "online.habitat_seed": SEED,
     "online.max_env_steps": POS, "online.max_invalid_actions": POS, "online.max_planner_steps": POS,
     "filter.lower": FRACTION, "filter.upper": FRACTION, "filter.skip_rounds": NONNEG, "filter.partial_group": NONNEG,
+    "filter.partial_min_pass": FRACTION, "filter.history_decay": FRACTION,
     "logging.log_every": POS,
     "checkpoint.save_steps": POS, "checkpoint.max_keep": NONNEG,
     "sft.cutoff_len": POS, "sft.max_samples": POS, "sft.num_train_epochs": NONNEG, "sft.learning_rate": LR,
@@ -545,7 +550,7 @@ _CHOICES = {
     "online.protocol": ("embodiedbench", "embrl_v0"),
     "online.domain": ("eb_alfred", "eb_habitat"),
     "filter.metric": ("full_match_fraction", "mean_accuracy"),
-    "filter.partial_rule": ("feasible", "prefix"),
+    "filter.partial_rule": ("feasible", "prefix", "history"),
     "sft.overlong": ("truncate", "drop"),
     "sft.lr_scheduler": ("constant", "cosine"),
     "eval.policy": ("model", "expert", "random"),
@@ -892,9 +897,15 @@ def validate(cfg: EmbrlConfig) -> None:
                               f"({ro.n_samples_per_prompt}), or 0 (off)")
         if not f.enabled:
             raise ConfigError("'filter.partial_group' decides whether a group can still pass the filter; it needs 'filter.enabled'=true")
+        if f.partial_rule == "history" and f.partial_min_pass is not None and f.partial_min_pass <= 0:
+            raise ConfigError("'filter.partial_rule'=history with 'filter.partial_min_pass'=0 finishes every feasible group: "
+                              "use partial_rule=feasible, a threshold in (0, 1], or null (auto)")
         if ro.stream:
             raise ConfigError("'filter.partial_group' and 'rollout.stream'=true do not combine yet: a group's two parts must come from "
                               "one policy version, and streaming lets generation run past a weight sync")
+    elif f.partial_rule == "history":
+        raise ConfigError("'filter.partial_rule'=history decides partly drawn groups: it needs 'filter.partial_group' "
+                          f"(0 < k < 'rollout.n_samples_per_prompt'={ro.n_samples_per_prompt})")
     if ro.stream and r.max_staleness < (2 if r.async_rollout else 1):
         need = 2 if r.async_rollout else 1
         raise ConfigError(f"'rollout.stream'=true trains what engines generated past the end of a round one round later; with "

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from collections import Counter
 from dataclasses import dataclass, field
-from typing import Any, Dict, List
+from typing import Any, Dict, List, Optional
 
 from embrl.advantage import group_advantages
 from embrl.filter import can_still_pass, filter_group
@@ -78,11 +78,17 @@ class GroupScorer:
             for s, r in zip(g.samples, res["rewards"]):
                 s.reward = r
 
-    def process(self, groups: List[Group]) -> ScoredBatch:
+    def process(self, groups: List[Group], histories: Optional[Dict[str, Dict[float, float]]] = None,
+                min_pass: Optional[float] = None) -> ScoredBatch:
         """Whole groups are decided by the filter; with filter.partial_group a group arrives in two parts: its first
         k samples (kept aside when the group can still pass, else rejected) and the rest, after which the whole
-        group gets exactly the decision an undivided one would."""
+        group gets exactly the decision an undivided one would. `histories` (uid -> the prompt's earlier metric
+        values and their weights, embrl.prompt_history) and `min_pass` (the threshold, when filter.partial_min_pass
+        is null: the caller's PromptHistory.min_pass) feed filter.partial_rule=history."""
         out = ScoredBatch([], [])
+        histories = histories or {}
+        if min_pass is None:
+            min_pass = self.filter.partial_min_pass
         for g in groups:
             g.policy_version  # raises if the group mixes versions
             self._score(g, out)
@@ -94,8 +100,10 @@ class GroupScorer:
                 g = Group(g.key, g.uid, head.samples + g.samples)
                 g.policy_version  # both parts by one policy
             elif self.filter.partial_group and len(g.samples) < self.n:
+                if self.filter.partial_rule == "history" and min_pass is None:
+                    raise ValueError("filter.partial_min_pass=null (auto): the caller passes the threshold (PromptHistory.min_pass)")
                 if can_still_pass([s.accuracy_reward for s in g.samples], self.n, self.filter.metric, self.filter.lower,
-                                  self.filter.upper, self.filter.partial_rule):
+                                  self.filter.upper, self.filter.partial_rule, histories.get(g.uid), min_pass):
                     self.partial[g.key] = g
                     out.continued.append(g.key)
                     continue

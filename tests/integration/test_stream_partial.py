@@ -2,6 +2,8 @@
 generation code on engines that cost no CPU (bench/sleep_engines.py: lanes of one async actor running the mock
 policy) without a learner: a "step" takes a round from the buffer and moves the engines to the next version."""
 
+import json
+
 import pytest
 import ray
 
@@ -59,6 +61,34 @@ def test_partial_groups_train_exactly_what_whole_groups_do(lean, tmp_path):
     whole, part = runs["whole"][1], runs["partial"][1]
     assert part["groups_early_dropped"] > 0 and part["samples_generated"] < whole["samples_generated"]
     assert part["groups_scored"] == whole["groups_scored"]  # each group decided once, early or not
+
+
+def test_history_rule_stops_groups_the_exact_rule_cannot_and_records_every_decided_sample(lean, tmp_path):
+    # the curriculum's bounds on 4 samples: no 2 samples decide a group, so only the prompt's history can stop one
+    common = ("rollout.mock.accuracy=0.5", "rollout.mock.per_prompt_spread=0.6", "filter.lower=0.25", "filter.upper=0.75",
+              "data.max_samples=16", "rft.max_generation_rounds=12", "filter.partial_group=2")
+    # the auto threshold: the driver's per-round cost estimate, which the checkpoint must carry too
+    rule = ("filter.partial_rule=history", "filter.history_decay=1.0", "filter.partial_min_pass=null")
+    d = lean(tmp_path / "history", 2, *common, *rule)
+    _run(d, 2)
+    state = json.loads(json.dumps(d.driver_state()))  # what a checkpoint writes, history included
+    _run(d, 2)
+    c = d.counters
+    assert c["groups_early_dropped"] > 0 and c["samples_generated"] < 4 * c["groups_scored"]
+    assert all(g["samples"] == 4 and 0.25 <= g["metric"] <= 0.75 for g in d.trained_groups)  # finished groups, exact decision
+    # decay 1.0: the history holds every decided sample of every prompt once (early-dropped groups' 2 included)
+    weights = {u: sum(d.prompt_history.get(u).values()) for u in d.prompt_history.for_uids([r["id"] for r in d.feeder.rows])}
+    assert sum(weights.values()) == c["samples_scored"] and len(weights) == len(d.feeder.rows)
+    # a driver restored from the checkpoint state goes on exactly as the uninterrupted one: same decisions, same groups
+    resumed = lean(tmp_path / "resumed", 2, *common, *rule)
+    resumed.load_driver_state(state)
+    ray.get(resumed.pool.set_version.remote(resumed.version))
+    lean_train(resumed, 2)  # (its counters hold the first two steps, its trained_groups the last two only)
+    assert resumed.prompt_history.state_dict() == d.prompt_history.state_dict() and dict(resumed.counters) == dict(c)
+    assert [(g["key"], g["metric"]) for g in resumed.trained_groups] == [(g["key"], g["metric"]) for g in d.trained_groups[-len(resumed.trained_groups):]]
+    exact = lean(tmp_path / "feasible", 2, *common)
+    _run(exact, 4)
+    assert exact.counters["groups_early_dropped"] == 0 and exact.prompt_history is None
 
 
 def test_stream_through_the_real_loop(ray_cluster, shared_models, tmp_path):

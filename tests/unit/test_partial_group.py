@@ -2,12 +2,15 @@
 scorer that puts the two parts together (the decision for a finished group must be the undivided group's)."""
 
 import itertools
+import json
+import math
 import random
 
 import pytest
 
 from embrl.config import ConfigError, load_config
-from embrl.filter import can_still_pass, filter_group
+from embrl.filter import HISTORY_PRIOR, can_still_pass, filter_group, pass_probability
+from embrl.prompt_history import PromptHistory
 from embrl.reward_filter import GroupScorer
 from embrl.rollout.mock import MockBackend
 from embrl.rollout.types import PromptRequest, SamplingParams
@@ -61,7 +64,101 @@ def _requests(count):
             for i in range(count)]
 
 
-@pytest.mark.parametrize("rule,bounds", [("feasible", (0.75, 1.0)), ("feasible", (0.25, 0.75)), ("prefix", (0.25, 0.75))])
+def test_pass_probability_for_full_matches_is_the_binomial_of_the_plug_in_rate():
+    # values 0/1: the predictive rate is (prior/2 + earlier full matches + drawn ones) / (prior + weights + k)
+    rng = random.Random(1)
+    for _ in range(200):
+        n = rng.choice([4, 6, 8])
+        k = rng.randint(1, n - 1)
+        head = [rng.choice([0.0, 1.0, 0.4]) for _ in range(k)]  # 0.4 is a miss for full_match_fraction
+        hist = {1.0: rng.uniform(0, 6), 0.0: rng.uniform(0, 6)}
+        lo, hi = sorted((rng.choice([0.0, 0.1, 0.25, 0.5, 0.75]), rng.choice([0.5, 0.75, 0.9, 1.0])))
+        done = sum(1 for a in head if a == 1.0)
+        p = (HISTORY_PRIOR / 2 + hist[1.0] + done) / (HISTORY_PRIOR + hist[1.0] + hist[0.0] + k)
+        r = n - k
+        want = sum(math.comb(r, j) * p ** j * (1 - p) ** (r - j) for j in range(r + 1) if lo - 1e-9 <= (done + j) / n <= hi + 1e-9)
+        assert pass_probability(head, n, hist, "full_match_fraction", lo, hi) == pytest.approx(want, abs=1e-9), (head, hist, lo, hi)
+
+
+def test_pass_probability_for_mean_accuracy_against_enumeration():
+    rng = random.Random(2)
+    for _ in range(60):
+        n, k = 5, rng.randint(1, 3)
+        head = [rng.choice([0.0, 0.25, 0.5, 1.0]) for _ in range(k)]
+        hist = {v: rng.uniform(0, 3) for v in rng.sample([0.0, 0.125, 0.5, 0.75, 1.0], 3)}
+        lo, hi = sorted((rng.random(), rng.random()))
+        w = {0.0: HISTORY_PRIOR / 2, 1.0: HISTORY_PRIOR / 2}
+        for v in head:
+            w[v] = w.get(v, 0.0) + 1
+        for v, x in hist.items():
+            w[v] = w.get(v, 0.0) + x
+        total = sum(w.values())
+        want = 0.0
+        for rest in itertools.product(sorted(w), repeat=n - k):  # every completion, weighted by its probability
+            if filter_group(head + list(rest), "mean_accuracy", lo, hi).kept:
+                want += math.prod(w[v] / total for v in rest)
+        assert pass_probability(head, n, hist, "mean_accuracy", lo, hi) == pytest.approx(want, abs=1e-9)
+    with pytest.raises(ValueError, match="0 < k < n"):
+        pass_probability([1.0] * 4, 4)
+    with pytest.raises(ValueError, match="prompt history"):
+        pass_probability([1.0], 4, {1.5: 1.0})
+
+
+def test_history_rule_stops_what_the_history_says_and_never_an_exact_keep():
+    # bounds [0.25, 0.75] on 4: two full matches can still pass, so feasible finishes them whatever the past
+    kw = dict(lower=0.25, upper=0.75, rule="history", min_pass=0.25)
+    assert can_still_pass([1.0, 1.0], 4, history=None, **kw)  # no past: 0.31 >= 0.25
+    solved = PromptHistory(0.5)
+    solved.record("p", [1.0] * 4)
+    assert not can_still_pass([1.0, 1.0], 4, history=solved.get("p"), **kw)  # 0.14
+    assert can_still_pass([1.0, 0.0], 4, history=solved.get("p"), **kw)  # 1 of 2: passes surely
+    mixed = PromptHistory(0.5)
+    mixed.record("p", [1.0, 1.0, 1.0, 0.0])
+    assert can_still_pass([1.0, 1.0], 4, history=mixed.get("p"), **kw)
+    with pytest.raises(ValueError, match="needs its threshold"):
+        can_still_pass([1.0, 1.0], 4, rule="history")
+    # infeasible groups stop whatever the history and the threshold
+    assert not can_still_pass([0.0, 0.0], 4, lower=0.75, upper=1.0, rule="history", history={1.0: 50.0}, min_pass=1e-9)
+    for head in itertools.product((0.0, 1.0), repeat=2):
+        for lo, hi in ((0.1, 0.9), (0.75, 1.0), (0.25, 0.5)):
+            if can_still_pass(list(head), 4, lower=lo, upper=hi, rule="history", history={0.0: 3.0}, min_pass=0.01):
+                assert can_still_pass(list(head), 4, lower=lo, upper=hi)
+
+
+def test_prompt_history_decays_and_survives_a_json_round_trip():
+    h = PromptHistory(0.5, "mean_accuracy")
+    h.record("a", [0.0, 0.0, 0.5, 1.0])
+    h.record("a", [0.0, 0.25])
+    assert h.get("a") == {0.0: 2.0, 0.5: 0.5, 1.0: 0.5, 0.25: 1.0}
+    full = PromptHistory(1.0)  # full_match_fraction: values are 1 per full match, 0 otherwise
+    full.record("b", [1.0, 0.99, 0.3])
+    assert full.get("b") == {1.0: 1.0, 0.0: 2.0}
+    back = PromptHistory(0.5, "mean_accuracy")
+    back.load_state_dict(json.loads(json.dumps(h.state_dict())))
+    assert back.get("a") == h.get("a") and back.for_uids(["a", "zzz"]) == {"a": h.get("a")}
+    with pytest.raises(ValueError, match="decay"):
+        PromptHistory(1.5)
+
+
+def test_auto_threshold_is_the_cost_of_finishing_over_the_cost_of_a_kept_group():
+    h = PromptHistory(0.5)
+    assert h.min_pass(4, 2) == pytest.approx(2 / 8)  # before anything: one kept group per 2n samples
+    for i in range(10):  # 40 samples decided, 2 groups kept: (40 + 8) / 3 = 16 samples per kept group
+        h.record(f"p{i}", [0.0] * 4, kept=i < 2)
+    assert h.min_pass(4, 2) == pytest.approx(2 / 16) and h.min_pass(4, 1) == pytest.approx(3 / 16)
+    assert h.min_pass(8, 1) == pytest.approx(7 / ((40 + 16) / 3))
+    back = PromptHistory(0.5)
+    back.load_state_dict(json.loads(json.dumps(h.state_dict())))
+    assert (back.samples, back.kept) == (40, 2) and back.min_pass(4, 2) == h.min_pass(4, 2)
+    # a low pass rate (the real run's 2 in 96 groups) makes stopping costly: the threshold falls with it
+    weak = PromptHistory(0.5)
+    for i in range(96):
+        weak.record(f"p{i}", [0.0] * 4, kept=i < 2)
+    assert weak.min_pass(4, 2) < 0.02
+
+
+@pytest.mark.parametrize("rule,bounds", [("feasible", (0.75, 1.0)), ("feasible", (0.25, 0.75)), ("prefix", (0.25, 0.75)),
+                                         ("history", (0.25, 0.75))])
 def test_a_finished_group_gets_the_undivided_groups_decision(rule, bounds):
     lo, hi = bounds
     cfg = _cfg(f"filter.lower={lo}", f"filter.upper={hi}", "filter.partial_group=2", f"filter.partial_rule={rule}")
@@ -71,7 +168,14 @@ def test_a_finished_group_gets_the_undivided_groups_decision(rule, bounds):
     whole = GroupScorer(full_cfg).process(engine.generate(reqs, params, 0))
     ref = {g.key: g for g in whole.accepted + whole.rejected}
     scorer = GroupScorer(cfg)
-    first = scorer.process(engine.generate([PromptRequest(r.key, r.uid, r.message, r.label, 2, r.seed) for r in reqs], params, 0))
+    # history: every prompt's last group was unanimous, all like its undivided group's first sample
+    hist = {g.uid: {(1.0 if g.samples[0].accuracy_reward >= 1.0 else 0.0): 4.0} for g in whole.accepted + whole.rejected}
+    first_parts = engine.generate([PromptRequest(r.key, r.uid, r.message, r.label, 2, r.seed) for r in reqs], params, 0)
+    if rule == "history":  # filter.partial_min_pass=null (auto): the driver passes the round's threshold
+        with pytest.raises(ValueError, match="caller passes the threshold"):
+            GroupScorer(_cfg(f"filter.lower={lo}", f"filter.upper={hi}", "filter.partial_group=2", "filter.partial_rule=history",
+                             "filter.partial_min_pass=null")).process(first_parts, hist)
+    first = scorer.process(first_parts, hist, 0.25) if rule == "history" else scorer.process(first_parts)
     by_key = {r.key: r for r in reqs}
     rest = engine.generate([PromptRequest(k, by_key[k].uid, by_key[k].message, by_key[k].label, 2, by_key[k].seed, start=2)
                             for k in first.continued], params, 0)
@@ -89,8 +193,10 @@ def test_a_finished_group_gets_the_undivided_groups_decision(rule, bounds):
     lost = {g.key for g in whole.accepted} - kept
     if rule == "feasible":  # exact: the same groups train, and what stopped early could not have passed
         assert not lost and all(not ref[g.key].kept for g in first.rejected)
-    else:
+    elif rule == "prefix":
         assert lost  # the guess drops groups the filter would have kept: why it is opt-in
+    else:  # a prediction: it stops groups early (some that would have passed), and only feasible ones are finished
+        assert first.early_dropped > 0 and len(first.continued) > 0
     if bounds == (0.75, 1.0):
         assert first.early_dropped > 0  # these bounds let a group be decided from 2 samples
 
@@ -119,3 +225,9 @@ def test_partial_group_and_stream_config_errors():
         _cfg("rollout.stream_depth=0")
     with pytest.raises(ConfigError, match="filter.partial_rule"):
         _cfg("filter.partial_group=2", "filter.partial_rule=guess")
+    with pytest.raises(ConfigError, match="'filter.partial_rule'=history decides partly drawn groups: it needs 'filter.partial_group'"):
+        _cfg("filter.partial_rule=history")
+    with pytest.raises(ConfigError, match="'filter.partial_min_pass'=0"):
+        _cfg("filter.partial_group=2", "filter.partial_rule=history", "filter.partial_min_pass=0")
+    with pytest.raises(ConfigError, match="filter.history_decay"):
+        _cfg("filter.partial_group=2", "filter.partial_rule=history", "filter.history_decay=1.5")
