@@ -271,10 +271,12 @@ class RFTDriver:
                 pending.append(ref)
         rest = [r for r in reward_refs if r not in done_results]
         done_results.update(zip(rest, ray.get(rest)))
-        if self.prompt_history is not None:  # recorded once the round is decided: a prompt comes once per round
-            for r in reward_refs:
-                for uid, accuracies, kept in done_results[r]["decided"]:
-                    self.prompt_history.record(uid, accuracies, kept)
+        if self.prompt_history is not None:
+            # recorded once the round is decided, in the feeder's order (a batch may hold a prompt twice, across an
+            # episode's end, and decayed weights depend on the order), not in the order engines finished
+            decided = sorted((tuple(key), uid, accuracies, kept) for r in reward_refs for key, uid, accuracies, kept in done_results[r]["decided"])
+            for _, uid, accuracies, kept in decided:
+                self.prompt_history.record(uid, accuracies, kept)
         return [done_results[r] for r in reward_refs]
 
     def _draw(self, version: int, rounds: int) -> Optional[List[PromptRequest]]:

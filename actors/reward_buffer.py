@@ -77,5 +77,5 @@ class RewardWorker:
             "score_seconds": time.time() - t0,
         }
         if self.scorer.filter.partial_rule == "history":  # what the driver's prompt history records
-            out["decided"] = [[g.uid, [s.accuracy_reward for s in g.samples], g.kept] for g in batch.accepted + batch.rejected]
+            out["decided"] = [[list(g.key), g.uid, [s.accuracy_reward for s in g.samples], g.kept] for g in batch.accepted + batch.rejected]
         return out

@@ -235,7 +235,7 @@ class FilterConfig:
     partial_group: int = 0
     partial_rule: str = "feasible"  # feasible (never drops a group the filter would keep) | prefix (the k pass on their own)
     # | history (feasible, and predicted to pass with probability >= partial_min_pass from the prompt's earlier groups)
-    # or null (auto): (n - k) / the samples generated per kept group so far (finishing pays when P x that cost > n - k)
+    # or null (auto): (n - k) / the samples decided per kept group so far (+2n samples, +1 group: finish when P x that >= n - k)
     partial_min_pass: Optional[float] = 0.25
     history_decay: float = 0.5  # partial_rule=history: what a prompt's earlier group weighs each time a newer one is recorded
 

@@ -101,8 +101,9 @@ def can_still_pass(accuracies: Sequence[float], n: int, metric: str = "full_matc
     if rule == "history":
         if min_pass is None:
             raise ValueError("partial-group rule 'history' needs its threshold min_pass")
+        # the tolerance: a certain pass sums to 1 only up to rounding, and min_pass=1 must finish it
         return (can_still_pass(accuracies, n, metric, lower, upper) and
-                pass_probability(accuracies, n, history, metric, lower, upper) >= min_pass)
+                pass_probability(accuracies, n, history, metric, lower, upper) >= min_pass - 1e-9)
     if rule != "feasible":
         raise ValueError(f"unknown partial-group rule '{rule}' (feasible | prefix | history)")
     rest = n - k

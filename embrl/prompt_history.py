@@ -47,6 +47,9 @@ class PromptHistory:
                 "values": {u: sorted(h.items()) for u, h in self._values.items()}}
 
     def load_state_dict(self, state: Dict[str, Any]) -> None:
+        if state.get("metric", self.metric) != self.metric:
+            raise ValueError(f"the checkpoint's prompt history holds 'filter.metric'={state['metric']} values; this run has "
+                             f"'filter.metric'={self.metric}: resume with the same metric, or start a fresh run")
         self._values = {u: {float(v): float(w) for v, w in pairs} for u, pairs in state.get("values", {}).items()}
         self.samples, self.kept = state.get("samples", 0), state.get("kept", 0)
 

@@ -79,6 +79,8 @@ def test_history_rule_stops_groups_the_exact_rule_cannot_and_records_every_decid
     # decay 1.0: the history holds every decided sample of every prompt once (early-dropped groups' 2 included)
     weights = {u: sum(d.prompt_history.get(u).values()) for u in d.prompt_history.for_uids([r["id"] for r in d.feeder.rows])}
     assert sum(weights.values()) == c["samples_scored"] and len(weights) == len(d.feeder.rows)
+    # ... and what the auto threshold reads: every decided sample, every kept group
+    assert (d.prompt_history.samples, d.prompt_history.kept) == (c["samples_scored"], c["groups_kept"])
     # a driver restored from the checkpoint state goes on exactly as the uninterrupted one: same decisions, same groups
     resumed = lean(tmp_path / "resumed", 2, *common, *rule)
     resumed.load_driver_state(state)

@@ -117,6 +117,9 @@ def test_history_rule_stops_what_the_history_says_and_never_an_exact_keep():
     assert can_still_pass([1.0, 1.0], 4, history=mixed.get("p"), **kw)
     with pytest.raises(ValueError, match="needs its threshold"):
         can_still_pass([1.0, 1.0], 4, rule="history")
+    # every completion passes: finished even at min_pass=1, though the probabilities sum to 1 only up to rounding
+    assert all(can_still_pass(head, 8, lower=0.1, upper=0.9, rule="history", history={0.0: 3.0, 1.0: 2.0}, min_pass=1.0)
+               for head in ([1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 1.0, 0.0, 1.0]))
     # infeasible groups stop whatever the history and the threshold
     assert not can_still_pass([0.0, 0.0], 4, lower=0.75, upper=1.0, rule="history", history={1.0: 50.0}, min_pass=1e-9)
     for head in itertools.product((0.0, 1.0), repeat=2):
@@ -138,6 +141,8 @@ def test_prompt_history_decays_and_survives_a_json_round_trip():
     assert back.get("a") == h.get("a") and back.for_uids(["a", "zzz"]) == {"a": h.get("a")}
     with pytest.raises(ValueError, match="decay"):
         PromptHistory(1.5)
+    with pytest.raises(ValueError, match="'filter.metric'=mean_accuracy values; this run has 'filter.metric'=full_match_fraction"):
+        PromptHistory(0.5).load_state_dict(h.state_dict())
 
 
 def test_auto_threshold_is_the_cost_of_finishing_over_the_cost_of_a_kept_group():
