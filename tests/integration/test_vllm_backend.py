@@ -72,8 +72,11 @@ def test_weight_update_matches_transformers_greedy_and_moves_the_version(setup):
 
 
 @pytest.mark.ray
-@pytest.mark.parametrize("sync", ["object_store", "nccl"])
-def test_short_rft_loop_with_vllm_engines(ray_cluster, tmp_path, sync):
+@pytest.mark.parametrize("sync,learner", [("object_store", ()), ("nccl", ()),
+                                          # LoRA's merged weights broadcast from a DeepSpeed ZeRO-2 learner (repro-smol's GPU shape)
+                                          ("nccl", ("learner.backend=deepspeed", "learner.zero_stage=2", "learner.lora_rank=4"))],
+                         ids=["object_store", "nccl", "nccl-zero2-lora"])
+def test_short_rft_loop_with_vllm_engines(ray_cluster, tmp_path, sync, learner):
     """Both weight paths through vLLM's worker extension (the broadcast one over gloo here, NCCL on GPUs); every sync
     checks the engine's fingerprint against the learner's."""
     from actors.driver import RFTDriver
@@ -81,13 +84,17 @@ def test_short_rft_loop_with_vllm_engines(ray_cluster, tmp_path, sync):
 
     cfg = mock_cfg(tmp_path, str(tmp_path), "rollout.backend=vllm", "rollout.num_engines=1", "rollout.max_model_len=4096", "rollout.generate_max_len=24",
                    "rft.max_steps=2", "filter.enabled=false", f"reward.reward_file={os.path.dirname(__file__)}/../fixtures/length_reward.py",
-                   f"rollout.sync_backend={sync}")
+                   f"rollout.sync_backend={sync}", *learner)
     d = RFTDriver(cfg)
     d.start()
     try:
+        import ray
+
+        before = ray.get(d.learner.ranks[0].checksum.remote(True))
         s = d.run()
         assert s["steps"] == 2 and s["counters"]["samples_trained"] == 32
-        import ray
+        # the weights moved (with LoRA: the merged W + BA the engine received, checked by every sync's fingerprint)
+        assert ray.get(d.learner.ranks[0].checksum.remote(True)) != before
 
         assert ray.get([e.version.remote() for e in d.engines]) == [2]
         assert all(h["train/response_length"] > 0 for h in d.history)
