@@ -261,11 +261,9 @@ class RFTDriver:
             free.append(i)
             self.counters["groups_generated"] += sum(1 for g in groups if g.samples[0].index == 0)
             self.counters["samples_generated"] += sum(len(g.samples) for g in groups)
-            if self.prompt_history is not None:  # only first parts are decided early
-                ref = self.reward.process.remote(groups, self.prompt_history.for_uids([g.uid for g in groups if g.samples[0].index == 0]),
-                                                 min_pass)
-            else:
-                ref = self.reward.process.remote(groups)
+            # filter.partial_rule=history: the prompts' histories for the first parts (only they are decided early)
+            hist = self.prompt_history.for_uids([g.uid for g in groups if g.samples[0].index == 0]) if self.prompt_history is not None else None
+            ref = self.reward.process.remote(groups, hist, min_pass)
             reward_refs.append(ref)
             if k:
                 pending.append(ref)

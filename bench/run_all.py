@@ -17,6 +17,7 @@ import json
 import os
 import random
 import shutil
+import statistics
 import sys
 import tempfile
 import time
@@ -250,16 +251,15 @@ def bench_filter_waste(shared: str) -> None:
             finally:
                 shutdown_lean(actors)
         out[name] = runs
-    mean = lambda xs: sum(xs) / len(xs)  # noqa: E731
-    paper = mean([r[0] for r in out[arms[0][0]]])
+    paper = statistics.mean([r[0] for r in out[arms[0][0]]])
     for name, _ in arms:
         runs = out[name]
-        ratio = mean([r[0] for r in runs])
+        ratio = statistics.mean([r[0] for r in runs])
         row("filter waste", f"generated/trained samples, {name}", ratio, "ratio",
-            f"paper / this {paper / ratio:.2f}; per seed {' '.join(f'{r[0]:.2f}' for r in runs)}; acc, 2nd half {mean([r[1] for r in runs]):.3f}; "
+            f"paper / this {paper / ratio:.2f}; per seed {' '.join(f'{r[0]:.2f}' for r in runs)}; acc, 2nd half {statistics.mean([r[1] for r in runs]):.3f}; "
             f"{sum(r[2] for r in runs)} steps, {sum(r[4] for r in runs)} trained, {sum(r[3] for r in runs)} groups stopped early")
     for name in ("partial_group=2, history", "partial_group=1, history, auto")[: 1 if SMOKE else 2]:
-        row("filter waste", f"reduction of generation per trained sample, {name}", paper / mean([r[0] for r in out[name]]), "x",
+        row("filter waste", f"reduction of generation per trained sample, {name}", paper / statistics.mean([r[0] for r in out[name]]), "x",
             "same steps, mean of the seeds")
 
 

@@ -71,8 +71,7 @@ def pass_probability(accuracies: Sequence[float], n: int, history: Optional[Mapp
         weights[round(v * VALUE_GRID)] += w
     support = np.nonzero(weights)[0]
     step = weights[support] / weights.sum()
-    dist = np.zeros(1)
-    dist[0] = 1.0
+    dist = np.ones(1)
     for _ in range(n - k):  # the distribution of the rest's summed values, one draw at a time
         nxt = np.zeros(len(dist) + VALUE_GRID)
         for idx, p in zip(support, step):

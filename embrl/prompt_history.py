@@ -19,7 +19,7 @@ class PromptHistory:
 
     def min_pass(self, n: int, k: int) -> float:
         """filter.partial_min_pass=null: finishing a group costs n - k samples; stopping one that would have passed
-        costs a kept group, about (samples per kept group) to replace. Finish when P x that > n - k. The estimate
+        costs a kept group, about (samples per kept group) to replace. Finish when P x that >= n - k. The estimate
         starts from one kept group per 2n samples, so the first round neither stops everything nor nothing."""
         per_kept = (self.samples + 2 * n) / (self.kept + 1)
         return min(1.0, (n - k) / per_kept)
@@ -38,12 +38,9 @@ class PromptHistory:
     def get(self, uid: str) -> Dict[float, float]:
         return dict(self._values.get(uid, {}))
 
-    def __len__(self) -> int:
-        return len(self._values)
-
     def state_dict(self) -> Dict[str, Any]:
         # JSON keys are strings: the values travel as [value, weight] pairs
-        return {"decay": self.decay, "metric": self.metric, "samples": self.samples, "kept": self.kept,
+        return {"metric": self.metric, "samples": self.samples, "kept": self.kept,
                 "values": {u: sorted(h.items()) for u, h in self._values.items()}}
 
     def load_state_dict(self, state: Dict[str, Any]) -> None:
