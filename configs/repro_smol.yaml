@@ -29,6 +29,7 @@ learner:
   learning_rate: 5.0e-5
   lora_rank: 16
   lora_alpha: 32
+  lora_layers: 10  # the top 10 of 30 layers: the lower 20 need no backward pass (a step ~2x faster on 2 cores)
 resources:
   num_cpus: 2
   actor_threads: 2
@@ -50,7 +51,9 @@ sft:
   learning_rate: 5.0e-4  # LoRA: the adapters start at 0 and need a larger rate than full fine-tuning
   lr_scheduler: cosine
   warmup_ratio: 0.05
-  per_device_batch_size: 4
+  # one row per forward pass, 4 accumulated: a batch of 4 padded ~1,800-token rows held 24 GB of activations (OOM)
+  per_device_batch_size: 1
+  grad_accum_steps: 4
   group_by_prompt: true
 eval:
   protocol: embrl_v0

@@ -155,6 +155,9 @@ class LearnerConfig:
     lora_dropout: float = 0.0
     lora_target_modules: List[str] = field(default_factory=lambda: ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj",
                                                                     "up_proj", "down_proj"])
+    # adapters on the top N decoder layers only (null: all): the layers below then train nothing and need no backward
+    # pass, which halves a CPU step on SmolLM2 with the top 10 of 30 (README, SmolLM2 on 2 cores)
+    lora_layers: Optional[int] = None
 
 
 @dataclass
@@ -459,7 +462,7 @@ RANGES: Dict[str, Range] = {
     "learner.zero_stage": Range(0, 3), "learner.num_nodes": POS, "learner.num_gpus_per_node": POS,
     "learner.learning_rate": LR, "learner.lr_warmup_ratio": RATIO, "learner.adam_betas": RATIO,
     "learner.weight_decay": NONNEG, "learner.max_norm": Range(0, lo_open=True), "learner.seed": SEED,
-    "learner.lora_rank": NONNEG, "learner.lora_alpha": Range(0, lo_open=True), "learner.lora_dropout": RATIO,
+    "learner.lora_rank": NONNEG, "learner.lora_alpha": Range(0, lo_open=True), "learner.lora_dropout": RATIO, "learner.lora_layers": POS,
     "reference.num_nodes": POS, "reference.num_gpus_per_node": POS,
     "resources.num_cpus": POS, "resources.actor_num_cpus": Range(0, lo_open=True), "resources.actor_threads": POS, "resources.placement_timeout_s": SECONDS,
     "rft.rollout_batch_size": POS, "rft.train_batch_size": POS, "rft.micro_train_batch_size": POS, "rft.max_epochs": POS,

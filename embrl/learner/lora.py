@@ -5,7 +5,8 @@ merged model under the base model's own parameter names: engines (hf, mock, vLLM
 
 from __future__ import annotations
 
-from typing import Any, Dict, Iterator, List, Sequence, Tuple
+import re
+from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
 
 import torch
 
@@ -21,15 +22,29 @@ def _lora_layer_cls():
     return LoraLayer
 
 
+def decoder_layer_count(model: torch.nn.Module) -> int:
+    """Blocks under a `.layers.N.` name (the decoder's in every supported model; a vision tower's are `blocks`)."""
+    found = {int(m.group(1)) for n, _ in model.named_modules() for m in [re.search(r"(?:^|\.)layers\.(\d+)$", n)] if m}
+    return max(found) + 1 if found else 0
+
+
 def apply_lora(model: torch.nn.Module, rank: int, alpha: float, dropout: float, target_modules: Sequence[str],
-               exclude_modules: Sequence[str] = ()) -> List[str]:
+               exclude_modules: Sequence[str] = (), top_layers: Optional[int] = None) -> List[str]:
     """Injects LoRA adapters into the modules whose names end with one of `target_modules` (outside
-    `exclude_modules`, e.g. a frozen vision tower) and freezes everything else; returns the adapted module names."""
+    `exclude_modules`, e.g. a frozen vision tower; within the top `top_layers` decoder layers when set) and freezes
+    everything else; returns the adapted module names."""
     _lora_layer_cls()
     from peft import LoraConfig, inject_adapter_in_model
 
+    layers = None
+    if top_layers is not None:
+        n = decoder_layer_count(model)
+        if not 1 <= top_layers <= n:
+            raise ValueError(f"'learner.lora_layers'={top_layers}: this model has {n} decoder layers (`.layers.N`), so it must be 1..{n}")
+        layers = list(range(n - top_layers, n))
     cfg = LoraConfig(r=rank, lora_alpha=alpha, lora_dropout=dropout, target_modules=list(target_modules),
-                     exclude_modules=list(exclude_modules) or None, bias="none")
+                     exclude_modules=list(exclude_modules) or None, bias="none", layers_to_transform=layers,
+                     layers_pattern="layers" if layers is not None else None)
     try:
         inject_adapter_in_model(cfg, model, adapter_name=ADAPTER)
     except ValueError as e:  # peft's "Target modules {...} not found in the base model"

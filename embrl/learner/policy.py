@@ -100,7 +100,8 @@ class PolicyLearner(LogProbModel):
         if tower is not None and cfg.model.freeze_visual_encoder:
             tower_ids = {id(m) for m in tower.modules()}
             exclude = [n for n, m in self.model.named_modules() if id(m) in tower_ids and n]
-        self.lora_modules = apply_lora(self.model, ln.lora_rank, ln.lora_alpha, ln.lora_dropout, ln.lora_target_modules, exclude)
+        self.lora_modules = apply_lora(self.model, ln.lora_rank, ln.lora_alpha, ln.lora_dropout, ln.lora_target_modules, exclude,
+                                       ln.lora_layers)
         if cfg.model.gradient_checkpointing:
             # with the embeddings frozen, checkpointed blocks would see inputs without grad and return none
             self.model.enable_input_require_grads()

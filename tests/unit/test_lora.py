@@ -143,3 +143,21 @@ def test_bad_lora_settings_name_the_key(over, match):
 def test_unknown_target_modules_name_the_key_and_the_models_layers(text_model):
     with pytest.raises(ValueError, match=r"lora_target_modules' \['qkv'\] matches no module.*q_proj"):
         PolicyLearner(text_model, _cfg(**{"learner.lora_target_modules": "[qkv]"}))
+
+
+def test_lora_layers_adapts_only_the_top_layers_and_the_rest_stays_the_base(text_model):
+    torch.manual_seed(0)
+    lr = PolicyLearner(text_model, _cfg(**{"learner.lora_layers": 1}))
+    plain = load_model(text_model, "float32")
+    top = plain.config.num_hidden_layers - 1
+    assert top >= 1 and len(lr.lora_modules) == 3 and all(f".layers.{top}." in n for n in lr.lora_modules)
+    assert _step(lr)["grad_norm"] > 0 and _step(lr, 1)["grad_norm"] > 0
+    state = lr.trainable_state()
+    assert set(state) == {n for n, _ in plain.named_parameters()
+                          if f".layers.{top}." in n and n.endswith(("q_proj.weight", "v_proj.weight", "down_proj.weight"))}
+    names = dict(plain.named_parameters())
+    assert max(float((state[n] - names[n].detach()).abs().max()) for n in state) > 1e-4
+    with pytest.raises(ValueError, match=rf"'learner.lora_layers'={top + 2}: this model has {top + 1} decoder layers"):
+        PolicyLearner(text_model, _cfg(**{"learner.lora_layers": top + 2}))
+    with pytest.raises(ConfigError, match="learner.lora_layers"):
+        _cfg(**{"learner.lora_layers": 0})
