@@ -24,6 +24,7 @@ SETTINGS = {
     "full prompt, shared prefix": [],
     "full prompt, shared prefix, LoRA r16": ["learner.lora_rank=16"],
     "scene prompt, shared prefix, LoRA r16": ["learner.lora_rank=16", "data.prompt_actions=scene"],
+    "scene prompt, shared prefix, LoRA r16, top 10 layers": ["learner.lora_rank=16", "data.prompt_actions=scene", "learner.lora_layers=10"],
 }
 
 

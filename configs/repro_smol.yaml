@@ -24,7 +24,9 @@ rollout:
   n_samples_per_prompt: 4
   micro_rollout_batch_size: 2
   temperature: 1.0
-  generate_max_len: 160
+  # SmolLM2 writes the expert's answers in 147 tokens (median; p90 314, max 490): at 160, 90 of 197 were cut and
+  # the first RFT run starved at step 2 (repro.max_cut_answers checks this before anything trains)
+  generate_max_len: 384
 learner:
   learning_rate: 5.0e-5
   lora_rank: 16
@@ -57,9 +59,10 @@ sft:
   group_by_prompt: true
 eval:
   protocol: embrl_v0
-  max_new_tokens: 200
+  max_new_tokens: 512
   batch_size: 16  # SmolLM2's KV cache: repro_mini's 60 is sized for the tiny model
 repro:
+  max_cut_answers: 0.1  # repro_mini's is off
   out_dir: runs/repro_smol
   base_from: model  # model.path: SmolLM2 as imported
   seeds: [0, 1, 2]

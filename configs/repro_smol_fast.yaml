@@ -22,6 +22,7 @@ sft:
 eval:
   max_new_tokens: 24
 repro:
+  max_cut_answers: 1.0  # its lengths are shrunk on purpose (24 tokens)
   out_dir: runs/repro_smol_fast
   seeds: [0]
   sft_trajectories: 1

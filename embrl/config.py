@@ -382,6 +382,10 @@ class ReproConfig:
     # rerun into the same out_dir and keep the stages that finished (SFT->SFT model, final RFT checkpoint at
     # rft.max_steps, evaluation summaries); delete a stage's directory to redo it
     reuse: bool = False
+    # the share of expert answers (SFT rows, the model's tokenizer) that rollout.generate_max_len or eval.max_new_tokens
+    # may cut before the repro refuses to start (embrl/data/target_room.py); 1 = no check (the fast presets' lengths
+    # are shrunk on purpose)
+    max_cut_answers: float = 0.1
     # EmbodiedBench's habitat configs: every model is also evaluated on the six generated EB-Habitat sets, the
     # paper's out-of-domain (unseen) half; nothing under it may feed SFT or RFT. null: EB-ALFRED only
     habitat_src: Optional[str] = None
@@ -483,7 +487,7 @@ RANGES: Dict[str, Range] = {
     "eval.max_episodes": POS, "eval.max_env_steps": POS, "eval.max_invalid_actions": NONNEG, "eval.max_new_tokens": POS,
     "eval.temperature": NONNEG, "eval.seed": SEED, "eval.habitat_seed": SEED, "eval.n_shot": NONNEG, "eval.batch_size": POS, "data.n_shot": NONNEG,
     "repro.seeds": SEED, "repro.sft_trajectories": POS, "repro.extra_trajectories": POS,
-    "repro.eval_episodes_per_subset": POS, "repro.warmup_epochs": NONNEG, "repro.warmup_learning_rate": LR,
+    "repro.eval_episodes_per_subset": POS, "repro.max_cut_answers": Range(0, 1), "repro.warmup_epochs": NONNEG, "repro.warmup_learning_rate": LR,
     "repro.habitat_episodes_per_subset": POS,
 }
 

@@ -199,6 +199,28 @@ def pretrained_base(cfg: EmbrlConfig):
     return path
 
 
+def _check_generation_room(cfg: EmbrlConfig, tokenizer_dir: str, data: str) -> None:
+    """The generation limits against the expert's answers in the model's tokenizer (embrl/data/target_room.py)."""
+    from transformers import AutoTokenizer
+
+    from embrl.data.sft_rows import read_sharegpt
+    from embrl.data.target_room import assistant_lengths, check_room
+
+    if cfg.repro.max_cut_answers >= 1:
+        return
+    tok = AutoTokenizer.from_pretrained(tokenizer_dir)
+    rows = []
+    for sub in ("sft_rows", "extra_rows"):
+        if os.path.isfile(os.path.join(data, sub, "sft.jsonl")):
+            rows += read_sharegpt(os.path.join(data, sub))[0]
+    limits = {"eval.max_new_tokens": cfg.eval.max_new_tokens}
+    if {"sft_rft", "sft_rft_online"} & set(cfg.repro.models):
+        limits["rollout.generate_max_len"] = cfg.rollout.generate_max_len
+    for w in check_room(assistant_lengths(rows, tok), limits, f"{data}/{{sft_rows,extra_rows}} ({tokenizer_dir}'s tokenizer)",
+                        cfg.repro.max_cut_answers):
+        print(w)
+
+
 def _base_and_sft(cfg: EmbrlConfig, R: Any, data: str, sd: str, seed: int):
     from embrl.sft import run_sft
 
@@ -248,6 +270,10 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
     if R.sft_model is None:
         build_sft_expert(srcs["sft"], os.path.join(data, "sft_rows"), cfg, progress=False)
     build_sft_expert(srcs["extra"], os.path.join(data, "extra_rows"), cfg, progress=False)
+    room_checked = False
+    if pretrained_base(cfg) or R.sft_model:  # its tokenizer is there before anything trains
+        _check_generation_room(cfg, R.sft_model or pretrained_base(cfg), data)
+        room_checked = True
     results: Dict[str, Dict[int, Any]] = {}
     habitat: Dict[str, Dict[int, Any]] = {}
     evals = [("eval", results, dict(eval__domain="eb_alfred", eval__src=R.eval_src, eval__splits=R.eval_splits, eval__max_episodes=R.eval_episodes_per_subset))]
@@ -269,6 +295,9 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
             shared = _base_and_sft(cfg, R, data, sd, seed)
             timings["sft"] = timings.get("sft", 0) + time.time() - t
         base, sft = shared
+        if not room_checked:  # a model from scratch has its tokenizer once the first SFT is built
+            _check_generation_room(cfg, sft, data)
+            room_checked = True
         t = time.time()
         sft_sft = os.path.join(sd, "sft_sft", "model")
         if "sft_sft" not in R.models:

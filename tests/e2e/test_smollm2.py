@@ -32,3 +32,22 @@ def test_imported_model_has_the_gguf_models_logits(smol):
     assert tok.decode(ids[0]).startswith("<|im_start|>system\n") and tok.eos_token == "<|im_end|>"
     with torch.no_grad():
         assert torch.equal(model(input_ids=ids).logits, quantized(input_ids=ids).logits)
+
+
+def test_repro_smol_limits_hold_the_expert_answers_in_smollm2s_tokenizer(smol, tmp_path):
+    """configs/repro_smol.yaml's generation limits against its own 116 trajectories' expert answers: they pass, and
+    the 160 tokens it had before (which cut 90 of 197 answers and starved RFT) is refused naming the key."""
+    from embrl.config import ConfigError, load_config
+    from embrl.data.sft_expert import build_sft_expert
+    from launch.repro import _check_generation_room, _split_source
+    from tests.conftest import CONFIGS, SUBSET_TRAIN
+
+    cfg = load_config(os.path.join(CONFIGS, "repro_smol.yaml"), [f"model.path={smol}", f"data.src={SUBSET_TRAIN}"])
+    R, data = cfg.repro, str(tmp_path)
+    srcs = _split_source(cfg.data.src, data, R.sft_trajectories, R.extra_trajectories, R.extra_spread)
+    build_sft_expert(srcs["sft"], os.path.join(data, "sft_rows"), cfg, progress=False)
+    build_sft_expert(srcs["extra"], os.path.join(data, "extra_rows"), cfg, progress=False)
+    _check_generation_room(cfg, smol, data)
+    cfg.rollout.generate_max_len = 160
+    with pytest.raises(ConfigError, match=r"'rollout.generate_max_len'=160 cuts \d+ of \d+ expert answers"):
+        _check_generation_room(cfg, smol, data)
