@@ -1,0 +1,67 @@
+"""Where an SFT planner's answers go wrong: teacher-forced next-token accuracy on the expert's answer, split into the
+tokens of the action ids and the rest, and the share of whole ids right (every digit token of an id). A cheap check
+(one forward per row, no generation) of whether a model learned the action list's name -> id lookup.
+
+    python -m bench.sft_id_accuracy --model DIR --rows runs/repro_smol/data/sft_rows [--n 20]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+
+ID = re.compile(r'"action_id": (\d+)')
+
+
+def id_accuracy(model_dir: str, rows, n: int) -> dict:
+    import torch
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
+    tok = AutoTokenizer.from_pretrained(model_dir)
+    model = AutoModelForCausalLM.from_pretrained(model_dir, dtype=torch.float32).eval()
+    return {"model": model_dir, **accuracy(model, tok, rows, n)}
+
+
+def accuracy(model, tok, rows, n: int) -> dict:
+    import torch
+
+    right = {"id": 0, "other": 0}
+    count = {"id": 0, "other": 0}
+    whole, ids = 0, 0
+    for row in rows[:n]:
+        msgs = row["messages"]
+        prompt = tok(tok.apply_chat_template(msgs[:-1], add_generation_prompt=True, tokenize=False), add_special_tokens=False)["input_ids"]
+        answer = msgs[-1]["content"]
+        enc = tok(answer, add_special_tokens=False, return_offsets_mapping=True)
+        toks, offsets = enc["input_ids"], enc["offset_mapping"]
+        with torch.no_grad():
+            logits = model(input_ids=torch.tensor([prompt + toks]), logits_to_keep=len(toks) + 1).logits[0, :-1]
+        pred = logits.argmax(-1).tolist()
+        spans = [m.span(1) for m in ID.finditer(answer)]
+        for j, (a, b) in enumerate(offsets):
+            kind = "id" if any(a < e and b > s for s, e in spans) else "other"
+            right[kind] += pred[j] == toks[j]
+            count[kind] += 1
+        for s, e in spans:
+            ids += 1
+            whole += all(pred[j] == toks[j] for j, (a, b) in enumerate(offsets) if a < e and b > s)
+    return {"rows": min(n, len(rows)), "id_token_accuracy": round(right["id"] / max(count["id"], 1), 3),
+            "other_token_accuracy": round(right["other"] / max(count["other"], 1), 3), "whole_ids_right": whole, "ids": ids}
+
+
+def main() -> None:
+    from embrl.data.sft_rows import read_sharegpt
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--model", required=True, action="append", help="repeat to compare models on the same rows")
+    ap.add_argument("--rows", required=True, help="sharegpt rows (a directory holding sft.jsonl, or the file)")
+    ap.add_argument("--n", type=int, default=20)
+    a = ap.parse_args()
+    rows = read_sharegpt(a.rows)[0]
+    for m in a.model:
+        print(json.dumps(id_accuracy(m, rows, a.n)), flush=True)
+
+
+if __name__ == "__main__":
+    main()
