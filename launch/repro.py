@@ -270,10 +270,10 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
     if R.sft_model is None:
         build_sft_expert(srcs["sft"], os.path.join(data, "sft_rows"), cfg, progress=False)
     build_sft_expert(srcs["extra"], os.path.join(data, "extra_rows"), cfg, progress=False)
-    room_checked = False
-    if pretrained_base(cfg) or R.sft_model:  # its tokenizer is there before anything trains
-        _check_generation_room(cfg, R.sft_model or pretrained_base(cfg), data)
-        room_checked = True
+    known_tokenizer = R.sft_model or pretrained_base(cfg)  # there before anything trains
+    if known_tokenizer:
+        _check_generation_room(cfg, known_tokenizer, data)
+    room_checked = bool(known_tokenizer)
     results: Dict[str, Dict[int, Any]] = {}
     habitat: Dict[str, Dict[int, Any]] = {}
     evals = [("eval", results, dict(eval__domain="eb_alfred", eval__src=R.eval_src, eval__splits=R.eval_splits, eval__max_episodes=R.eval_episodes_per_subset))]

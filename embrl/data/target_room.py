@@ -10,17 +10,15 @@ from typing import Dict, List, Sequence
 
 from embrl.config import ConfigError
 
-MAX_CUT = 0.1  # more than this share of expert answers cut by a limit is a config error (repro.max_cut_answers)
-
 
 def assistant_lengths(rows: Sequence[dict], tokenizer) -> List[int]:
     """Tokens of each row's last assistant turn (the plan the model must write), without special tokens."""
+    from embrl.models.processor import text_only_messages
+
     out = []
     for r in rows:
-        text = [m for m in r["messages"] if m.get("role") == "assistant"][-1].get("content", "")
-        if isinstance(text, list):
-            text = "".join(p.get("text", "") for p in text if isinstance(p, dict))
-        out.append(len(tokenizer(str(text), add_special_tokens=False)["input_ids"]))
+        answer = text_only_messages([m for m in r["messages"] if m.get("role") == "assistant"][-1:])[0]
+        out.append(len(tokenizer(str(answer.get("content", "")), add_special_tokens=False)["input_ids"]))
     return out
 
 
@@ -29,9 +27,9 @@ def length_summary(lengths: Sequence[int]) -> Dict[str, int]:
     return {"rows": len(s), "median": s[len(s) // 2], "p90": s[min(len(s) - 1, int(0.9 * len(s)))], "max": s[-1]} if s else {"rows": 0}
 
 
-def check_room(lengths: Sequence[int], limits: Dict[str, int], where: str, max_cut: float = MAX_CUT) -> List[str]:
-    """Raises ConfigError naming the key when a limit cuts more than `max_cut` of the answers; returns a warning line
-    per limit that cuts some."""
+def check_room(lengths: Sequence[int], limits: Dict[str, int], where: str, max_cut: float) -> List[str]:
+    """Raises ConfigError naming the key when a limit cuts more than `max_cut` (repro.max_cut_answers) of the answers;
+    returns a warning line per limit that cuts some."""
     if not lengths:
         return []
     summ = length_summary(lengths)

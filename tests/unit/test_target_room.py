@@ -17,11 +17,11 @@ def test_a_limit_that_cuts_more_than_the_share_is_refused_one_that_cuts_less_war
     assert length_summary(lengths) == {"rows": 10, "median": 10, "p90": 60, "max": 60}
     with pytest.raises(ConfigError, match=r"'rollout.generate_max_len'=40 cuts 2 of 10 expert answers in rows \(tokens: median 10, "
                                           r"p90 60, max 60\).*raise 'rollout.generate_max_len' to at least 60"):
-        check_room(lengths, {"rollout.generate_max_len": 40}, "rows")
-    assert check_room(lengths, {"eval.max_new_tokens": 55}, "rows") == [
+        check_room(lengths, {"rollout.generate_max_len": 40}, "rows", 0.1)
+    assert check_room(lengths, {"eval.max_new_tokens": 55}, "rows", 0.1) == [
         "warning: 'eval.max_new_tokens'=55 cuts 1 of 10 expert answers in rows (tokens: median 10, p90 60, max 60)"]
-    assert check_room(lengths, {"eval.max_new_tokens": 60, "rollout.generate_max_len": 100}, "rows") == []
-    assert check_room(lengths, {"rollout.generate_max_len": 40}, "rows", max_cut=0.2) != []  # 2 of 10 is not above 20%
+    assert check_room(lengths, {"eval.max_new_tokens": 60, "rollout.generate_max_len": 100}, "rows", 0.1) == []
+    assert check_room(lengths, {"rollout.generate_max_len": 40}, "rows", 0.2) != []  # 2 of 10 is not above 20%
 
 
 @pytest.fixture(scope="module")
@@ -46,8 +46,8 @@ def test_lengths_are_the_last_assistant_turn_in_the_tokenizer(tiny):
 
 
 def test_the_repro_stops_before_training_when_the_limits_cut_the_expert_plans(tiny, tmp_path):
-    """A pretrained base (its tokenizer known up front) and 8 new tokens: exit 2, nothing trained; the shipped
-    SmolLM2 preset's own limits are checked by tests/e2e/test_repro_smol_fast.py's sibling in the e2e suite."""
+    """A pretrained base (its tokenizer known up front) and 8 new tokens: exit 2, nothing trained (the shipped
+    SmolLM2 preset's own limits: tests/e2e/test_smollm2.py::test_repro_smol_limits_hold_the_expert_answers_in_smollm2s_tokenizer)."""
     out = tmp_path / "repro"
     args = ["--config", os.path.join(CONFIGS, "repro_smol.yaml"), f"model.path={tiny}", f"repro.out_dir={out}",
             f"data.src={SUBSET_TRAIN}", "repro.sft_trajectories=4", "repro.extra_trajectories=2", "eval.max_new_tokens=8"]
