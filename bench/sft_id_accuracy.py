@@ -1,6 +1,7 @@
 """Where an SFT planner's answers go wrong: teacher-forced next-token accuracy on the expert's answer, split into the
-tokens of the action ids and the rest, and the share of whole ids right (every digit token of an id). A cheap check
-(one forward per row, no generation) of whether a model learned the action list's name -> id lookup.
+tokens of the action ids and the rest, and how many whole ids, whole names and whole steps (id and name) are right
+(every token of them). A cheap check (one forward per row, no generation) of whether a model learned the action
+list's name -> id lookup; with `data.sft_plan_order=name_first` rows the name comes first and the id is the lookup.
 
     python -m bench.sft_id_accuracy --model DIR --rows runs/repro_smol/data/sft_rows [--n 20]
 """
@@ -12,6 +13,7 @@ import json
 import re
 
 ID = re.compile(r'"action_id": (\d+)')
+NAME = re.compile(r'"action_name": "([^"]*)"')
 
 
 def id_accuracy(model_dir: str, rows, n: int) -> dict:
@@ -28,7 +30,7 @@ def accuracy(model, tok, rows, n: int) -> dict:
 
     right = {"id": 0, "other": 0}
     count = {"id": 0, "other": 0}
-    whole, ids = 0, 0
+    whole, ids, names, steps = 0, 0, 0, 0
     for row in rows[:n]:
         msgs = row["messages"]
         prompt = tok(tok.apply_chat_template(msgs[:-1], add_generation_prompt=True, tokenize=False), add_special_tokens=False)["input_ids"]
@@ -39,15 +41,24 @@ def accuracy(model, tok, rows, n: int) -> dict:
             logits = model(input_ids=torch.tensor([prompt + toks]), logits_to_keep=len(toks) + 1).logits[0, :-1]
         pred = logits.argmax(-1).tolist()
         spans = [m.span(1) for m in ID.finditer(answer)]
+        name_spans = [m.span(1) for m in NAME.finditer(answer)]
         for j, (a, b) in enumerate(offsets):
             kind = "id" if any(a < e and b > s for s, e in spans) else "other"
             right[kind] += pred[j] == toks[j]
             count[kind] += 1
-        for s, e in spans:
-            ids += 1
-            whole += all(pred[j] == toks[j] for j, (a, b) in enumerate(offsets) if a < e and b > s)
+
+        def all_right(s, e):
+            return all(pred[j] == toks[j] for j, (a, b) in enumerate(offsets) if a < e and b > s)
+
+        id_ok = [all_right(s, e) for s, e in spans]
+        name_ok = [all_right(s, e) for s, e in name_spans]
+        ids += len(spans)
+        whole += sum(id_ok)
+        names += sum(name_ok)
+        steps += sum(i and m for i, m in zip(id_ok, name_ok))  # the plan's steps pair up in order, whichever key leads
     return {"rows": min(n, len(rows)), "id_token_accuracy": round(right["id"] / max(count["id"], 1), 3),
-            "other_token_accuracy": round(right["other"] / max(count["other"], 1), 3), "whole_ids_right": whole, "ids": ids}
+            "other_token_accuracy": round(right["other"] / max(count["other"], 1), 3), "whole_ids_right": whole,
+            "whole_names_right": names, "whole_steps_right": steps, "ids": ids}
 
 
 def main() -> None:

@@ -80,6 +80,10 @@ class DataConfig:
     shuffle: bool = True
     seed: int = 42
     sft_target: str = "annotated"  # annotated (reasoning/plan text from high_descs) | compact (short text fields)
+    # the keys of each expert plan step: id_first = {"action_id", "action_name"}, EmbodiedBench's schema (every GPU
+    # preset); name_first = a CPU option: the model names the action, then looks its id up in the list (JSON parsing
+    # and the reward read keys, not their order)
+    sft_plan_order: str = "id_first"
     # `embrl data sft-expert`: extra rows per trajectory that replan mid-task (history of expert steps, then a failed
     # action and its feedback, as the evaluation shows them); 0 = first planning step only
     sft_replan_rows: int = 0
@@ -540,6 +544,7 @@ _CHOICES = {
     "data.prompt_template": ("rft", "eb_alfred", "eb_habitat"),
     "data.overlong": ("drop", "truncate", "error"),
     "data.sft_target": ("annotated", "compact"),
+    "data.sft_plan_order": ("id_first", "name_first"),
     "data.protocol": ("embrl_v0", "embodiedbench"),
     "data.prompt_actions": ("all", "scene"),
     "rollout.backend": ("mock", "hf", "vllm"),

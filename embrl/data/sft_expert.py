@@ -50,10 +50,19 @@ def _solve_length(ep: Episode) -> int:
     return len(ep.expert_actions) if env.success else 0
 
 
-def expert_target(ep: Episode, space: ActionSpace, descs: List[str], env, start: int = 0, style: str = "annotated") -> str:
+def plan_step(action_id: int, name: str, order: str = "id_first") -> dict:
+    """One executable-plan step; `name_first` writes the name before the id, so a small model decides the action in
+    words and then copies the id that the prompt's list gives that name."""
+    if order == "name_first":
+        return {"action_name": name, "action_id": action_id}
+    return {"action_id": action_id, "action_name": name}
+
+
+def expert_target(ep: Episode, space: ActionSpace, descs: List[str], env, start: int = 0, style: str = "annotated",
+                  order: str = "id_first") -> str:
     """The assistant turn: reasoning/visual/language fields from the annotations, the remaining expert plan.
     `compact` keeps the four keys with short text, for CPU-sized models whose generation budget is small."""
-    plan = [{"action_id": space.id_of(a), "action_name": space.name_of(space.id_of(a))} for a in ep.expert_actions[start:]]
+    plan = [plan_step(space.id_of(a), space.name_of(space.id_of(a)), order) for a in ep.expert_actions[start:]]
     if style == "compact":
         return json.dumps({"reasoning_and_reflection": _sentence(ep.instruction), "visual_state_description": "",
                            "language_plan": "", "executable_plan": plan})
@@ -133,7 +142,8 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
             prompt = prompt_for(ep, space, vision=bool(images), only=only)
             rows.append({
                 "messages": [{"role": "user", "content": "<image>" * len(images) + prompt},
-                             {"role": "assistant", "content": expert_target(ep, space, ann.get("high_descs", []), env, style=cfg.data.sft_target)}],
+                             {"role": "assistant", "content": expert_target(ep, space, ann.get("high_descs", []), env, style=cfg.data.sft_target,
+                                                                       order=cfg.data.sft_plan_order)}],
                 "images": images,
                 "task_id": ep.uid, "task_type": ep.task_type, "num_actions": len(ep.expert_actions),
             })
@@ -151,7 +161,8 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
                 prompt = prompt_for(ep, space, history, vision=bool(r_images), only=only)
                 rows.append({
                     "messages": [{"role": "user", "content": "<image>" * len(r_images) + prompt},
-                                 {"role": "assistant", "content": expert_target(ep, space, descs, renv, start=k, style=cfg.data.sft_target)}],
+                                 {"role": "assistant", "content": expert_target(ep, space, descs, renv, start=k, style=cfg.data.sft_target,
+                                                                           order=cfg.data.sft_plan_order)}],
                     "images": r_images, "task_id": ep.uid, "task_type": ep.task_type, "num_actions": n_steps - k, "replan_from": k,
                 })
                 counts["replan_rows"] += 1

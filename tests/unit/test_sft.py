@@ -149,6 +149,32 @@ def test_replan_rows_continue_the_expert_plan_after_a_failed_action(tmp_path):
     assert failed >= 50  # nearly every replan row shows a failed action and its feedback
 
 
+def test_name_first_rows_hold_the_same_plans_and_score_the_same(tmp_path):
+    """data.sft_plan_order=name_first: every step writes its name, then its id; the plans, the reward and what the
+    evaluation executes are those of EmbodiedBench's id-first rows."""
+    from embrl.evaluation.protocol import plan_ids
+
+    rows = {}
+    for order in ("id_first", "name_first"):
+        cfg = load_config(None, ["data.sft_replan_rows=1", "data.render_observations=false", "data.sft_target=compact",
+                                 f"data.sft_plan_order={order}"])
+        build_sft_expert(SUBSET_TRAIN, str(tmp_path / order), cfg, progress=False)
+        rows[order] = read_sharegpt(str(tmp_path / order))[0]
+    assert len(rows["id_first"]) == len(rows["name_first"]) > 500
+    recs = {f"{r['task_dir']}/{r['trial']}": r for r in map(json.loads, open(SUBSET_TRAIN))}
+    for a, b in zip(rows["id_first"], rows["name_first"]):
+        ta, tb = a["messages"][1]["content"], b["messages"][1]["content"]
+        assert a["messages"][0] == b["messages"][0] and ta != tb
+        pa, pb = json.loads(ta)["executable_plan"], json.loads(tb)["executable_plan"]
+        assert [list(s) for s in pa] == [["action_id", "action_name"]] * len(pa)
+        assert [list(s) for s in pb] == [["action_name", "action_id"]] * len(pb) and pa == pb
+        space = build_episode(recs[a["task_id"]]).make_env(render=False).action_space
+        gold = [s["action_name"] for s in pa]
+        sa, sb = (score_response(t, gold, space.as_map(), RewardRules()) for t in (ta, tb))
+        assert (sa.format_reward, sa.accuracy_reward, sa.reason) == (sb.format_reward, sb.accuracy_reward, sb.reason) == (0.5, 1.0, "ok")
+        assert plan_ids(ta, len(space)) == plan_ids(tb, len(space)) == [s["action_id"] for s in pa]
+
+
 def test_sft_resume_continues_the_uninterrupted_run(expert_rows, vl_model, tmp_path):
     from safetensors.torch import load_file
 
