@@ -6,17 +6,18 @@
 # Run from the repository root after `embrl model import-gguf --out runs/models/smollm2`.
 set -euo pipefail
 OUT=${OUT:-runs/probe_order}
+TRAIN_N=${TRAIN_N:-60}   # training trajectories per order (the held-out 20 follow them in the shuffle)
 CFG=configs/repro_smol.yaml
 for order in id_first name_first; do
   python -m launch.cli data sft-expert --src data/alfred/alfred_subset_train.jsonl --out $OUT/rows_$order --config $CFG \
     data.sft_plan_order=$order > /dev/null 2>&1
-  python - "$OUT" "$order" <<'PY'
+  python - "$OUT" "$order" "$TRAIN_N" <<'PY'
 import json, os, random, sys
-out, order = sys.argv[1:]
+out, order, n = sys.argv[1], sys.argv[2], int(sys.argv[3])
 rows = [json.loads(l) for l in open(f"{out}/rows_{order}/sft.jsonl")]
 ids = sorted({r["task_id"] for r in rows})
 random.Random(3).shuffle(ids)
-train, held = set(ids[:60]), ids[60:80]
+train, held = set(ids[:n]), ids[n:n + 20]
 for name, keep in (("train", [r for r in rows if r["task_id"] in train]),
                    ("held", [r for r in rows if r["task_id"] in held and "replan_from" not in r])):
     os.makedirs(f"{out}/{name}_{order}", exist_ok=True)
