@@ -4,7 +4,7 @@
 # rendered and evaluated with data.protocol / eval.protocol=embodiedbench (EmbodiedBench's prompt files from
 # ../shared, n_shot 0 as make repro-mini). Run from the repository root; writes under runs/.
 set -euo pipefail
-# SEEDS overrides the config's three seeds, e.g. SEEDS="[0,1]" where a session cannot hold the whole run (~2.9 h)
+# SEEDS overrides the config's three seeds, e.g. SEEDS="[0,1]" (the whole run took 2 h 6 min on 2 idle cores)
 SEEDS=${SEEDS:-[0,1,2]}
 EB=../shared/data/embodiedbench
 TRAIN=../shared/data/alfred/alfred_train.jsonl
@@ -18,16 +18,16 @@ stamp rows
 embrl data sft-expert --src $TRAIN --out runs/rows --config $CFG data.sft_replan_rows=2 data.annotation=all $PROTO
 embrl model tiny --kind qwen2 --out runs/base --config $CFG
 # stage B's rows: all rows of 700 random trajectories; the extra pool: train trajectories stage B did not see
-python - <<'PY'
-import json, random
+python - "$TRAIN" <<'PY'
+import json, os, random, sys
 rows = [json.loads(l) for l in open("runs/rows/sft.jsonl")]
 ids = sorted({r["task_id"] for r in rows})
 random.Random(7).shuffle(ids)
 keep = set(ids[:700])
-import os; os.makedirs("runs/rowsB", exist_ok=True)
+os.makedirs("runs/rowsB", exist_ok=True)
 with open("runs/rowsB/sft.jsonl", "w") as f:
     n = sum(f.write(json.dumps(r) + "\n") > 0 for r in rows if r["task_id"] in keep)
-trajs = [l for l in open("../shared/data/alfred/alfred_train.jsonl") if l.strip()]
+trajs = [l for l in open(sys.argv[1]) if l.strip()]
 pool = [l for l in trajs if "{task_dir}/{trial}".format(**json.loads(l)) not in keep]
 random.Random(9).shuffle(pool)
 open("runs/extra_pool.jsonl", "w").writelines(pool)
