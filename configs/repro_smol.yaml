@@ -16,6 +16,9 @@ data:
   prompt_actions: scene
   prompt_max_len: 2600
   overlong: drop
+  # SFT targets write each step's name before its id: written id first, SmolLM2 learned id 133 for nearly every
+  # action; after its name the id is right 3x as often teacher-forced (docs/results/sft_plan_order_20261219)
+  sft_plan_order: name_first
   sft_replan_rows: 1  # a replan row per trajectory: the evaluation asks for a replan after every failed action
   max_samples: 24  # RFT prompts: per-step prompts of the 16 extra trajectories
 rollout:
