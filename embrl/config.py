@@ -87,6 +87,9 @@ class DataConfig:
     # `embrl data sft-expert`: extra rows per trajectory that replan mid-task (history of expert steps, then a failed
     # action and its feedback, as the evaluation shows them); 0 = first planning step only
     sft_replan_rows: int = 0
+    # extra rows per trajectory at a mid-task step k whose history is the expert's first k actions, all succeeded, and
+    # whose target is the rest of the plan: the RFT per-step prompts' decomposition; 0 = none
+    sft_step_rows: int = 0
     # the episodes rows are rendered from, as `embrl eval` builds them under eval.protocol: embrl_v0 | embodiedbench
     # (EmbodiedBench's per-scene action ids and instance numbering); a model is evaluated under the protocol it
     # trained on
@@ -459,7 +462,7 @@ RANGES: Dict[str, Range] = {
                                         "vision_hidden_size", "vision_num_heads", "vision_intermediate_size",
                                         "tokenizer_corpus_trajectories")},
     "model.tiny.seed": SEED,
-    "data.prompt_max_len": POS, "data.max_samples": POS, "data.seed": SEED, "data.sft_replan_rows": NONNEG,
+    "data.prompt_max_len": POS, "data.max_samples": POS, "data.seed": SEED, "data.sft_replan_rows": NONNEG, "data.sft_step_rows": NONNEG,
     "rollout.num_engines": POS, "rollout.tensor_parallel_size": POS, "rollout.gpu_memory_utilization": Range(0, 1, lo_open=True),
     "rollout.n_samples_per_prompt": POS, "rollout.micro_rollout_batch_size": POS, "rollout.stream_depth": POS,
     "rollout.temperature": NONNEG, "rollout.top_p": Range(0, 1, lo_open=True), "rollout.top_k": Range(-1),

@@ -80,14 +80,21 @@ def _history_entry(info: Dict[str, Any], fallback: str) -> Dict[str, Any]:
     return {"action_id": info["action_id"], "action_name": info["action_description"] or fallback, "env_feedback": info["env_feedback"]}
 
 
-def replan_state(ep: Episode, k: int, rng: random.Random, attempts: int = 12):
-    """The environment after the expert's first k actions and one action that fails there (what the evaluation
-    replans after), with the history as the planner sees it; the failed action changes nothing but the feedback."""
+def expert_state(ep: Episode, k: int):
+    """The environment after the expert's first k actions, with the history as the planner sees it: the state an
+    RFT per-step prompt of step k shows (every action succeeded)."""
     env = ep.make_env(render=False)
     history = []
     for a in ep.expert_actions[:k]:
         _, _, _, info = env.step(a)
         history.append(_history_entry(info, str(a)))
+    return env, history
+
+
+def replan_state(ep: Episode, k: int, rng: random.Random, attempts: int = 12):
+    """The environment after the expert's first k actions and one action that fails there (what the evaluation
+    replans after), with the history as the planner sees it; the failed action changes nothing but the feedback."""
+    env, history = expert_state(ep, k)
     space = env.action_space
     for _ in range(attempts):
         probe = copy.deepcopy(env)  # an action that succeeds would change the state: try it on a copy
@@ -149,25 +156,32 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
             })
             counts[ep.task_type] += 1
             n_steps = solve_len  # replanning after the goal is reached means nothing
-            rng = random.Random(f"{cfg.data.seed}:{ep.uid}:{ann_idx}")
-            for k in sorted(rng.sample(range(1, n_steps), min(cfg.data.sft_replan_rows, n_steps - 1))) if n_steps > 1 else []:
-                renv, history = replan_state(ep, k, rng)
+            def mid_task_row(menv, history, k: int, kind: str):
+                """A row planning the rest from step k: `replan` (a failed action last) or `step` (none failed)."""
                 descs = ann.get("high_descs", [])
                 descs = descs[k:] if len(descs) == n_steps else descs  # aligned with the plan only when one per action
-                r_images = []
-                if images:  # the observation where the replanning happens
-                    r_images = [os.path.join("images", f"{safe_filename(traj.trial)}_{ann_idx}_replan{k}.png")]
-                    render_world(renv.world).save(os.path.join(out_dir, r_images[0]))
-                prompt = prompt_for(ep, space, history, vision=bool(r_images), only=only)
+                m_images = []
+                if images:  # the observation where the planning happens
+                    m_images = [os.path.join("images", f"{safe_filename(traj.trial)}_{ann_idx}_{kind}{k}.png")]
+                    render_world(menv.world).save(os.path.join(out_dir, m_images[0]))
+                prompt = prompt_for(ep, space, history, vision=bool(m_images), only=only)
                 rows.append({
-                    "messages": [{"role": "user", "content": "<image>" * len(r_images) + prompt},
-                                 {"role": "assistant", "content": expert_target(ep, space, descs, renv, start=k, style=cfg.data.sft_target,
+                    "messages": [{"role": "user", "content": "<image>" * len(m_images) + prompt},
+                                 {"role": "assistant", "content": expert_target(ep, space, descs, menv, start=k, style=cfg.data.sft_target,
                                                                            order=cfg.data.sft_plan_order)}],
-                    "images": r_images, "task_id": ep.uid, "task_type": ep.task_type, "num_actions": n_steps - k, "replan_from": k,
+                    "images": m_images, "task_id": ep.uid, "task_type": ep.task_type, "num_actions": n_steps - k, f"{kind}_from": k,
                 })
-                counts["replan_rows"] += 1
-    return rows, {"rows": len(rows), "task_types": {k: v for k, v in counts.items() if k not in ("skipped", "replan_rows")},
-                  "replan_rows": counts["replan_rows"], "skipped": counts["skipped"], "bad_rows": len(report.errors),
+                counts[f"{kind}_rows"] += 1
+
+            rng = random.Random(f"{cfg.data.seed}:{ep.uid}:{ann_idx}")
+            for k in sorted(rng.sample(range(1, n_steps), min(cfg.data.sft_replan_rows, n_steps - 1))) if n_steps > 1 else []:
+                mid_task_row(*replan_state(ep, k, rng), k, "replan")
+            # its own stream: adding step rows leaves the replan rows as they were
+            srng = random.Random(f"{cfg.data.seed}:{ep.uid}:{ann_idx}:steps")
+            for k in sorted(srng.sample(range(1, n_steps), min(cfg.data.sft_step_rows, n_steps - 1))) if n_steps > 1 else []:
+                mid_task_row(*expert_state(ep, k), k, "step")
+    return rows, {"rows": len(rows), "task_types": {k: v for k, v in counts.items() if k not in ("skipped", "replan_rows", "step_rows")},
+                  "replan_rows": counts["replan_rows"], "step_rows": counts["step_rows"], "skipped": counts["skipped"], "bad_rows": len(report.errors),
                   "errors": (report.errors + errors)[:100]}
 
 

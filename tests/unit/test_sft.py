@@ -2,13 +2,14 @@
 
 import json
 import os
+import re
 
 import pytest
 import torch
 
 from embrl.actions import ActionSpace
 from embrl.config import load_config
-from embrl.data.sft_expert import build_sft_expert
+from embrl.data.sft_expert import build_sft_expert, build_sft_rows
 from embrl.data.sft_rows import IGNORE, encode_row, read_sharegpt
 from embrl.envs.episode import build_episode
 from embrl.models.processor import load_processor
@@ -147,6 +148,39 @@ def test_replan_rows_continue_the_expert_plan_after_a_failed_action(tmp_path):
                 break
         assert env.success, (row["task_id"], k)
     assert failed >= 50  # nearly every replan row shows a failed action and its feedback
+
+
+def test_step_rows_are_the_rft_per_step_prompts_answered_by_the_rest_of_the_expert_plan(tmp_path):
+    """data.sft_step_rows: the history holds the expert's first k actions, all succeeded, as an RFT per-step prompt
+    shows them; every RFT prompt past step 0 has its step row (same text) when every k is drawn, and the row's plan
+    is that prompt's label. The replan rows stay as they were."""
+    from embrl.data.rft_dataset import build_rft_samples
+
+    src = tmp_path / "eight.jsonl"
+    src.write_text("".join([line for line in open(SUBSET_TRAIN) if line.strip()][::35]))
+    over = ["data.render_observations=false", "data.sft_target=compact", "data.sft_plan_order=name_first", "data.prompt_actions=scene",
+            "data.sft_replan_rows=1"]
+    rows, stats = build_sft_rows(str(src), str(tmp_path / "s"), load_config(None, over + ["data.sft_step_rows=99"]), progress=False)
+    steps = [r for r in rows if "step_from" in r]
+    firsts = [r for r in rows if "step_from" not in r and "replan_from" not in r]
+    assert len(firsts) == 8 and stats["step_rows"] == len(steps) > 8
+    for f in firsts:  # every step k from 1 to the last before the goal (a plan may solve its episode before its end)
+        ks = [r["step_from"] for r in steps if r["task_id"] == f["task_id"]]
+        assert ks == list(range(1, len(ks) + 1)) and f["num_actions"] - 1 - len(ks) in (0, 1)
+    by_prompt = {r["messages"][0]["content"]: r for r in steps + firsts}  # an ALFRED step may start no EB action: its history is empty
+    rcfg = load_config(None, over + ["data.action_space=eb_alfred", "data.prompt_template=eb_alfred"])
+    samples, _ = build_rft_samples(str(src), rcfg, progress=False)
+    later = [s for s in samples if s["step"] > 0]
+    assert sum(len(s["history"]) > 0 for s in later) >= 8
+    for s in later:
+        row = by_prompt[json.loads(s["message"])[0]["content"][-1]["text"]]
+        assert row["task_id"] == s["task_id"] and row.get("step_from", 0) == len(s["history"])
+        assert [it["action_name"] for it in json.loads(row["messages"][1]["content"])["executable_plan"]] == list(s["label"])
+    for r in steps:
+        history = re.findall(r"^Step (\d+), action id \d+, .*, env feedback: (.*)$", r["messages"][0]["content"], re.M)
+        assert [int(h[0]) for h in history] == list(range(r["step_from"])) and all("successfully" in h[1] for h in history)
+    without, _ = build_sft_rows(str(src), str(tmp_path / "n"), load_config(None, over), progress=False)
+    assert without == [r for r in rows if "step_from" not in r]
 
 
 def test_name_first_rows_hold_the_same_plans_and_score_the_same(tmp_path):
