@@ -87,8 +87,9 @@ class DataConfig:
     # `embrl data sft-expert`: extra rows per trajectory that replan mid-task (history of expert steps, then a failed
     # action and its feedback, as the evaluation shows them); 0 = first planning step only
     sft_replan_rows: int = 0
-    # extra rows per trajectory at a mid-task step k whose history is the expert's first k actions, all succeeded, and
-    # whose target is the rest of the plan: the RFT per-step prompts' decomposition; 0 = none
+    # extra rows per trajectory at a mid-task step k (where an ALFRED high-level step starts) whose history is the
+    # expert's first k actions, all succeeded, and whose target is the rest of the plan: an eb_alfred RFT per-step
+    # prompt with its label as the answer; 0 = none
     sft_step_rows: int = 0
     # the episodes rows are rendered from, as `embrl eval` builds them under eval.protocol: embrl_v0 | embodiedbench
     # (EmbodiedBench's per-scene action ids and instance numbering); a model is evaluated under the protocol it

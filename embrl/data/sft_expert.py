@@ -176,9 +176,11 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
             rng = random.Random(f"{cfg.data.seed}:{ep.uid}:{ann_idx}")
             for k in sorted(rng.sample(range(1, n_steps), min(cfg.data.sft_replan_rows, n_steps - 1))) if n_steps > 1 else []:
                 mid_task_row(*replan_state(ep, k, rng), k, "replan")
+            # where RFT asks: the first action of an ALFRED high-level step (one may expand to several actions);
             # its own stream: adding step rows leaves the replan rows as they were
+            starts = sorted({a for a, _ in ep.step_spans if 0 < a < n_steps})
             srng = random.Random(f"{cfg.data.seed}:{ep.uid}:{ann_idx}:steps")
-            for k in sorted(srng.sample(range(1, n_steps), min(cfg.data.sft_step_rows, n_steps - 1))) if n_steps > 1 else []:
+            for k in sorted(srng.sample(starts, min(cfg.data.sft_step_rows, len(starts)))):
                 mid_task_row(*expert_state(ep, k), k, "step")
     return rows, {"rows": len(rows), "task_types": {k: v for k, v in counts.items() if k not in ("skipped", "replan_rows", "step_rows")},
                   "replan_rows": counts["replan_rows"], "step_rows": counts["step_rows"], "skipped": counts["skipped"], "bad_rows": len(report.errors),

@@ -152,8 +152,8 @@ def test_replan_rows_continue_the_expert_plan_after_a_failed_action(tmp_path):
 
 def test_step_rows_are_the_rft_per_step_prompts_answered_by_the_rest_of_the_expert_plan(tmp_path):
     """data.sft_step_rows: the history holds the expert's first k actions, all succeeded, as an RFT per-step prompt
-    shows them; every RFT prompt past step 0 has its step row (same text) when every k is drawn, and the row's plan
-    is that prompt's label. The replan rows stay as they were."""
+    shows them; with every k drawn, the step rows' prompts are the RFT prompts past step 0 (same text, both ways),
+    and each row's plan is that prompt's label. The replan rows stay as they were."""
     from embrl.data.rft_dataset import build_rft_samples
 
     src = tmp_path / "eight.jsonl"
@@ -164,14 +164,13 @@ def test_step_rows_are_the_rft_per_step_prompts_answered_by_the_rest_of_the_expe
     steps = [r for r in rows if "step_from" in r]
     firsts = [r for r in rows if "step_from" not in r and "replan_from" not in r]
     assert len(firsts) == 8 and stats["step_rows"] == len(steps) > 8
-    for f in firsts:  # every step k from 1 to the last before the goal (a plan may solve its episode before its end)
-        ks = [r["step_from"] for r in steps if r["task_id"] == f["task_id"]]
-        assert ks == list(range(1, len(ks) + 1)) and f["num_actions"] - 1 - len(ks) in (0, 1)
     by_prompt = {r["messages"][0]["content"]: r for r in steps + firsts}  # an ALFRED step may start no EB action: its history is empty
     rcfg = load_config(None, over + ["data.action_space=eb_alfred", "data.prompt_template=eb_alfred"])
     samples, _ = build_rft_samples(str(src), rcfg, progress=False)
     later = [s for s in samples if s["step"] > 0]
     assert sum(len(s["history"]) > 0 for s in later) >= 8
+    # where RFT asks and nowhere else (ALFRED steps that expand to several actions are not split)
+    assert {r["messages"][0]["content"] for r in steps} == {json.loads(s["message"])[0]["content"][-1]["text"] for s in later if s["history"]}
     for s in later:
         row = by_prompt[json.loads(s["message"])[0]["content"][-1]["text"]]
         assert row["task_id"] == s["task_id"] and row.get("step_from", 0) == len(s["history"])
