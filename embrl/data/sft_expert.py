@@ -156,6 +156,7 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
             })
             counts[ep.task_type] += 1
             n_steps = solve_len  # replanning after the goal is reached means nothing
+
             def mid_task_row(menv, history, k: int, kind: str):
                 """A row planning the rest from step k: `replan` (a failed action last) or `step` (none failed)."""
                 descs = ann.get("high_descs", [])

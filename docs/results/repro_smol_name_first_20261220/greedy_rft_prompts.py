@@ -7,39 +7,36 @@ plan from the prompt's history (the per-step prompts show the expert's first k a
 import json
 import sys
 
-import pandas as pd
 import torch
 from transformers import AutoModelForCausalLM, AutoTokenizer
 
 from embrl.actions import eb_alfred
-from embrl.plan import parse_response
+from embrl.data.rft_dataset import load_rft_dataset
+from embrl.models.processor import text_only_messages
+from embrl.plan import parse_response, plan_items
 from embrl.reward import RewardRules, score_response
 
 
 def main() -> None:
     data, models = sys.argv[1], sys.argv[2:]
-    df = pd.read_parquet(f"{data}/train.parquet")
+    prompts = load_rft_dataset(data).to_list()
     amap = eb_alfred().as_map()
     for m in models:
         tok = AutoTokenizer.from_pretrained(m)
         model = AutoModelForCausalLM.from_pretrained(m, dtype=torch.float32).eval()
         acc, restarts, rows = [], 0, []
-        for _, r in df.iterrows():
-            msgs = json.loads(r.message)
-            for msg in msgs:  # text models take plain-string content
-                if isinstance(msg["content"], list):
-                    msg["content"] = "".join(p.get("text", "") for p in msg["content"])
+        for r in prompts:
+            msgs = text_only_messages(json.loads(r["message"]))
             enc = tok.apply_chat_template(msgs, add_generation_prompt=True, return_tensors="pt", return_dict=True)
             out = model.generate(**enc, max_new_tokens=384, do_sample=False)
             text = tok.decode(out[0, enc["input_ids"].shape[1]:], skip_special_tokens=True)
-            s = score_response(text, list(r.label), amap, RewardRules())
-            obj = parse_response(text).obj
-            plan = [str(it.get("action_name", "")) for it in (obj or {}).get("executable_plan", []) if isinstance(it, dict)]
-            history = list(r.history)
+            s = score_response(text, list(r["label"]), amap, RewardRules())
+            plan = [str(it.get("action_name", "")) for it in plan_items(parse_response(text).obj) or [] if isinstance(it, dict)]
+            history = list(r["history"])
             restart = bool(history) and bool(plan) and plan[0] == history[0]  # begins again with an executed action
             restarts += restart
             acc.append(s.accuracy_reward)
-            rows.append({"step": int(r.step), "history": len(history), "label": list(r.label)[:2], "plan": plan[:3],
+            rows.append({"step": int(r["step"]), "history": len(history), "label": list(r["label"])[:2], "plan": plan[:3],
                          "accuracy": round(s.accuracy_reward, 3), "format": round(s.format_reward, 3), "restarts": restart})
             print(json.dumps(rows[-1]), flush=True)
         with_h = [a for a, r in zip(acc, rows) if r["history"]]
