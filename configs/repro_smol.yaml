@@ -1,6 +1,6 @@
 # `make repro-smol`: the paper's comparison on a real pretrained instruct model, SmolLM2-135M-Instruct (imported by
 # `embrl model import-gguf --out runs/models/smollm2`; the Makefile does it), on 2 CPU cores. base = SmolLM2 zero-shot;
-# SFT = LoRA SFT on expert-rendered EB-ALFRED rows of 100 shipped train trajectories (one SFT model for every seed);
+# SFT = LoRA SFT (all layers) on expert-rendered EB-ALFRED rows of 100 shipped train trajectories (one SFT model for every seed);
 # SFT->SFT = more LoRA SFT on 16 other train trajectories spread over the task types; SFT->RFT = GRPO with the
 # accuracy filter on the same 16 trajectories' per-step prompts. Each model evaluated greedily on EB-ALFRED's six
 # subsets (the Makefile passes ../shared's splits when present). CPU levers (README, SmolLM2): LoRA, the scene's own
@@ -20,7 +20,11 @@ data:
   # action; after its name the id is right 3x as often teacher-forced (docs/results/sft_plan_order_20261219)
   sft_plan_order: name_first
   sft_replan_rows: 1  # a replan row per trajectory: the evaluation asks for a replan after every failed action
-  max_samples: 24  # RFT prompts: per-step prompts of the 16 extra trajectories
+  # two rows per trajectory whose history is the expert's first k actions, all executed, as in RFT's per-step prompts:
+  # with first plans and replans only, the SFT model restarted the plan on 9 of 10 such prompts and RFT starved
+  # (docs/results/repro_smol_name_first_20261220)
+  sft_step_rows: 2
+  max_samples: null  # RFT prompts: every per-step prompt of the 16 extra trajectories (24 took those of 6)
 rollout:
   backend: hf
   num_engines: 1
@@ -34,7 +38,9 @@ learner:
   learning_rate: 5.0e-5
   lora_rank: 16
   lora_alpha: 32
-  lora_layers: 10  # the top 10 of 30 layers: the lower 20 need no backward pass (a step ~2x faster on 2 cores)
+  # all 30 layers: after 5 SFT steps the loss was 0.39 against 0.62 with the top 10, for 1.6x the time per step
+  # (docs/results/repro_smol_steprows_20261220); the top 10 left 14 of 16 restarts where all 30 left 7
+  lora_layers: null
 resources:
   num_cpus: 2
   actor_threads: 2
@@ -56,9 +62,11 @@ sft:
   learning_rate: 5.0e-4  # LoRA: the adapters start at 0 and need a larger rate than full fine-tuning
   lr_scheduler: cosine
   warmup_ratio: 0.05
-  # one row per forward pass, 4 accumulated: a batch of 4 padded ~1,800-token rows held 24 GB of activations (OOM)
-  per_device_batch_size: 1
-  grad_accum_steps: 4
+  # 8 rows a step; a micro-batch holds up to 4 rows of one trajectory (group_by_prompt keeps them together), which
+  # share ~1,600 of their ~1,700 prompt tokens: the learner runs that prefix once (2.1x the rows/s of one row per
+  # pass). Rows that part early never share a micro-batch: 4 padded ~1,800-token rows held 24 GB of activations (OOM)
+  per_device_batch_size: 4
+  grad_accum_steps: 2
   group_by_prompt: true
 eval:
   protocol: embrl_v0

@@ -4,7 +4,6 @@ model, freezing, DeepSpeed and checkpoints; the output directory is an HF checkp
 from __future__ import annotations
 
 import copy
-import math
 import os
 import random
 import time
@@ -66,20 +65,76 @@ def _prompt_of(ex: Any) -> tuple:
     return tuple(ex.input_ids[:first])
 
 
+def _shared(a: tuple, b: tuple) -> int:
+    n = 0
+    for x, y in zip(a, b):
+        if x != y:
+            break
+        n += 1
+    return n
+
+
+def _joins(head: tuple, prompt: tuple) -> bool:
+    """A row runs in its cluster's micro-batch when it shares at least half of its prompt with the cluster's first
+    row: one trajectory's first plan, replan and step rows share ~1,600 of ~1,700 tokens, rows of other scenes only the
+    rules (~400), and batching those pays their padded activations (4 such rows OOMed at 24 GB) for no shared work."""
+    return 2 * _shared(head, prompt) >= len(prompt)
+
+
+def prompt_clusters(train_set: List[Any], order: List[int]) -> List[List[int]]:
+    """`order` sorted by prompt, cut into runs of rows that share most of their prompt (`_joins`)."""
+    clusters: List[List[int]] = []
+    head: tuple = ()
+    for i in order:
+        p = _prompt_of(train_set[i])
+        if clusters and _joins(head, p):
+            clusters[-1].append(i)
+        else:
+            clusters.append([i])
+            head = p
+    return clusters
+
+
 def epoch_batches(train_set: List[Any], per_step: int, rng: random.Random, group_by_prompt: bool) -> List[List[int]]:
-    """One epoch's optimizer-step windows. With group_by_prompt the rows are sorted by prompt, so each window holds
-    rows that open alike (one scene's action list) and the learner runs their shared prefix once; the windows are
-    then shuffled, and a random offset per epoch moves their boundaries."""
+    """One epoch's optimizer-step windows. With group_by_prompt the rows are sorted by prompt and cut into clusters
+    that share most of their prompt (a trajectory's rows, a scene's); the clusters, shuffled, are packed whole into
+    windows of up to per_step rows (one larger than per_step is cut), so the learner runs each cluster's prefix once
+    (`prefix_micro_batches`) and the packing changes from epoch to epoch."""
     order = list(range(len(train_set)))
     rng.shuffle(order)  # replayed from the seed on resume, so the data order continues where it stopped
     if not group_by_prompt:
         return [order[i: i + per_step] for i in range(0, len(order), per_step)]
     order.sort(key=lambda i: _prompt_of(train_set[i]))  # stable: equal prompts keep the shuffled order
-    off = rng.randrange(per_step)
-    cuts = [order[:off]] if off else []
-    cuts += [order[i: i + per_step] for i in range(off, len(order), per_step)]
-    rng.shuffle(cuts)
-    return cuts
+    chunks = [c[i: i + per_step] for c in prompt_clusters(train_set, order) for i in range(0, len(c), per_step)]
+    rng.shuffle(chunks)
+    windows: List[List[int]] = []
+    for c in chunks:
+        if windows and len(windows[-1]) + len(c) <= per_step:
+            windows[-1].extend(c)
+        else:
+            windows.append(list(c))
+    return windows
+
+
+def prefix_micro_batches(window: List[Any], size: int) -> List[List[Any]]:
+    """A grouped window's micro-batches: consecutive rows of one cluster, at most `size`; a micro-batch never mixes
+    rows that part early in their prompt (the learner's shared prefix would be short and the padding long)."""
+    out: List[List[Any]] = []
+    head: tuple = ()
+    for ex in window:
+        p = _prompt_of(ex)
+        if out and len(out[-1]) < size and _joins(head, p):
+            out[-1].append(ex)
+        else:
+            out.append([ex])
+            head = p
+    return out
+
+
+def steps_per_epoch(train_set: List[Any], per_step: int, group_by_prompt: bool) -> int:
+    """Grouped windows hold whole clusters, so an epoch may take more than len / per_step steps; packing depends on
+    the shuffle, and the schedule's length is the count for one seeded draw."""
+    return len(epoch_batches(train_set, per_step, random.Random(0), group_by_prompt))
 
 
 def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
@@ -111,8 +166,7 @@ def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
     n_eval = int(len(examples) * s.eval_fraction)
     eval_set, train_set = examples[:n_eval], examples[n_eval:]
     per_step = s.per_device_batch_size * s.grad_accum_steps
-    steps_per_epoch = max(1, math.ceil(len(train_set) / per_step))
-    total = max(1, int(steps_per_epoch * s.num_train_epochs))
+    total = max(1, int(steps_per_epoch(train_set, per_step, s.group_by_prompt) * s.num_train_epochs))
     lcfg = _learner_cfg(cfg)
     if lcfg.learner.lora_rank > 0:
         from embrl.config import check_lora_zero
@@ -138,7 +192,9 @@ def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
                 step += 1
                 continue
             window = [train_set[j] for j in idx]
-            st = learner.sft_round(micro_batches(window, s.per_device_batch_size))
+            micro = (prefix_micro_batches(window, s.per_device_batch_size) if s.group_by_prompt
+                     else micro_batches(window, s.per_device_batch_size))
+            st = learner.sft_round(micro)
             step += 1
             st["tokens_per_s"] = st["tokens"] / st["seconds"] if st["seconds"] else 0.0
             logger.log(step, {f"sft/{k}": v for k, v in st.items()})

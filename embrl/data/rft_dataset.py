@@ -75,7 +75,7 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
                           f"eb_alfred and 'data.action_space'=eb_alfred (got {d.prompt_template}, {d.action_space})")
     report = ConversionReport()
     rows: List[dict] = []
-    n_traj = 0
+    n_traj, repeated_steps = 0, 0
     steps_per_traj, label_lens, prompt_lens = [], [], []
     length = Counter()
     image_source = Counter()
@@ -135,6 +135,11 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
                     history, label = eb_actions[: spans[n][0]], eb_actions[spans[n][0]:]
                     if not label:
                         continue
+                    if n > 0 and spans[n][0] == spans[n - 1][0]:
+                        # an ALFRED step that adds no EB-ALFRED action (a GotoLocation folded into the next `find`)
+                        # would repeat the prompt and label before it, and weigh that state twice
+                        repeated_steps += 1
+                        continue
                 image = step_image(traj, n, images_root)
                 if image is not None:
                     image_source["frames"] += 1
@@ -188,6 +193,7 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
         "trajectories_skipped": dict(report.skipped),
         "bad_rows": len([e for e in report.errors if "missing field" in e or "broken JSON" in e or "not a JSON object" in e]),
         "samples": len(rows),
+        "repeated_steps_skipped": repeated_steps,
         "steps_per_trajectory": _describe(steps_per_traj),
         "label_length": _describe(label_lens),
         "prompt_tokens": _describe(prompt_lens) if prompt_lens else "not counted (no tokenizer)",

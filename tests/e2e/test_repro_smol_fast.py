@@ -42,14 +42,16 @@ def test_repro_smol_fast_variant(smol, tmp_path):
     row = json.loads((out / "data" / "sft_rows" / "sft.jsonl").read_text().splitlines()[0])
     listed = row["messages"][0]["content"].count("action id ")
     assert 20 < listed < 140
-    # LoRA SFT wrote the merged model: the top 10 layers' attention/MLP weights moved (learner.lora_layers=10), the
-    # layers below and the embeddings (not adapted) did not
+    # a first-plan row and a step row (data.sft_step_rows=1) whose history is the expert's first actions
+    rows = [json.loads(x) for x in (out / "data" / "sft_rows" / "sft.jsonl").read_text().splitlines()]
+    assert len(rows) == 2 and "step_from" not in rows[0] and rows[1]["step_from"] > 0
+    # LoRA SFT wrote the merged model: every layer's attention/MLP weights moved (learner.lora_layers=null), the
+    # embeddings (not adapted) did not
     base, sft = load_file(os.path.join(smol, "model.safetensors")), load_file(str(out / "seed0" / "sft" / "model" / "model.safetensors"))
     assert set(sft) == set(base)
     moved = {i for i in range(30) if not torch.equal(base[f"model.layers.{i}.self_attn.q_proj.weight"], sft[f"model.layers.{i}.self_attn.q_proj.weight"])}
-    assert moved == set(range(20, 30))
-    assert torch.equal(base["model.layers.19.mlp.down_proj.weight"], sft["model.layers.19.mlp.down_proj.weight"])
-    assert not torch.equal(base["model.layers.29.mlp.down_proj.weight"], sft["model.layers.29.mlp.down_proj.weight"])
+    assert moved == set(range(30))
+    assert not torch.equal(base["model.layers.0.mlp.down_proj.weight"], sft["model.layers.0.mlp.down_proj.weight"])
     assert torch.equal(base["model.embed_tokens.weight"], sft["model.embed_tokens.weight"])
     rft = [json.loads(x) for x in (out / "seed0" / "rft" / "metrics.jsonl").read_text().splitlines()]
     assert len(rft) == 1 and rft[0]["train/total_length"] > 1000 and rft[0]["sync/engines_match_learner"] == 1.0
@@ -60,7 +62,8 @@ def test_repro_smol_fast_variant(smol, tmp_path):
     (rft_model,) = (out / "seed0" / "rft" / "checkpoints").glob("*/model/model.safetensors")
     moved = load_file(str(rft_model))
     assert set(moved) == set(sft) and not torch.equal(moved["model.layers.29.self_attn.q_proj.weight"], sft["model.layers.29.self_attn.q_proj.weight"])
-    assert torch.equal(moved["model.layers.0.self_attn.q_proj.weight"], sft["model.layers.0.self_attn.q_proj.weight"])  # below the adapted top 10
+    assert not torch.equal(moved["model.layers.0.self_attn.q_proj.weight"], sft["model.layers.0.self_attn.q_proj.weight"])
+    assert torch.equal(moved["model.embed_tokens.weight"], sft["model.embed_tokens.weight"])
     # zero-shot, the base answers in the JSON schema the EB-ALFRED prompt asks for; 24 tokens cut it before a plan, so
     # the output is unreadable, the format reward 0 and the episode ends after one planning round
     (rec,) = [json.loads(p.read_text()) for p in (out / "seed0" / "eval" / "base" / "episodes").glob("*/*.json")]

@@ -108,6 +108,33 @@ def test_per_step_decomposition_spot_check_against_trajectories():
     assert all(a in space for r in rows for a in r["label"] + r["history"])
 
 
+def test_eb_alfred_per_step_prompts_are_one_per_expert_state(tmp_path):
+    """An ALFRED step that adds no EB-ALFRED action (a GotoLocation folded into the next `find`) starts where the
+    step before it starts: its prompt and label would repeat that step's, so it is skipped and counted."""
+    from embrl.data.rft_dataset import _eb_alfred_steps
+
+    cfg = load_config(None, ["data.render_observations=false", "data.action_space=eb_alfred", "data.prompt_template=eb_alfred"])
+    trajs = list(read_trajectories(SUBSET_TRAIN))[:40]
+    src = [line for line in open(SUBSET_TRAIN) if line.strip()][:40]
+    (tmp_path / "forty.jsonl").write_text("".join(src))
+    rows, stats = build_rft_samples(str(tmp_path / "forty.jsonl"), cfg, progress=False)
+    assert len({(r["task_id"], tuple(r["history"])) for r in rows}) == len(rows)
+    expected, repeats = {}, 0
+    for t in trajs:
+        steps = _eb_alfred_steps(t)
+        if steps is None:
+            continue
+        actions, spans = steps[0], steps[1]
+        starts = [a for a, _ in spans if a < len(actions)]
+        expected[t.uid] = sorted(set(starts))
+        repeats += len(starts) - len(set(starts))
+    got = {}
+    for r in rows:
+        got.setdefault(r["task_id"], []).append(len(r["history"]))
+    assert {k: sorted(v) for k, v in got.items()} == expected
+    assert stats["repeated_steps_skipped"] == repeats > 0
+
+
 def test_annotation_modes_are_deterministic():
     rows_all, _ = build_rft_samples(SUBSET_TRAIN, load_config(None, ["data.annotation=all", "data.render_observations=false"]), progress=False)
     rows_first, _ = build_rft_samples(SUBSET_TRAIN, load_config(None, ["data.render_observations=false"]), progress=False)

@@ -228,32 +228,46 @@ def test_sft_resume_continues_the_uninterrupted_run(expert_rows, vl_model, tmp_p
     assert all(torch.allclose(a[k], b[k], atol=1e-6) for k in a)
 
 
-def test_prompt_grouped_windows_cover_the_epoch_and_share_long_prefixes():
+def test_prompt_grouped_windows_keep_a_trajectorys_rows_together_and_its_micro_batches_share_the_prompt():
     import random
 
     from embrl.data.sft_rows import SFTExample
     from embrl.learner.prefix import shared_prefix_len
-    from embrl.sft import epoch_batches
+    from embrl.sft import epoch_batches, prefix_micro_batches, steps_per_epoch
 
     rng = random.Random(0)
-    scenes = [[rng.randrange(50, 900) for _ in range(200)] for _ in range(6)]  # six action lists
-    train = []
-    for i in range(60):
-        prompt = [1] + scenes[i % 6] + [rng.randrange(50, 900) for _ in range(rng.randrange(5, 20))]
-        target = [rng.randrange(50, 900) for _ in range(8)]
-        train.append(SFTExample(prompt + target, [IGNORE] * len(prompt) + target, [], f"r{i}"))
+    scenes = [[rng.randrange(50, 900) for _ in range(100)] for _ in range(6)]  # six openings
+    train, traj_of = [], []
+    for t in range(24):  # a trajectory's rows (first plan, replan, step rows) share scene + instruction, part at the history
+        instruction = [rng.randrange(50, 900) for _ in range(250)]
+        for _ in range(1 + t % 4):
+            prompt = [1] + scenes[t % 6] + instruction + [rng.randrange(50, 900) for _ in range(rng.randrange(5, 20))]
+            target = [rng.randrange(50, 900) for _ in range(8)]
+            train.append(SFTExample(prompt + target, [IGNORE] * len(prompt) + target, [], f"r{len(train)}"))
+            traj_of.append(t)
     plain, grouped = (epoch_batches(train, 8, random.Random(1), g) for g in (False, True))
-    for windows in (plain, grouped):  # every row once per epoch
-        assert sorted(j for w in windows for j in w) == list(range(60))
+    for windows in (plain, grouped):  # every row once per epoch, at most 8 per step
+        assert sorted(j for w in windows for j in w) == list(range(len(train)))
+        assert max(len(w) for w in windows) <= 8
 
-    def scenes_per_window(windows):
-        return [len({j % 6 for j in w}) for w in windows]
+    def split_trajectories(windows):
+        where = {}
+        for n, w in enumerate(windows):
+            for j in w:
+                where.setdefault(traj_of[j], set()).add(n)
+        return sum(len(v) > 1 for v in where.values())
 
-    # sorted by prompt, a window holds one scene or straddles one boundary; 5 boundaries between 6 scenes
-    assert max(scenes_per_window(grouped)) <= 2 and sum(n > 1 for n in scenes_per_window(grouped)) <= 5
-    assert sum(n >= 3 for n in scenes_per_window(plain)) >= len(plain) // 2
-    single = [w for w in grouped if len(w) > 1 and len({j % 6 for j in w}) == 1]
-    assert single and all(shared_prefix_len(torch.tensor([train[j].input_ids[:201] for j in w])) == 201 for w in single)
+    assert split_trajectories(grouped) == 0 and split_trajectories(plain) > 0
+    for w in grouped:
+        micro = prefix_micro_batches([train[j] for j in w], 4)
+        assert sum(len(m) for m in micro) == len(w)
+        for m in micro:  # one trajectory per micro-batch, so its scene and instruction run once
+            ids = {traj_of[int(ex.source[1:])] for ex in m}
+            assert len(ids) == 1
+            if len(m) > 1:
+                assert shared_prefix_len(torch.tensor([ex.input_ids[:351] for ex in m])) == 351
+        assert len(micro) == len({traj_of[j] for j in w})
+    assert len(grouped) >= steps_per_epoch(train, 8, False) and steps_per_epoch(train, 8, True) >= len(train) // 8
     again = epoch_batches(train, 8, random.Random(1), True)
     assert again == grouped  # seeded: a resumed run replays the same windows
     assert epoch_batches(train, 8, random.Random(2), True) != grouped
