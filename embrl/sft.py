@@ -14,6 +14,7 @@ from tqdm import tqdm
 from embrl import checkpoint as ckpt
 from embrl.data.sft_rows import encode_row, read_sharegpt
 from embrl.learner.batching import micro_batches
+from embrl.memory import trim_heap
 from embrl.metrics import MetricsLogger
 
 
@@ -210,9 +211,12 @@ def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
     logger.close()
     out = os.path.join(s.output_dir, "model")
     learner.save_model(out, model_path)
+    trainable = sum(p.numel() for p in learner.model.parameters() if p.requires_grad)
+    frozen = len(learner.frozen)
+    del learner
+    trim_heap()  # a caller that trains or serves next in this process gets the activations' memory back
     return {"model": out, "steps": step, "examples": len(train_set), "eval_examples": len(eval_set), "dropped_for_length": dropped,
             "bad_rows": len(errors), "resumed_from": resume_from, "losses": [h["loss"] for h in history],
             "first_loss": history[0]["loss"] if history else None, "last_loss": history[-1]["loss"] if history else None,
             "eval_loss_before": first_eval, "eval_loss_after": final_eval, "seconds": time.time() - t0,
-            "frozen_parameters": len(learner.frozen),
-            "trainable_parameters": sum(p.numel() for p in learner.model.parameters() if p.requires_grad)}
+            "frozen_parameters": frozen, "trainable_parameters": trainable}

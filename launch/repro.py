@@ -13,6 +13,7 @@ import time
 from typing import Any, Dict
 
 from embrl.config import ConfigError, EmbrlConfig, under
+from embrl.memory import trim_heap
 
 DOMAINS = {"eb_alfred": "EB-ALFRED = in-domain (seen)", "eb_habitat": "EB-Habitat = out-of-domain (unseen)"}
 
@@ -372,6 +373,7 @@ def _evaluate_once(cfg: EmbrlConfig, res: Dict[str, Dict[int, Any]], name: str, 
         return
     ecfg = _with(cfg, model__path=path, eval__policy="model", eval__out=out, eval__seed=seed, **kv)
     res.setdefault(name, {})[seed] = evaluate(ecfg)["summary"]
+    trim_heap()  # the in-process engine's memory, before the next stage starts its actors
 
 
 def aggregate(results: Dict[str, Dict[int, Any]]) -> Dict[str, Dict[str, Dict[str, float]]]:
