@@ -7,7 +7,7 @@ import copy
 import os
 import random
 import time
-from typing import Any, Dict, List
+from typing import Any, Callable, Dict, List, Optional
 
 from tqdm import tqdm
 
@@ -66,34 +66,25 @@ def _prompt_of(ex: Any) -> tuple:
     return tuple(ex.input_ids[:first])
 
 
-def _shared(a: tuple, b: tuple) -> int:
-    n = 0
-    for x, y in zip(a, b):
-        if x != y:
-            break
-        n += 1
-    return n
-
-
 def _joins(head: tuple, prompt: tuple) -> bool:
     """A row runs in its cluster's micro-batch when it shares at least half of its prompt with the cluster's first
     row: one trajectory's first plan, replan and step rows share ~1,600 of ~1,700 tokens, rows of other scenes only the
     rules (~400), and batching those pays their padded activations (4 such rows OOMed at 24 GB) for no shared work."""
-    return 2 * _shared(head, prompt) >= len(prompt)
+    return 2 * len(os.path.commonprefix([head, prompt])) >= len(prompt)
 
 
-def prompt_clusters(train_set: List[Any], order: List[int]) -> List[List[int]]:
-    """`order` sorted by prompt, cut into runs of rows that share most of their prompt (`_joins`)."""
-    clusters: List[List[int]] = []
+def _runs(items: List[Any], prompt_of: Callable[[Any], tuple], cap: Optional[int] = None) -> List[List[Any]]:
+    """Consecutive items (sorted by prompt) cut into runs that share most of their prompt (`_joins`), at most `cap` long."""
+    out: List[List[Any]] = []
     head: tuple = ()
-    for i in order:
-        p = _prompt_of(train_set[i])
-        if clusters and _joins(head, p):
-            clusters[-1].append(i)
+    for it in items:
+        p = prompt_of(it)
+        if out and (cap is None or len(out[-1]) < cap) and _joins(head, p):
+            out[-1].append(it)
         else:
-            clusters.append([i])
+            out.append([it])
             head = p
-    return clusters
+    return out
 
 
 def epoch_batches(train_set: List[Any], per_step: int, rng: random.Random, group_by_prompt: bool) -> List[List[int]]:
@@ -106,7 +97,8 @@ def epoch_batches(train_set: List[Any], per_step: int, rng: random.Random, group
     if not group_by_prompt:
         return [order[i: i + per_step] for i in range(0, len(order), per_step)]
     order.sort(key=lambda i: _prompt_of(train_set[i]))  # stable: equal prompts keep the shuffled order
-    chunks = [c[i: i + per_step] for c in prompt_clusters(train_set, order) for i in range(0, len(c), per_step)]
+    clusters = _runs(order, lambda i: _prompt_of(train_set[i]))
+    chunks = [c[i: i + per_step] for c in clusters for i in range(0, len(c), per_step)]
     rng.shuffle(chunks)
     windows: List[List[int]] = []
     for c in chunks:
@@ -120,16 +112,7 @@ def epoch_batches(train_set: List[Any], per_step: int, rng: random.Random, group
 def prefix_micro_batches(window: List[Any], size: int) -> List[List[Any]]:
     """A grouped window's micro-batches: consecutive rows of one cluster, at most `size`; a micro-batch never mixes
     rows that part early in their prompt (the learner's shared prefix would be short and the padding long)."""
-    out: List[List[Any]] = []
-    head: tuple = ()
-    for ex in window:
-        p = _prompt_of(ex)
-        if out and len(out[-1]) < size and _joins(head, p):
-            out[-1].append(ex)
-        else:
-            out.append([ex])
-            head = p
-    return out
+    return _runs(window, _prompt_of, cap=size)
 
 
 def steps_per_epoch(train_set: List[Any], per_step: int, group_by_prompt: bool) -> int:

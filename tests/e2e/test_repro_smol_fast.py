@@ -39,11 +39,10 @@ def test_repro_smol_fast_variant(smol, tmp_path):
         assert res["models"][model]["base"]["episodes"] == 1 and (out / "seed0" / "eval" / model / "summary.json").is_file()
     assert not (out / "seed0" / "base").exists()  # the pretrained base is used as it is, not rebuilt
     # SFT rows list only the scene's actions (data.prompt_actions=scene), ids unchanged, every expert action there
-    row = json.loads((out / "data" / "sft_rows" / "sft.jsonl").read_text().splitlines()[0])
-    listed = row["messages"][0]["content"].count("action id ")
+    rows = [json.loads(x) for x in (out / "data" / "sft_rows" / "sft.jsonl").read_text().splitlines()]
+    listed = rows[0]["messages"][0]["content"].count("action id ")
     assert 20 < listed < 140
     # a first-plan row and a step row (data.sft_step_rows=1) whose history is the expert's first actions
-    rows = [json.loads(x) for x in (out / "data" / "sft_rows" / "sft.jsonl").read_text().splitlines()]
     assert len(rows) == 2 and "step_from" not in rows[0] and rows[1]["step_from"] > 0
     # LoRA SFT wrote the merged model: every layer's attention/MLP weights moved (learner.lora_layers=null), the
     # embeddings (not adapted) did not
