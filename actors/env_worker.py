@@ -25,7 +25,7 @@ class EnvWorker:
         # the policy's own tokenizer: feedback tokens and contexts are the ones the engine and the learner see
         self.runner = EpisodeRunner(AutoTokenizer.from_pretrained(model_path), tasks["episodes"], Limits.from_config(cfg),
                                     tasks["template"], tasks["examples"], tasks.get("eb_prompt"),
-                                    tasks.get("prompt_actions", "all"))
+                                    tasks.get("prompt_actions", "all"), tasks.get("list_order", "id_first"))
         self.groups_played = 0
 
     def ready(self) -> int:

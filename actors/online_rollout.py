@@ -34,7 +34,8 @@ def online_rows(cfg: Any) -> Tuple[List[Dict[str, Any]], Dict[str, Any]]:
     # data.prompt_dir: EmbodiedBench's prompt, as the SFT rows, the offline RFT prompts and `embrl eval` show it
     files = training_prompt_files(cfg.data)
     return rows, {"episodes": episodes, "template": "eb_alfred", "examples": [],
-                  "eb_prompt": (files, cfg.data.n_shot) if files is not None else None, "prompt_actions": cfg.data.prompt_actions}
+                  "eb_prompt": (files, cfg.data.n_shot) if files is not None else None, "prompt_actions": cfg.data.prompt_actions,
+            "list_order": cfg.data.action_list_order}
 
 
 class OnlineRollout:

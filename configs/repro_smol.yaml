@@ -19,6 +19,13 @@ data:
   # SFT targets write each step's name before its id: written id first, SmolLM2 learned id 133 for nearly every
   # action; after its name the id is right 3x as often teacher-forced (docs/results/sft_plan_order_20261219)
   sft_plan_order: name_first
+  # the list shows each name before its id ('find a CD: action id 6'), so the id SmolLM2 writes after a name follows
+  # that name as in the list: teacher-forced on 32 held-out rows, the SFT model trained on id-first lists got 59 of 135
+  # whole ids right with them and 107 with name-first lists (docs/results/repro_smol_object_finds_20261220)
+  action_list_order: name_first
+  # the expert finds what it picks up by the object's own name (`find a AlarmClock`, as EmbodiedBench's examples):
+  # ALFRED's receptacle for it (`find a Dresser`) is not in a text-only prompt; the model learned to guess receptacles
+  expert_find: object
   sft_replan_rows: 1  # a replan row per trajectory: the evaluation asks for a replan after every failed action
   # two rows per trajectory whose history is the expert's first k actions, all executed, as in RFT's per-step prompts:
   # with first plans and replans only, the SFT model restarted the plan on 9 of 10 such prompts and RFT starved

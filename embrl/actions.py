@@ -56,10 +56,15 @@ class ActionSpace:
         """id -> normalised name, the shape the reward's format check takes."""
         return {i: normalize_name(a) for i, a in enumerate(self.actions)}
 
-    def numbered(self, only: Optional[Sequence[int]] = None) -> str:
+    def numbered(self, only: Optional[Sequence[int]] = None, order: str = "id_first") -> str:
         """The prompt's action list: 'action id 0: goto alarmclock, action id 1: ...'; `only`: those ids (their own
-        numbers kept, so a plan means the same actions whichever list the prompt showed)."""
+        numbers kept, so a plan means the same actions whichever list the prompt showed); order name_first:
+        'goto alarmclock: action id 0, ...' (data.action_list_order)."""
         ids = range(len(self.actions)) if only is None else only
+        if order == "name_first":
+            return ", ".join(f"{self.actions[i]}: action id {i}" for i in ids)
+        if order != "id_first":
+            raise ValueError(f"'data.action_list_order' is '{order}'; expected id_first or name_first")
         return ", ".join(f"action id {i}: {self.actions[i]}" for i in ids)
 
 

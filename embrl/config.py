@@ -75,6 +75,14 @@ class DataConfig:
     # EB-ALFRED prompts (SFT rows, eb_alfred RFT prompts, embrl_v0 evaluation): all = the paper's action list (every
     # GPU preset); scene = a CPU option listing only the actions of the episode's own objects (ids unchanged)
     prompt_actions: str = "all"
+    # the order of each line of that list in embrl's templates: id_first = 'action id 6: find a CD', EmbodiedBench's
+    # (every GPU preset); name_first = a CPU option, 'find a CD: action id 6': a name-first plan step's id then
+    # follows its name as in the list, which a small model copies (docs/results/repro_smol_object_finds_20261220)
+    action_list_order: str = "id_first"
+    # the expert plan's way to an object it picks up or slices: receptacle = ALFRED's GotoLocation (`find a Desk`,
+    # then `pick up the AlarmClock`); object = `find a AlarmClock` first, as EmbodiedBench's examples write it (a
+    # text-only model cannot know the receptacle; the scene is the same either way)
+    expert_find: str = "receptacle"
     overlong: str = "drop"  # drop | truncate | error
     max_samples: Optional[int] = None
     shuffle: bool = True
@@ -551,6 +559,8 @@ _CHOICES = {
     "data.sft_plan_order": ("id_first", "name_first"),
     "data.protocol": ("embrl_v0", "embodiedbench"),
     "data.prompt_actions": ("all", "scene"),
+    "data.action_list_order": ("id_first", "name_first"),
+    "data.expert_find": ("receptacle", "object"),
     "rollout.backend": ("mock", "hf", "vllm"),
     "rollout.sync_backend": ("nccl", "ipc", "object_store"),
     "rollout.dispatch": ("balanced", "static"),
@@ -748,6 +758,9 @@ def _check_data_protocol(d: DataConfig) -> None:
     if d.prompt_actions != "all":
         raise ConfigError(f"'data.prompt_actions'={d.prompt_actions} shortens embrl's template; 'data.prompt_dir' renders "
                           "EmbodiedBench's prompt with its whole action list: unset one of them")
+    if d.action_list_order != "id_first":
+        raise ConfigError(f"'data.action_list_order'={d.action_list_order} reorders embrl's template; 'data.prompt_dir' renders "
+                          "EmbodiedBench's prompt with its own list: unset one of them")
     if d.protocol != "embodiedbench":
         raise ConfigError(f"'data.prompt_dir' ({d.prompt_dir}) renders EmbodiedBench's prompt: it needs 'data.protocol'=embodiedbench "
                           f"(got {d.protocol})")

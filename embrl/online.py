@@ -103,7 +103,7 @@ class EpisodeRunner:
     `proc` is the policy's processor or tokenizer; `template` and `examples` make the domain's prompt."""
 
     def __init__(self, proc: Any, episodes: Dict[str, Any], limits: Limits, template: str = "eb_alfred", examples: Sequence[str] = (),
-                 eb_prompt: Optional[Tuple[Any, int]] = None, prompt_actions: str = "all"):
+                 eb_prompt: Optional[Tuple[Any, int]] = None, prompt_actions: str = "all", list_order: str = "id_first"):
         from embrl.models.processor import tokenizer_of
 
         self.proc = proc
@@ -119,6 +119,7 @@ class EpisodeRunner:
 
             self.prompt_fn = _eb_prompt_fn(*eb_prompt)
         self.prompt_actions = prompt_actions  # data.prompt_actions of embrl's template (scene: the scene's own actions)
+        self.list_order = list_order  # data.action_list_order of that list
 
     def episode(self, uid: str):
         if uid not in self.episodes:
@@ -146,7 +147,7 @@ class EpisodeRunner:
         ep = self.episode(req.uid)
         states = [EpisodeState(f"{req.uid}#{i}", "train", ep, ep.make_env(lim.max_env_steps, lim.max_invalid, render=False), None,
                                self.examples, with_image=False, template=self.template, protocol=lim.protocol, prompt_fn=self.prompt_fn,
-                               prompt_actions=self.prompt_actions)
+                               prompt_actions=self.prompt_actions, list_order=self.list_order)
                   for i in range(req.n)]
         stats = {"generate_seconds": 0.0, "env_seconds": 0.0, "turns": 0, "generated_tokens": 0, "episodes": req.n, "dropped": 0}
         prompt = self._prompt_ids(states[0])  # the same first prompt for the whole group

@@ -69,14 +69,15 @@ def prompt_action_ids(env: Any, mode: str) -> Optional[List[int]]:
 
 
 def eval_prompt(template: str, instruction: str, space: ActionSpace, history_steps: Sequence[dict] = (), examples: Sequence[str] = (),
-                only_ids: Optional[Sequence[int]] = None) -> str:
-    """EB-ALFRED / EB-Habitat evaluation prompt (also the SFT prompt); `only_ids`: list just those actions."""
+                only_ids: Optional[Sequence[int]] = None, list_order: str = "id_first") -> str:
+    """EB-ALFRED / EB-Habitat evaluation prompt (also the SFT prompt); `only_ids`: list just those actions;
+    `list_order`: data.action_list_order."""
     ex = ""
     if examples:
         ex = "\n## Task Execution Example:\n" + "\n\n".join(examples) + "\n"
     return load_template(template).format(
         max_id=len(space) - 1,
-        action_list=space.numbered(only_ids),
+        action_list=space.numbered(only_ids, list_order),
         examples=ex,
         instruction=instruction.strip(),
         history=format_feedback_history(history_steps),

@@ -26,7 +26,7 @@ from embrl.filenames import safe_filename
 from embrl.prompts import check_length, eval_prompt, prompt_action_ids, rft_prompt, user_message
 
 
-def _eb_alfred_steps(traj, protocol: str = "embrl_v0"):
+def _eb_alfred_steps(traj, protocol: str = "embrl_v0", expert_find: str = "receptacle"):
     """(expert EB-ALFRED actions, ALFRED step -> action span, the scene's action space), or None when the
     translated plan does not reach the goal."""
     from embrl.envs.episode import ExpertError, build_episode
@@ -34,7 +34,7 @@ def _eb_alfred_steps(traj, protocol: str = "embrl_v0"):
     rec = {"task_dir": traj.task_dir, "trial": traj.trial, "task_type": traj.task_type, "pddl_params": traj.pddl_params,
            "scene": traj.scene, "anns": traj.anns, "high_pddl": traj.high_pddl}
     try:
-        ep = build_episode(rec, protocol=protocol)
+        ep = build_episode(rec, protocol=protocol, expert_find=expert_find)
     except (ExpertError, KeyError, ValueError, TypeError, AttributeError):  # the row's fields, not our code
         return None
     env = ep.make_env(max_steps=10_000, render=False)
@@ -105,7 +105,7 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
             continue
         eb_steps = None
         if d.action_space == "eb_alfred":  # labels in the evaluation's vocabulary: the expert's EB-ALFRED actions
-            eb_steps = _eb_alfred_steps(traj, d.protocol)
+            eb_steps = _eb_alfred_steps(traj, d.protocol, d.expert_find)
             if eb_steps is None:
                 report.skipped["expert_incomplete"] += 1
                 report.errors.append(f"{traj.source}: no EB-ALFRED expert plan reaches the goal")
@@ -158,7 +158,8 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
                         text = eb_prompt(files.system_prompt, eb_space.actions, files.examples, instruction, done, image is not None, d.n_shot)
                     else:
                         only = prompt_action_ids(eb_env, d.prompt_actions) if eb_steps is not None else None
-                        text = eval_prompt(d.prompt_template, instruction, eb_space or space, done, only_ids=only)
+                        text = eval_prompt(d.prompt_template, instruction, eb_space or space, done, only_ids=only,
+                                           list_order=d.action_list_order)
                 text, chk = check_length(text, count_tokens, d.prompt_max_len, d.overlong)
                 if not chk.kept:
                     length["dropped"] += 1

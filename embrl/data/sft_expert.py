@@ -119,7 +119,8 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
     def prompt_for(ep: Episode, space: ActionSpace, history=(), vision: bool = False, only=None) -> str:
         if files is not None:  # what `embrl eval` shows under eval.protocol=embodiedbench, eval.n_shot=data.n_shot
             return eb_prompt(files.system_prompt, space.actions, files.examples, ep.instruction, history, vision, cfg.data.n_shot)
-        return eval_prompt("eb_alfred", ep.instruction, space, history, examples=examples or (), only_ids=only)
+        return eval_prompt("eb_alfred", ep.instruction, space, history, examples=examples or (), only_ids=only,
+                           list_order=cfg.data.action_list_order)
 
     for traj in tqdm(read_trajectories(src, report), desc="trajectories", disable=not progress, unit="traj"):
         rec = {"task_dir": traj.task_dir, "trial": traj.trial, "task_type": traj.task_type, "pddl_params": traj.pddl_params,
@@ -127,7 +128,7 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
         anns = list(enumerate(traj.anns)) if cfg.data.annotation == "all" else list(enumerate(traj.anns))[:1]
         for ann_idx, ann in anns:
             try:
-                ep = build_episode(rec, annotation=ann_idx, protocol=cfg.data.protocol)
+                ep = build_episode(rec, annotation=ann_idx, protocol=cfg.data.protocol, expert_find=cfg.data.expert_find)
             except (ExpertError, KeyError, ValueError, TypeError, AttributeError) as e:  # the row's fields, not our code
                 errors.append(f"{traj.source}: cannot build its episode: {type(e).__name__}: {e}")
                 counts["skipped"] += 1

@@ -26,6 +26,11 @@ class ExpertError(ValueError):
     pass
 
 
+EXPERT_FINDS = ("receptacle", "object")
+# the ALFRED steps that act on an object, not on the receptacle the GotoLocation before them went to
+_OBJECT_STEPS = ("PickupObject", "SliceObject")
+
+
 @dataclass
 class Episode:
     uid: str
@@ -43,9 +48,15 @@ class Episode:
 
 
 class _Builder:
-    def __init__(self, rec: dict, protocol: str = "embrl_v0", numbering: Optional[Dict[str, List[int]]] = None):
+    def __init__(self, rec: dict, protocol: str = "embrl_v0", numbering: Optional[Dict[str, List[int]]] = None,
+                 expert_find: str = "receptacle"):
         self.rec = rec
         self.protocol = protocol
+        if expert_find not in EXPERT_FINDS:
+            raise ValueError(f"'data.expert_find' is '{expert_find}'; expected one of {', '.join(EXPERT_FINDS)}")
+        # object: the plan finds what it picks up or slices by that object's own name, as EmbodiedBench's examples
+        # do, instead of first going to ALFRED's location for it (a receptacle the instruction rarely names)
+        self.find_objects = expert_find == "object"
         self.scene = Scene(numbering=dict(numbering or {}))
         self.world = SymbolicWorld(self.scene, protocol)
         self.careful = False  # find every instance before taking it (a retry when the plain plan fails)
@@ -185,7 +196,8 @@ class _Builder:
     def run(self) -> Tuple[List[str], List[Tuple[int, int]]]:
         self._put_done = set()
         spans = []
-        for i, step in enumerate(self.rec["high_pddl"]):
+        steps = self.rec["high_pddl"]
+        for i, step in enumerate(steps):
             start = len(self.actions)
             da = step.get("discrete_action", {})
             verb, args = da.get("action"), [a for a in da.get("args", [])]
@@ -199,7 +211,8 @@ class _Builder:
                 else:
                     ent = self.fixed(loc)
                     self.last_loc = ent
-                    if loc in FINDABLE:
+                    nxt = steps[i + 1].get("discrete_action", {}).get("action") if i + 1 < len(steps) else None
+                    if loc in FINDABLE and not (self.find_objects and nxt in _OBJECT_STEPS):
                         self.emit(f"find a {ent.name}")
             elif verb == "PickupObject":
                 self.pickup(arg)
@@ -374,8 +387,11 @@ def _numbering(counts: Dict[str, int], uid: str) -> Dict[str, List[int]]:
     return out
 
 
-def build_episode(rec: dict, instruction: Optional[str] = None, annotation: int = 0, protocol: str = "embrl_v0") -> Episode:
+def build_episode(rec: dict, instruction: Optional[str] = None, annotation: int = 0, protocol: str = "embrl_v0",
+                  expert_find: str = "receptacle") -> Episode:
     """Raises ExpertError when the plan cannot be executed in the symbolic scene (reported by the caller).
+
+    expert_find (data.expert_find) changes the expert's actions only: the scene is built the same either way.
 
     protocol "embodiedbench": instances numbered by a seeded shuffle (a first build counts them), no target-type
     distractor in the goal receptacle, and the expert translated under EmbodiedBench's put-down bookkeeping."""
@@ -383,7 +399,7 @@ def build_episode(rec: dict, instruction: Optional[str] = None, annotation: int 
     goal = _goal(rec)
     numbering, placed = None, {}
     if protocol == "embodiedbench":
-        first = _Builder(rec, protocol)
+        first = _Builder(rec, protocol, expert_find=expert_find)
         _prepare_scene(first, rec)
         first.run()
         _reset_states(first)
@@ -395,7 +411,7 @@ def build_episode(rec: dict, instruction: Optional[str] = None, annotation: int 
         # that the expert's `pick up the X` takes the instance it means with the distractors in the scene
         placed = {k: first.scene.entities[n].key for k, n in ((e.key, e.parent) for e in first.scene.entities.values() if e.key in fresh)}
     for careful in (False, True):
-        b = _Builder(rec, protocol, numbering)
+        b = _Builder(rec, protocol, numbering, expert_find)
         b.careful = careful
         _prepare_scene(b, rec)
         _preplace(b, placed)

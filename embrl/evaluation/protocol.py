@@ -45,6 +45,7 @@ class EpisodeState:
     protocol: str = "embrl_v0"
     prompt_fn: Optional[Callable[["EpisodeState"], str]] = None  # the domain's prompt; None: embrl_v0's template
     prompt_actions: str = "all"  # data.prompt_actions: the SFT and RFT prompts' action list, for embrl_v0's EB-ALFRED prompt
+    list_order: str = "id_first"  # data.action_list_order of that list
     empty_plan: int = 0
     recorded_progress: Optional[float] = None  # EmbodiedBench records 0 for episodes its planner ended
 
@@ -55,7 +56,7 @@ class EpisodeState:
             only = prompt_action_ids(self.env, self.prompt_actions) if self.template == "eb_alfred" else None
             text = eval_prompt(self.template, self.episode.instruction, self.env.action_space,
                                [{"action_id": h["action_id"], "action_name": h["action_name"], "env_feedback": h["env_feedback"]}
-                                for h in self.history], self.examples, only_ids=only)
+                                for h in self.history], self.examples, only_ids=only, list_order=self.list_order)
         image = None
         if self.with_image and self.image_dir:
             image = os.path.join(self.image_dir, f"{self.key.replace('/', '_')}_{self.planner_steps}.png")

@@ -93,6 +93,11 @@ def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: Option
 
         raise ConfigError(f"'data.prompt_actions={cfg.data.prompt_actions}' shortens embrl's own prompt; 'eval.protocol=embodiedbench' "
                           "shows EmbodiedBench's with every action: use 'eval.protocol=embrl_v0' or 'data.prompt_actions=all'")
+    if not habitat and e.protocol == "embodiedbench" and cfg.data.action_list_order != "id_first":
+        from embrl.config import ConfigError
+
+        raise ConfigError(f"'data.action_list_order={cfg.data.action_list_order}' reorders embrl's own prompt; 'eval.protocol=embodiedbench' "
+                          "shows EmbodiedBench's list: use 'eval.protocol=embrl_v0' or 'data.action_list_order=id_first'")
     tasks = [] if habitat else load_tasks(e.src, e.splits, list(e.subsets), e.max_episodes)
     habitat_eps, habitat_examples = load_habitat_tasks(e.habitat_src, list(e.subsets), e.max_episodes, e.habitat_seed) if habitat else ([], [])
     needs_prompt = not habitat and e.protocol == "embodiedbench" and (
@@ -128,7 +133,8 @@ def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tas
             continue
         env = ep.make_env(e.max_env_steps, e.max_invalid_actions, render=with_image)
         states.append(EpisodeState(f"{t.subset}/{t.index}", t.subset, ep, env, image_dir, examples, with_image, protocol=e.protocol,
-                                   prompt_fn=_eb_prompt_fn(files, e.n_shot) if files else None, prompt_actions=cfg.data.prompt_actions))
+                                   prompt_fn=_eb_prompt_fn(files, e.n_shot) if files else None, prompt_actions=cfg.data.prompt_actions,
+                                   list_order=cfg.data.action_list_order))
     if habitat_eps:
         examples[:] = habitat_examples
         for name, i, ep in habitat_eps:

@@ -174,14 +174,14 @@ def test_env_limits_feedback_and_info():
     assert done and info["task_success"] == 1.0 and info["task_progress"] == 1.0 and r == 1.0
 
 
-def _expert_rate(path):
+def _expert_rate(path, expert_find="receptacle", protocol="embrl_v0"):
     ok = total = 0
     failures = []
     for line in open(path):
         rec = json.loads(line)
         total += 1
         try:
-            ep = build_episode(rec)
+            ep = build_episode(rec, protocol=protocol, expert_find=expert_find)
         except ExpertError as e:
             failures.append(str(e))
             continue
@@ -197,8 +197,58 @@ def _expert_rate(path):
 
 def test_expert_succeeds_on_the_shipped_subsets():
     for path in (SUBSET_TRAIN, SUBSET_VALID):
-        rate, _ = _expert_rate(path)
-        assert rate >= 0.99, (path, rate)
+        for find in ("receptacle", "object"):
+            rate, _ = _expert_rate(path, find)
+            assert rate >= 0.99, (path, find, rate)
+
+
+def _picked_right_after_finding_another_thing(actions):
+    """`find a Desk` then `pick up the AlarmClock` (or `slice the X`) counts; `find a AlarmClock_2` then `pick up the AlarmClock` does not."""
+    n = 0
+    for prev, act in zip(actions, actions[1:]):
+        if prev.startswith("find a ") and act.startswith(("pick up the ", "slice the ")):
+            n += prev.split()[-1].split("_")[0] != act.split()[-1]
+    return n
+
+
+def _reaches_goal(ep):
+    env = ep.make_env(render=False)
+    for act in ep.expert_actions:
+        if env.step(act)[2]:
+            break
+    return env.success
+
+
+def _parents(ep):
+    return {name: (e.parent, e.index) for name, e in ep.scene.entities.items()}
+
+
+@pytest.mark.parametrize("protocol", ["embrl_v0", "embodiedbench"])
+def test_object_finds_go_to_what_the_plan_picks_up_in_the_same_scene(protocol):
+    """data.expert_find=object: the expert finds what it picks up or slices by its own name (EmbodiedBench's examples'
+    `find a AlarmClock`, not ALFRED's `find a Dresser`); the scene, and every other action, stay the same."""
+    changed, via = 0, {"receptacle": 0, "object": 0}
+    for line in open(SUBSET_TRAIN):
+        rec = json.loads(line)
+        a, b = (build_episode(rec, protocol=protocol, expert_find=f) for f in ("receptacle", "object"))
+        assert _parents(a) == _parents(b) and a.goal == b.goal, a.uid
+        for find, ep in (("receptacle", a), ("object", b)):
+            via[find] += _picked_right_after_finding_another_thing(ep.expert_actions)
+        changed += a.expert_actions != b.expert_actions
+        env = b.make_env(render=False)
+        for act in b.expert_actions:
+            _, _, done, info = env.step(act)
+            assert info["last_action_success"], (b.uid, act)
+            if done:
+                break
+        assert env.success == _reaches_goal(a), b.uid
+    assert via["object"] == 0 and via["receptacle"] >= 200, via
+    assert changed >= 0.6 * sum(1 for _ in open(SUBSET_TRAIN))
+    rec = next(json.loads(line) for line in open(SUBSET_TRAIN) if "AlarmClock-None-DeskLamp-301" in line)
+    assert build_episode(rec, expert_find="receptacle").expert_actions[:2] == ["find a Dresser", "pick up the AlarmClock"]
+    assert build_episode(rec, expert_find="object").expert_actions[:2] == ["find a AlarmClock", "pick up the AlarmClock"]
+    with pytest.raises(ValueError, match="data.expert_find"):
+        build_episode(rec, expert_find="location")
 
 
 @pytest.mark.skipif(not os.path.exists(shared_path("data", "alfred", "alfred_valid_seen.jsonl")), reason="needs ../shared")

@@ -178,13 +178,15 @@ def test_online_first_prompt_is_the_sft_rows_under_embodiedbench_prompt_files(to
     with pytest.raises(ConfigError, match="'online.protocol'=embodiedbench"):
         load_config(None, over + ["online.protocol=embrl_v0"])
     # embrl's template with data.prompt_actions=scene (the CPU prompt): the scene's own actions, as in the SFT rows
+    # and data.action_list_order=name_first: the same list, each name before its id, in both
     v0 = load_config(None, ["reward.mode=online", f"data.src={SUBSET_TRAIN}", "online.max_tasks=3", "online.protocol=embrl_v0",
-                            "data.prompt_actions=scene", "data.render_observations=false"])
+                            "data.prompt_actions=scene", "data.action_list_order=name_first", "data.render_observations=false"])
     rows, tasks = online_rows(v0)
     sft = {r["task_id"]: r["messages"][0]["content"] for r in build_sft_rows(SUBSET_TRAIN, str(tmp_path / "sft_v0"), v0, progress=False)[0]
            if "replan_from" not in r}
     runner = EpisodeRunner(tok, tasks["episodes"], Limits(protocol="embrl_v0", prompt_max_len=20000), tasks["template"], tasks["examples"],
-                           tasks["eb_prompt"], tasks["prompt_actions"])
+                           tasks["eb_prompt"], tasks["prompt_actions"], tasks["list_order"])
+    assert "put down the object in hand: action id " in next(iter(sft.values()))
     full = EpisodeRunner(tok, tasks["episodes"], Limits(protocol="embrl_v0", prompt_max_len=20000))
     for row in rows:
         st = _state(runner, row["id"])
@@ -259,7 +261,7 @@ def _state(runner, uid):
 
     ep = runner.episode(uid)
     return EpisodeState("k", "train", ep, ep.make_env(render=False), None, with_image=False, protocol=runner.limits.protocol,
-                        prompt_fn=runner.prompt_fn, prompt_actions=runner.prompt_actions)
+                        prompt_fn=runner.prompt_fn, prompt_actions=runner.prompt_actions, list_order=runner.list_order)
 
 
 def test_online_trajectories_survive_the_checkpointed_buffer_and_the_feeder_resumes():
