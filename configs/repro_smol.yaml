@@ -88,5 +88,6 @@ repro:
   sft_trajectories: 100
   extra_trajectories: 16
   extra_spread: true
+  sft_spread: true  # 100 of the 140 alternate rows, over all 7 task types (their first 100 held 5)
   warmup_epochs: 0  # a pretrained model reads the prompt already
   eval_episodes_per_subset: 2  # 12 per model: evaluation is most of the wall time with the hf engine (README)

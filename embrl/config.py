@@ -395,6 +395,9 @@ class ReproConfig:
     # (e.g. "reward.progress_weight=1.0", "filter.enabled=false")
     online_overrides: List[str] = field(default_factory=list)
     extra_spread: bool = True  # take the extra trajectories evenly over the alternate half (every task type), not its first rows
+    # the same for the SFT trajectories: below 140 the first rows of their half hold only the first task types (the
+    # shipped subset is ordered by type: 100 took 5 of 7, none of pick_heat or pick_two)
+    sft_spread: bool = False
     # rerun into the same out_dir and keep the stages that finished (SFT->SFT model, final RFT checkpoint at
     # rft.max_steps, evaluation summaries); delete a stage's directory to redo it
     reuse: bool = False

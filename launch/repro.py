@@ -18,13 +18,18 @@ from embrl.memory import trim_heap
 DOMAINS = {"eb_alfred": "EB-ALFRED = in-domain (seen)", "eb_habitat": "EB-Habitat = out-of-domain (unseen)"}
 
 
-def _split_source(src: str, out_dir: str, n_sft: int, n_extra: int, spread: bool = True) -> Dict[str, str]:
-    """Alternate rows, so both parts hold every task type (the shipped subset is ordered by type); `spread` takes
-    the extra rows evenly over their half (its first rows are all one task type)."""
+def _evenly(rows: list, n: int) -> list:
+    return [rows[i * len(rows) // n] for i in range(min(n, len(rows)))]
+
+
+def _split_source(src: str, out_dir: str, n_sft: int, n_extra: int, spread: bool = True, sft_spread: bool = False) -> Dict[str, str]:
+    """Alternate rows, so both halves hold every task type (the shipped subset is ordered by type); `spread` takes
+    the extra rows evenly over their half (its first rows are all one task type), `sft_spread` the SFT rows over theirs."""
     with open(src) as f:
         rows = [line for line in f if line.strip()]
-    sft, rest = rows[0::2][:n_sft], rows[1::2]
-    extra = [rest[i * len(rest) // n_extra] for i in range(min(n_extra, len(rest)))] if spread else rest[:n_extra]
+    half, rest = rows[0::2], rows[1::2]
+    sft = _evenly(half, n_sft) if sft_spread else half[:n_sft]
+    extra = _evenly(rest, n_extra) if spread else rest[:n_extra]
     os.makedirs(out_dir, exist_ok=True)
     paths = {"sft": os.path.join(out_dir, "sft_trajectories.jsonl"), "extra": os.path.join(out_dir, "extra_trajectories.jsonl")}
     for key, part in (("sft", sft), ("extra", extra)):
@@ -263,7 +268,7 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
     root = R.out_dir
     t0 = time.time()
     data = os.path.join(root, "data")
-    srcs = _split_source(cfg.data.src, data, R.sft_trajectories, R.extra_trajectories, R.extra_spread)
+    srcs = _split_source(cfg.data.src, data, R.sft_trajectories, R.extra_trajectories, R.extra_spread, R.sft_spread)
     if R.extra_src:
         srcs["extra"] = _take(R.extra_src, os.path.join(data, "extra_trajectories.jsonl"), R.extra_trajectories)
     _no_habitat_in_training({"data.src": cfg.data.src, "SFT trajectories": srcs["sft"], "extra trajectories": srcs["extra"],

@@ -15,6 +15,7 @@ import pytest
 
 from tests.conftest import ROOT
 from tests.e2e.conftest import HAVE_SMOLLM2, SMOLLM2_SKIP
+from tests.unit.test_env import _picked_right_after_finding_another_thing
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.skipif(not HAVE_SMOLLM2, reason=SMOLLM2_SKIP)]
 
@@ -42,6 +43,11 @@ def test_repro_smol_fast_variant(smol, tmp_path):
     rows = [json.loads(x) for x in (out / "data" / "sft_rows" / "sft.jsonl").read_text().splitlines()]
     listed = rows[0]["messages"][0]["content"].count("action id ")
     assert 20 < listed < 140
+    # each name before its id (data.action_list_order=name_first), and the expert reaches what it picks up by its own
+    # name (data.expert_find=object), never through the receptacle ALFRED found it on
+    assert "put down the object in hand: action id 133" in rows[0]["messages"][0]["content"]
+    plan = [s["action_name"] for s in json.loads(rows[0]["messages"][1]["content"])["executable_plan"]]
+    assert any(a.startswith("pick up the ") for a in plan) and _picked_right_after_finding_another_thing(plan) == 0, plan
     # a first-plan row and a step row (data.sft_step_rows=1) whose history is the expert's first actions
     assert len(rows) == 2 and "step_from" not in rows[0] and rows[1]["step_from"] > 0
     # LoRA SFT wrote the merged model: every layer's attention/MLP weights moved (learner.lora_layers=null), the

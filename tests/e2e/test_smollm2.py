@@ -44,7 +44,7 @@ def test_repro_smol_limits_hold_the_expert_answers_in_smollm2s_tokenizer(smol, t
 
     cfg = load_config(os.path.join(CONFIGS, "repro_smol.yaml"), [f"model.path={smol}", f"data.src={SUBSET_TRAIN}"])
     R, data = cfg.repro, str(tmp_path)
-    srcs = _split_source(cfg.data.src, data, R.sft_trajectories, R.extra_trajectories, R.extra_spread)
+    srcs = _split_source(cfg.data.src, data, R.sft_trajectories, R.extra_trajectories, R.extra_spread, R.sft_spread)
     build_sft_expert(srcs["sft"], os.path.join(data, "sft_rows"), cfg, progress=False)
     build_sft_expert(srcs["extra"], os.path.join(data, "extra_rows"), cfg, progress=False)
     _check_generation_room(cfg, smol, data)

@@ -187,6 +187,20 @@ def test_extra_trajectories_spread_over_the_task_types(tmp_path):
     assert not sft & {json.loads(x)["task_id"] for x in open(paths["extra"])}
 
 
+def test_sft_trajectories_spread_over_the_task_types(tmp_path):
+    """repro.sft_spread: 100 SFT trajectories of the 140 alternate rows hold every task type; their first 100 miss
+    the last two (repro_smol's SFT saw no pick_heat or pick_two task before), and neither part shares a trajectory."""
+    import launch.repro as repro
+
+    src = os.path.join(os.path.dirname(__file__), "..", "..", "data", "alfred", "alfred_subset_train.jsonl")
+    every = {json.loads(x)["task_type"] for x in open(src)}
+    for spread, want in ((False, 5), (True, len(every))):
+        paths = repro._split_source(src, str(tmp_path / str(spread)), 100, 16, True, spread)
+        sft = [json.loads(x) for x in open(paths["sft"])]
+        assert len(sft) == 100 and len({r["task_type"] for r in sft}) == want == (7 if spread else 5)
+        assert not {r["task_id"] for r in sft} & {json.loads(x)["task_id"] for x in open(paths["extra"])}
+
+
 def test_the_repro_trains_on_the_protocol_it_evaluates(tmp_path):
     import launch.repro as repro
     from embrl.config import ConfigError, load_config
