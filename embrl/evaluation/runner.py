@@ -10,6 +10,7 @@ from typing import Any, Dict, List, Optional
 
 from embrl.envs.episode import ExpertError, build_episode
 from embrl.evaluation.eb_prompts import PLAN_SCHEMA, PromptFiles, eb_prompt, load_prompt_files
+from embrl.evaluation.invalid import invalid_action_rules, rule_table
 from embrl.evaluation.policies import ExpertPolicy, ModelPolicy, RandomPolicy
 from embrl.evaluation.protocol import EpisodeState, episode_record, run_protocol, summarize
 from embrl.evaluation.tasks import load_habitat_tasks, load_tasks
@@ -155,11 +156,13 @@ def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tas
     summary = summarize(records)
     failures = Counter(failure_cause(r, e.policy) for r in records if not r["task_success"])
     result = {"policy": e.policy, "domain": e.domain, "protocol": e.protocol, "summary": summary, "failures": dict(failures.most_common()),
-              "episodes": len(records)}
+              "invalid_actions": invalid_action_rules(records), "episodes": len(records)}
     with open(os.path.join(e.out, "summary.json"), "w") as f:
         json.dump(result, f, indent=2)
     with open(os.path.join(e.out, "summary.md"), "w") as f:
         f.write(summary_table(summary) + "\n")
+        if result["invalid_actions"]:
+            f.write("\n" + "\n".join(rule_table(result["invalid_actions"])) + "\n")
     return result
 
 

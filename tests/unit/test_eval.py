@@ -79,6 +79,27 @@ def test_expert_and_random_policies_through_the_cli(tmp_path):
         assert "| base | 70 |" in p.stdout
         summary = json.load(open(tmp_path / policy / "summary.json"))
         assert check(summary["summary"]["base"]), summary
+        # every invalid action, by the rule it broke (random actions: mostly objects the scene does not hold)
+        invalid = sum(json.load(open(f))["num_invalid_actions"] for f in (tmp_path / policy / "episodes").glob("*/*.json"))
+        assert sum(summary["invalid_actions"].values()) == invalid and (invalid == 0) == (policy == "expert")
+        if policy == "random":
+            top = next(iter(summary["invalid_actions"]))
+            assert "X" in top and "Cart" not in str(summary["invalid_actions"]), summary["invalid_actions"]
+            assert "invalid actions: rule broken" in open(tmp_path / policy / "summary.md").read()
+
+
+def test_invalid_feedback_is_counted_by_the_rule_it_states():
+    from embrl.evaluation.invalid import feedback_rule, invalid_action_rules
+
+    assert feedback_rule("Last action is invalid. Cannot find Cart: there is no Cart in the scene.") == "Cannot find X: there is no X in the scene."
+    assert feedback_rule("Last action is invalid. The robot is already holding the Kettle_3; put it down before picking up another object.") == \
+        "The robot is already holding the X; put it down before picking up another object."
+    assert feedback_rule("Last action is invalid. 'get up the object in hand' is not in the action space.") == "'<action>' is not in the action space."
+    recs = [{"trajectory": [{"success": False, "env_feedback": "Last action is invalid. The Spoon is not near the robot; find it first."},
+                            {"success": True, "env_feedback": "Last action executed successfully."}]},
+            {"trajectory": [{"success": False, "env_feedback": "Last action is invalid. The Pot is not near the robot; find it first."},
+                            {"success": False, "env_feedback": "Last action is invalid. The robot is not holding any object."}]}, {"trajectory": []}]
+    assert invalid_action_rules(recs) == {"The X is not near the robot; find it first.": 2, "The robot is not holding any object.": 1}
 
 
 @pytest.mark.skipif(not os.path.exists(shared_path("data", "embodiedbench", "eb_alfred_splits.json")), reason="needs ../shared")
