@@ -54,10 +54,17 @@ resources:
 rft:
   rollout_batch_size: 4
   train_batch_size: 16
-  micro_train_batch_size: 4
+  # 2, not 4: on 2026-12-20 the learner reached 11.6 GB in train_round at RFT step 6 (LoRA on all 30 layers, ~2,200-token
+  # samples) and Ray's memory monitor killed it (docs/results/repro_smol_object_finds_20261220)
+  micro_train_batch_size: 2
   num_episodes: 10
   max_steps: 6
   max_generation_rounds: 4
+checkpoint:
+  # a resumable checkpoint every step (0.5 GB, the newest 3 kept): that run lost its 5 finished RFT steps (save_steps was
+  # 1000); with repro.reuse a rerun goes on from the newest one
+  save_steps: 1
+  resume: auto
 filter:
   enabled: true
   metric: mean_accuracy  # as repro-mini: a group trains when some sample earns accuracy and not all are perfect
