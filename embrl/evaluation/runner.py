@@ -89,16 +89,15 @@ def _eb_prompt_fn(files: PromptFiles, n_shot: int):
 def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: Optional[int] = None) -> Dict[str, Any]:
     e = cfg.eval
     habitat = e.domain == "eb_habitat"
-    if not habitat and e.protocol == "embodiedbench" and cfg.data.prompt_actions != "all":
+    if not habitat and e.protocol == "embodiedbench":
         from embrl.config import ConfigError
 
-        raise ConfigError(f"'data.prompt_actions={cfg.data.prompt_actions}' shortens embrl's own prompt; 'eval.protocol=embodiedbench' "
-                          "shows EmbodiedBench's with every action: use 'eval.protocol=embrl_v0' or 'data.prompt_actions=all'")
-    if not habitat and e.protocol == "embodiedbench" and cfg.data.action_list_order != "id_first":
-        from embrl.config import ConfigError
-
-        raise ConfigError(f"'data.action_list_order={cfg.data.action_list_order}' reorders embrl's own prompt; 'eval.protocol=embodiedbench' "
-                          "shows EmbodiedBench's list: use 'eval.protocol=embrl_v0' or 'data.action_list_order=id_first'")
+        # embrl's own prompt options, which EmbodiedBench's prompt (its whole list, id first) has no place for
+        for key, default, what in (("prompt_actions", "all", "shortens"), ("action_list_order", "id_first", "reorders")):
+            value = getattr(cfg.data, key)
+            if value != default:
+                raise ConfigError(f"'data.{key}={value}' {what} embrl's own prompt's action list; 'eval.protocol=embodiedbench' shows "
+                                  f"EmbodiedBench's: use 'eval.protocol=embrl_v0' or 'data.{key}={default}'")
     tasks = [] if habitat else load_tasks(e.src, e.splits, list(e.subsets), e.max_episodes)
     habitat_eps, habitat_examples = load_habitat_tasks(e.habitat_src, list(e.subsets), e.max_episodes, e.habitat_seed) if habitat else ([], [])
     needs_prompt = not habitat and e.protocol == "embodiedbench" and (
