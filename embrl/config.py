@@ -333,6 +333,9 @@ class EvalConfig:
     splits: Optional[str] = None  # EmbodiedBench eb_alfred_splits.json
     subsets: List[str] = field(default_factory=list)  # empty = all in the file
     max_episodes: Optional[int] = None
+    # which max_episodes of a subset: first | spread (evenly over it; EB-ALFRED's subsets are not shuffled: the first
+    # 2 of each of the six hold no pick_and_place_simple or look_at_obj_in_light, 37% of the 300)
+    episode_pick: str = "first"
     out: str = "runs/eval"
     max_env_steps: int = 30
     max_invalid_actions: int = 10
@@ -585,6 +588,7 @@ _CHOICES = {
     "eval.policy": ("model", "expert", "random"),
     "eval.domain": ("eb_alfred", "eb_habitat"),
     "eval.protocol": ("embodiedbench", "embrl_v0"),
+    "eval.episode_pick": ("first", "spread"),
     "eval.backend": ("hf", "vllm"),
     "repro.rft_action_space": ("rft225", "eb_alfred"),
     "repro.base_from": ("tiny", "model"),

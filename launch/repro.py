@@ -371,12 +371,17 @@ def _evaluate_once(cfg: EmbrlConfig, res: Dict[str, Dict[int, Any]], name: str, 
     if name in ("base", "sft") and seed != R.seeds[0] and cfg.eval.temperature == 0 and one_sft:
         res[name][seed] = res[name][R.seeds[0]]
         return
+    ecfg = _with(cfg, model__path=path, eval__policy="model", eval__out=out, eval__seed=seed, **kv)
     prior = os.path.join(out, "summary.json")
     if R.reuse and os.path.isfile(prior):
         with open(prior) as f:
-            res.setdefault(name, {})[seed] = json.load(f)["summary"]
-        return
-    ecfg = _with(cfg, model__path=path, eval__policy="model", eval__out=out, eval__seed=seed, **kv)
+            kept = json.load(f)
+        # the same episodes only: a summary from before episode_pick was recorded took the first ones
+        if (kept.get("max_episodes", ecfg.eval.max_episodes), kept.get("episode_pick", "first")) == (ecfg.eval.max_episodes, ecfg.eval.episode_pick):
+            res.setdefault(name, {})[seed] = kept["summary"]
+            return
+        print(f"repro: {prior} evaluated other episodes (max_episodes={kept.get('max_episodes')}, "
+              f"episode_pick={kept.get('episode_pick', 'first')}): evaluating {name} again")
     res.setdefault(name, {})[seed] = evaluate(ecfg)["summary"]
     trim_heap()  # the in-process engine's memory, before the next stage starts its actors
 

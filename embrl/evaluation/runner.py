@@ -98,7 +98,7 @@ def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: Option
             if value != default:
                 raise ConfigError(f"'data.{key}={value}' {what} embrl's own prompt's action list; 'eval.protocol=embodiedbench' shows "
                                   f"EmbodiedBench's: use 'eval.protocol=embrl_v0' or 'data.{key}={default}'")
-    tasks = [] if habitat else load_tasks(e.src, e.splits, list(e.subsets), e.max_episodes)
+    tasks = [] if habitat else load_tasks(e.src, e.splits, list(e.subsets), e.max_episodes, e.episode_pick)
     habitat_eps, habitat_examples = load_habitat_tasks(e.habitat_src, list(e.subsets), e.max_episodes, e.habitat_seed) if habitat else ([], [])
     needs_prompt = not habitat and e.protocol == "embodiedbench" and (
         e.policy == "model" if policy is None else getattr(policy, "name", "") == "model")
@@ -155,7 +155,8 @@ def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tas
     summary = summarize(records)
     failures = Counter(failure_cause(r, e.policy) for r in records if not r["task_success"])
     result = {"policy": e.policy, "domain": e.domain, "protocol": e.protocol, "summary": summary, "failures": dict(failures.most_common()),
-              "invalid_actions": invalid_action_rules(records), "episodes": len(records)}
+              "invalid_actions": invalid_action_rules(records), "episodes": len(records),
+              "max_episodes": e.max_episodes, "episode_pick": e.episode_pick}
     with open(os.path.join(e.out, "summary.json"), "w") as f:
         json.dump(result, f, indent=2)
     with open(os.path.join(e.out, "summary.md"), "w") as f:

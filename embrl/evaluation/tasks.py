@@ -28,7 +28,15 @@ def _records(src: str) -> Dict[str, dict]:
     return out
 
 
-def load_tasks(src: Optional[str], splits: Optional[str], subsets: List[str], max_episodes: Optional[int]) -> List[EvalTask]:
+def picked(n_rows: int, n: Optional[int], pick: str = "first") -> List[int]:
+    """The indices of the rows an evaluation takes: all, the first n, or n spread evenly from the first row on."""
+    if not n or n >= n_rows:
+        return list(range(n_rows))
+    return [i * n_rows // n for i in range(n)] if pick == "spread" else list(range(n))
+
+
+def load_tasks(src: Optional[str], splits: Optional[str], subsets: List[str], max_episodes: Optional[int],
+               pick: str = "first") -> List[EvalTask]:
     from embrl.config import ConfigError
 
     if not src:
@@ -47,10 +55,13 @@ def load_tasks(src: Optional[str], splits: Optional[str], subsets: List[str], ma
             missing = [t["task"] for t in data[name] if t["task"] not in recs]
             if missing:
                 raise ValueError(f"{splits}: subset '{name}' needs trajectories that {src} lacks, e.g. {missing[:3]}")
-            for i, t in enumerate(data[name][: max_episodes or None]):
+            for i in picked(len(data[name]), max_episodes, pick):  # i: the task's place in its subset, as EmbodiedBench counts
+                t = data[name][i]
                 tasks.append(EvalTask(name, i, t["task"], t["instruction"], recs[t["task"]]))
         return tasks
-    for i, (uid, rec) in enumerate(sorted(recs.items())[: max_episodes or None]):
+    ordered = sorted(recs.items())
+    for i in picked(len(ordered), max_episodes, pick):
+        uid, rec = ordered[i]
         anns = rec.get("anns") or [{"task_desc": ""}]
         tasks.append(EvalTask("base", i, uid, anns[0].get("task_desc", ""), rec))
     return tasks

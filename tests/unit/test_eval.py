@@ -130,3 +130,31 @@ def test_model_policy_runs_batched_and_summary_matches_records(tmp_path):
     outputs = sum(r["planner_steps"] for r in recs)
     assert s["parseable_fraction"] == pytest.approx((outputs - s["planner_output_errors"]) / outputs)
     assert s["format_reward_mean"] == pytest.approx(sum(x for r in recs for x in r["format_rewards"]) / outputs)
+
+
+def test_spread_pick_takes_episodes_evenly_over_each_subset(tmp_path):
+    """eval.episode_pick=spread: n episodes at even strides from each subset's first, recorded under their place in
+    the subset; the default takes the first n, as before."""
+    from embrl.evaluation.tasks import picked
+
+    assert picked(50, 5, "spread") == [0, 10, 20, 30, 40] and picked(50, 5) == [0, 1, 2, 3, 4]
+    assert picked(7, 3, "spread") == [0, 2, 4] and picked(3, 5, "spread") == [0, 1, 2] and picked(4, None, "spread") == [0, 1, 2, 3]
+    uids = sorted(f"{r['task_dir']}/{r['trial']}" for r in map(json.loads, open(SUBSET_VALID)))[:9]
+    splits = tmp_path / "splits.json"
+    splits.write_text(json.dumps({"a": [{"task": u, "instruction": f"task {i}"} for i, u in enumerate(uids)],
+                                  "b": [{"task": u, "instruction": f"other {i}"} for i, u in enumerate(uids[:4])]}))
+    runs = {}
+    for pick in ("first", "spread"):
+        out = tmp_path / pick
+        res = evaluate(load_config(None, [f"eval.src={SUBSET_VALID}", f"eval.splits={splits}", f"eval.out={out}", "eval.policy=expert",
+                                          "eval.max_episodes=3", f"eval.episode_pick={pick}"]))
+        runs[pick] = {s: sorted(os.listdir(out / "episodes" / s)) for s in ("a", "b")}
+        assert res["episodes"] == 6 and (res["max_episodes"], res["episode_pick"]) == (3, pick)
+        recs = [json.load(open(out / "episodes" / "a" / f)) for f in runs[pick]["a"]]
+        assert [r["instruction"] for r in recs] == [f"task {r['index']}" for r in recs]
+        assert [r["task"] for r in recs] == [uids[r["index"]] for r in recs]
+    assert [f[:3] for f in runs["first"]["a"]] == ["000", "001", "002"]
+    assert [f[:3] for f in runs["spread"]["a"]] == ["000", "003", "006"]
+    assert [f[:3] for f in runs["spread"]["b"]] == ["000", "001", "002"]
+    with pytest.raises(Exception, match="eval.episode_pick"):
+        load_config(None, ["eval.episode_pick=random"])

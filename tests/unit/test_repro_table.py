@@ -336,3 +336,33 @@ def test_a_sigterm_in_the_rft_stage_stops_the_repro(monkeypatch):
         _train_rft(cfg, 2)
     monkeypatch.setattr(actors.driver, "run_training", lambda c: {"stopped": False, "steps": 30, "checkpoint": "/x/step_000030"})
     assert _train_rft(cfg, 2) == "/x/step_000030"
+
+
+def test_reuse_evaluates_again_when_the_episodes_differ(tmp_path, monkeypatch):
+    """A kept summary is read back only for the same episodes: another eval.episode_pick or max_episodes evaluates
+    again; a summary from before these keys were recorded counts as the first max_episodes."""
+    import embrl.evaluation.runner as runner
+    import launch.repro as repro
+    from embrl.config import load_config
+
+    cfg = load_config(None, ["repro.reuse=true"])
+    seen = []
+
+    def fake_eval(ecfg):
+        seen.append((ecfg.eval.max_episodes, ecfg.eval.episode_pick))
+        return {"summary": {"all": _summ(0.25, 0.5, episodes=ecfg.eval.max_episodes)}}
+
+    monkeypatch.setattr(runner, "evaluate", fake_eval)
+    out = tmp_path / "seed0" / "eval" / "sft"
+    out.mkdir(parents=True)
+    (out / "summary.json").write_text(json.dumps({"summary": {"all": _summ(0.0, 0.0, episodes=2)}}))  # no selection keys
+    res = {}
+    repro._evaluate_once(cfg, res, "sft", "m", 0, True, str(out), dict(eval__max_episodes=2))
+    assert seen == [] and res["sft"][0]["all"]["success_rate"] == 0.0
+    repro._evaluate_once(cfg, res, "sft", "m", 0, True, str(out), dict(eval__max_episodes=2, eval__episode_pick="spread"))
+    assert seen == [(2, "spread")] and res["sft"][0]["all"]["success_rate"] == 0.25
+    (out / "summary.json").write_text(json.dumps({"summary": {"all": _summ(0.5, 0.5, episodes=5)}, "max_episodes": 5, "episode_pick": "spread"}))
+    repro._evaluate_once(cfg, res, "sft", "m", 0, True, str(out), dict(eval__max_episodes=5, eval__episode_pick="spread"))
+    assert len(seen) == 1 and res["sft"][0]["all"]["success_rate"] == 0.5
+    repro._evaluate_once(cfg, res, "sft", "m", 0, True, str(out), dict(eval__max_episodes=4, eval__episode_pick="spread"))
+    assert seen[-1] == (4, "spread")
