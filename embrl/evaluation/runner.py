@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from collections import Counter
 from typing import Any, Dict, List, Optional
 
@@ -16,6 +17,8 @@ from embrl.evaluation.protocol import EpisodeState, episode_record, run_protocol
 from embrl.evaluation.tasks import load_habitat_tasks, load_tasks
 from embrl.filenames import safe_filename
 from embrl.rollout.types import SamplingParams
+
+_RECORD = re.compile(r"^\d{3,}__.+\.json$")  # <index>__<task>.json, as _evaluate writes them
 
 
 def make_policy(cfg: Any):
@@ -146,6 +149,7 @@ def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tas
         run_protocol(states[i: i + batch_size], policy)
     records += [episode_record(s) for s in states]
     records.sort(key=lambda r: (r["subset"], r["index"]))
+    _drop_old_records(os.path.join(e.out, "episodes"))
     for r in records:
         d = os.path.join(e.out, "episodes", safe_filename(r["subset"]))
         os.makedirs(d, exist_ok=True)
@@ -164,6 +168,18 @@ def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tas
         if result["invalid_actions"]:
             f.write("\n" + "\n".join(rule_table(result["invalid_actions"])) + "\n")
     return result
+
+
+def _drop_old_records(folder: str) -> None:
+    """An earlier evaluation's episode records in this eval.out (other episodes or subsets), so that the folder holds
+    what summary.json counts; only files named as records are removed."""
+    if not os.path.isdir(folder):
+        return
+    for sub in os.scandir(folder):
+        if sub.is_dir():
+            for f in os.scandir(sub.path):
+                if _RECORD.match(f.name) and f.is_file():
+                    os.remove(f.path)
 
 
 def summary_table(summary: Dict[str, Dict[str, float]]) -> str:

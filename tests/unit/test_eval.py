@@ -156,5 +156,11 @@ def test_spread_pick_takes_episodes_evenly_over_each_subset(tmp_path):
     assert [f[:3] for f in runs["first"]["a"]] == ["000", "001", "002"]
     assert [f[:3] for f in runs["spread"]["a"]] == ["000", "003", "006"]
     assert [f[:3] for f in runs["spread"]["b"]] == ["000", "001", "002"]
+    # evaluated again into the first run's folder: its records are the new run's only, a user's file stays
+    (tmp_path / "first" / "episodes" / "a" / "notes.txt").write_text("mine")
+    evaluate(load_config(None, [f"eval.src={SUBSET_VALID}", f"eval.splits={splits}", f"eval.out={tmp_path / 'first'}", "eval.policy=expert",
+                                "eval.max_episodes=2", "eval.episode_pick=spread", "eval.subsets=[a]"]))
+    left = sorted(os.listdir(tmp_path / "first" / "episodes" / "a"))
+    assert [f[:5] for f in left] == ["000__", "004__", "notes"] and os.listdir(tmp_path / "first" / "episodes" / "b") == []
     with pytest.raises(Exception, match="eval.episode_pick"):
         load_config(None, ["eval.episode_pick=random"])
