@@ -85,7 +85,9 @@ sft:
 eval:
   protocol: embrl_v0
   max_new_tokens: 512
-  batch_size: 15  # SmolLM2's KV cache (repro_mini's 60 is sized for the tiny model); 30 episodes in two rounds
+  # all 30 episodes in one batch: 3 GB of KV cache hold 67,886 tokens, 23 requests at the 2,984-token limit (vLLM
+  # preempts and recomputes the rest when histories grow long; prompts share the rules' prefix)
+  batch_size: 30
   # EB-ALFRED's subsets are not shuffled: their first 2 held no pick_and_place_simple or look_at_obj_in_light task (37%
   # of the 300), so the 12 episodes were of the hardest types; 5 at even strides hold all 7 types near their shares
   episode_pick: spread
