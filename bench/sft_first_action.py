@@ -10,28 +10,26 @@ without reading the history.
 
 from __future__ import annotations
 
-import argparse
-import json
 import re
 from collections import Counter
-from typing import Dict, List
+from typing import Dict, List, Tuple
 
-NAME = re.compile(r'"action_name": "([^"]*)"')
+from bench.sft_id_accuracy import NAME, compare_models
+
 HISTORY = "## The action history"
 STEP = re.compile(r"^Step \d+, action id \d+, (.*?), env feedback: (.*)$", re.M)
+
+
+def history(prompt: str) -> List[Tuple[str, str]]:
+    """(action, feedback) of each step the prompt's history shows; [] for a first plan."""
+    return STEP.findall(prompt.split(HISTORY, 1)[1]) if HISTORY in prompt else []
 
 
 def row_kind(prompt: str) -> str:
     if HISTORY not in prompt:
         return "first_plan"
-    steps = STEP.findall(prompt.split(HISTORY, 1)[1])
+    steps = history(prompt)
     return "replan" if steps and "invalid" in steps[-1][1] else "step"
-
-
-def expert_plan(prompt: str, answer: str) -> List[str]:
-    """The whole expert plan a row comes from: its executed history, then its answer."""
-    done = [a for a, fb in STEP.findall(prompt.split(HISTORY, 1)[1]) if "invalid" not in fb] if HISTORY in prompt else []
-    return done + NAME.findall(answer)
 
 
 def first_actions(model, tok, rows, n: int) -> Dict[str, Dict[str, int]]:
@@ -50,8 +48,8 @@ def first_actions(model, tok, rows, n: int) -> Dict[str, Dict[str, int]]:
         with torch.no_grad():
             gen = model.generate(torch.tensor([prompt + lead]), max_new_tokens=12, do_sample=False)[0, len(prompt) + len(lead):]
         said = tok.decode(gen, skip_special_tokens=True).split('"', 1)[0]
-        plan = expert_plan(prompt_text, answer)
-        done = len(plan) - len(NAME.findall(answer))  # where this row's answer starts in the plan
+        executed = [a for a, fb in history(prompt_text) if "invalid" not in fb]
+        plan, done = executed + NAME.findall(answer), len(executed)  # the whole expert plan; where this answer starts in it
         c = out.setdefault(kind, Counter())
         c["rows"] += 1
         if said == m.group(1):
@@ -66,21 +64,7 @@ def first_actions(model, tok, rows, n: int) -> Dict[str, Dict[str, int]]:
 
 
 def main() -> None:
-    import torch
-    from transformers import AutoModelForCausalLM, AutoTokenizer
-
-    from embrl.data.sft_rows import read_sharegpt
-
-    ap = argparse.ArgumentParser()
-    ap.add_argument("--model", required=True, action="append", help="repeat to compare models on the same rows")
-    ap.add_argument("--rows", required=True, help="sharegpt rows (a directory holding sft.jsonl, or the file)")
-    ap.add_argument("--n", type=int, default=63)
-    a = ap.parse_args()
-    rows = read_sharegpt(a.rows)[0]
-    for m in a.model:
-        tok = AutoTokenizer.from_pretrained(m)
-        model = AutoModelForCausalLM.from_pretrained(m, dtype=torch.float32).eval()
-        print(json.dumps({"model": m, **first_actions(model, tok, rows, a.n)}), flush=True)
+    compare_models(first_actions, 63)
 
 
 if __name__ == "__main__":

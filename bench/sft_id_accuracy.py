@@ -16,15 +16,6 @@ ID = re.compile(r'"action_id": (\d+)')
 NAME = re.compile(r'"action_name": "([^"]*)"')
 
 
-def id_accuracy(model_dir: str, rows, n: int) -> dict:
-    import torch
-    from transformers import AutoModelForCausalLM, AutoTokenizer
-
-    tok = AutoTokenizer.from_pretrained(model_dir)
-    model = AutoModelForCausalLM.from_pretrained(model_dir, dtype=torch.float32).eval()
-    return {"model": model_dir, **accuracy(model, tok, rows, n)}
-
-
 def accuracy(model, tok, rows, n: int) -> dict:
     import torch
 
@@ -61,17 +52,28 @@ def accuracy(model, tok, rows, n: int) -> dict:
             "whole_names_right": names, "whole_steps_right": steps, "ids": ids}
 
 
-def main() -> None:
+def compare_models(measure, default_n: int) -> None:
+    """The CLI of the SFT benches: `--model` (repeatable) and `--rows`; prints {"model", **measure(model, tok, rows, n)}
+    per model, each loaded in fp32, on the same rows."""
+    import torch
+    from transformers import AutoModelForCausalLM, AutoTokenizer
+
     from embrl.data.sft_rows import read_sharegpt
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", required=True, action="append", help="repeat to compare models on the same rows")
     ap.add_argument("--rows", required=True, help="sharegpt rows (a directory holding sft.jsonl, or the file)")
-    ap.add_argument("--n", type=int, default=20)
+    ap.add_argument("--n", type=int, default=default_n)
     a = ap.parse_args()
     rows = read_sharegpt(a.rows)[0]
     for m in a.model:
-        print(json.dumps(id_accuracy(m, rows, a.n)), flush=True)
+        tok = AutoTokenizer.from_pretrained(m)
+        model = AutoModelForCausalLM.from_pretrained(m, dtype=torch.float32).eval()
+        print(json.dumps({"model": m, **measure(model, tok, rows, a.n)}), flush=True)
+
+
+def main() -> None:
+    compare_models(accuracy, 20)
 
 
 if __name__ == "__main__":
