@@ -99,6 +99,10 @@ class DataConfig:
     # expert's first k actions, all succeeded, and whose target is the rest of the plan: an eb_alfred RFT per-step
     # prompt with its label as the answer; 0 = none
     sft_step_rows: int = 0
+    # copies of each trajectory's first-plan row (1 = the row once): with replan and step rows, 3 of 4 answers start
+    # mid-plan and a small model learned to start there whatever the history said; copies share their micro-batch, so
+    # a copy costs its answer, not its prompt
+    sft_first_plan_repeats: int = 1
     # the episodes rows are rendered from, as `embrl eval` builds them under eval.protocol: embrl_v0 | embodiedbench
     # (EmbodiedBench's per-scene action ids and instance numbering); a model is evaluated under the protocol it
     # trained on
@@ -477,7 +481,7 @@ RANGES: Dict[str, Range] = {
                                         "vision_hidden_size", "vision_num_heads", "vision_intermediate_size",
                                         "tokenizer_corpus_trajectories")},
     "model.tiny.seed": SEED,
-    "data.prompt_max_len": POS, "data.max_samples": POS, "data.seed": SEED, "data.sft_replan_rows": NONNEG, "data.sft_step_rows": NONNEG,
+    "data.prompt_max_len": POS, "data.max_samples": POS, "data.seed": SEED, "data.sft_replan_rows": NONNEG, "data.sft_step_rows": NONNEG, "data.sft_first_plan_repeats": POS,
     "rollout.num_engines": POS, "rollout.tensor_parallel_size": POS, "rollout.gpu_memory_utilization": Range(0, 1, lo_open=True),
     "rollout.n_samples_per_prompt": POS, "rollout.micro_rollout_batch_size": POS, "rollout.stream_depth": POS,
     "rollout.temperature": NONNEG, "rollout.top_p": Range(0, 1, lo_open=True), "rollout.top_k": Range(-1),

@@ -7,7 +7,7 @@ import copy
 import os
 import random
 import time
-from typing import Any, Callable, Dict, List, Optional
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 from tqdm import tqdm
 
@@ -121,6 +121,21 @@ def steps_per_epoch(train_set: List[Any], per_step: int, group_by_prompt: bool) 
     return len(epoch_batches(train_set, per_step, random.Random(0), group_by_prompt))
 
 
+def split_eval(examples: List[Any], fraction: float, rng: random.Random) -> Tuple[List[Any], List[Any]]:
+    """The held-out rows and the training rows, shuffled. Identical rows (data.sft_first_plan_repeats' copies) fall on
+    one side, so the eval loss is never measured on a row that also trains; without copies the draw is a plain
+    shuffle of the rows (same permutation, same split)."""
+    same: Dict[tuple, List[Any]] = {}
+    for ex in examples:
+        same.setdefault((tuple(ex.input_ids), tuple(ex.labels)), []).append(ex)
+    groups = list(same.values())
+    rng.shuffle(groups)
+    n_eval, eval_set = int(len(examples) * fraction), []
+    while groups and len(eval_set) < n_eval:
+        eval_set += groups.pop(0)
+    return eval_set, [ex for g in groups for ex in g]
+
+
 def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
     from embrl.learner.policy import PolicyLearner
     from embrl.models.processor import load_processor
@@ -146,9 +161,7 @@ def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
     if not examples:
         raise ValueError(f"no SFT example left from {s.dataset} (dropped {dropped} for 'sft.cutoff_len'={s.cutoff_len})")
     rng = random.Random(s.seed)
-    rng.shuffle(examples)
-    n_eval = int(len(examples) * s.eval_fraction)
-    eval_set, train_set = examples[:n_eval], examples[n_eval:]
+    eval_set, train_set = split_eval(examples, s.eval_fraction, rng)
     per_step = s.per_device_batch_size * s.grad_accum_steps
     total = max(1, int(steps_per_epoch(train_set, per_step, s.group_by_prompt) * s.num_train_epochs))
     lcfg = _learner_cfg(cfg)
