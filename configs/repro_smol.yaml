@@ -27,14 +27,13 @@ data:
   # ALFRED's receptacle for it (`find a Dresser`) is not in a text-only prompt; the model learned to guess receptacles
   expert_find: object
   sft_replan_rows: 1  # a replan row per trajectory: the evaluation asks for a replan after every failed action
-  # a row per trajectory whose history is the expert's first k actions, all executed, as in RFT's per-step prompts:
+  # two rows per trajectory whose history is the expert's first k actions, all executed, as in RFT's per-step prompts:
   # with first plans and replans only, the SFT model restarted the plan on 9 of 10 such prompts and RFT starved
   # (docs/results/repro_smol_name_first_20261220)
-  sft_step_rows: 1
-  # each first plan twice (4 rows a trajectory, as with 2 step rows): as 1 of 4 rows, the SFT model's plans started
-  # mid-task (its first action was a later expert step in 18 of 30 episodes, success 0); an extra epoch on first plans
-  # alone reached 2 of 30 but broke replans (docs/results/repro_smol_spread_eval_20261221)
-  sft_first_plan_repeats: 2
+  sft_step_rows: 2
+  # each first plan once: twice (data.sft_first_plan_repeats=2, with one step row) made the SFT model's first plans
+  # loop (find, pick up, find, put down, again) past eval.max_new_tokens in 23 of 30 episodes, all 30 ended unreadable,
+  # and RFT's accuracy before the filter fell to 0.006 (docs/results/repro_smol_first_plan_repeats_20261221)
   max_samples: null  # RFT prompts: every per-step prompt of the 16 extra trajectories (24 took those of 6)
 rollout:
   backend: hf

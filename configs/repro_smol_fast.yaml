@@ -1,12 +1,12 @@
 # The fast variant of `make repro-smol` (tests/e2e/test_repro_smol_fast.py runs it): the same stages on the real
-# SmolLM2 with one seed, one SFT trajectory and one extra (a first plan twice and a step row each, one optimizer step each), one GRPO step
+# SmolLM2 with one seed, one SFT trajectory and one extra (a first-plan and a step row each, one optimizer step each), one GRPO step
 # without the filter (zero-shot-sized accuracy would starve it) and one 24-token evaluation episode per model. It
 # shows the pipeline runs end to end on the real model, not how well it plans.
 base: repro_smol.yaml
 data:
   max_samples: 1
   sft_replan_rows: 0
-  sft_step_rows: 1  # with the first plan and its copy (data.sft_first_plan_repeats=2), one micro-batch of three rows that share the prompt's prefix
+  sft_step_rows: 1  # with the first plan, one micro-batch of two rows that share the prompt's prefix
 rollout:
   n_samples_per_prompt: 2
   generate_max_len: 24
@@ -19,7 +19,7 @@ rft:
 filter:
   enabled: false
 sft:
-  per_device_batch_size: 3
+  per_device_batch_size: 2
 eval:
   max_new_tokens: 24
 repro:

@@ -48,9 +48,8 @@ def test_repro_smol_fast_variant(smol, tmp_path):
     assert "put down the object in hand: action id 133" in rows[0]["messages"][0]["content"]
     plan = [s["action_name"] for s in json.loads(rows[0]["messages"][1]["content"])["executable_plan"]]
     assert any(a.startswith("pick up the ") for a in plan) and _picked_right_after_finding_another_thing(plan) == 0, plan
-    # the first-plan row, its copy (data.sft_first_plan_repeats=2) and a step row (data.sft_step_rows=1) whose history
-    # is the expert's first actions
-    assert len(rows) == 3 and rows[1].pop("first_plan_copy") == 1 and rows[1] == rows[0] and rows[2]["step_from"] > 0
+    # a first-plan row and a step row (data.sft_step_rows=1) whose history is the expert's first actions
+    assert len(rows) == 2 and "step_from" not in rows[0] and rows[1]["step_from"] > 0
     # LoRA SFT wrote the merged model: every layer's attention/MLP weights moved (learner.lora_layers=null), the
     # embeddings (not adapted) did not
     base, sft = load_file(os.path.join(smol, "model.safetensors")), load_file(str(out / "seed0" / "sft" / "model" / "model.safetensors"))

@@ -1,0 +1,58 @@
+"""Whether an SFT planner ends its plan where the expert's ends: teacher-forced on the expert answer, the model's
+prediction at the token that closes each step (`}` and what follows it: `}, {` goes on, `}]` ends). Reports, for the
+last step, how often the greedy token ends the plan and the mean probability of the expert's closing token; for the
+other steps, how often the greedy token goes on. A planner that loops (`find, pick up, find, put down`, again, until
+the token limit) goes on at the last step.
+
+    python -m bench.sft_plan_end --model DIR --rows runs/repro_smol/data/extra_rows [--n 63]
+"""
+
+from __future__ import annotations
+
+import re
+
+from bench.sft_id_accuracy import compare_models
+
+STEP_CLOSE = re.compile(r"\}\s*[,\]]")  # a step object's `}` and the separator after it
+
+
+def plan_ends(model, tok, rows, n: int) -> dict:
+    import torch
+
+    ends = goes_on = last = inner = 0
+    p_end = 0.0
+    for row in rows[:n]:
+        msgs = row["messages"]
+        answer = msgs[-1]["content"]
+        plan_at = answer.find('"executable_plan"')
+        closes = [m.start() for m in STEP_CLOSE.finditer(answer, plan_at)] if plan_at >= 0 else []
+        if not closes:
+            continue
+        prompt = tok(tok.apply_chat_template(msgs[:-1], add_generation_prompt=True, tokenize=False), add_special_tokens=False)["input_ids"]
+        enc = tok(answer, add_special_tokens=False, return_offsets_mapping=True)
+        toks, offsets = enc["input_ids"], enc["offset_mapping"]
+        with torch.no_grad():
+            logits = model(input_ids=torch.tensor([prompt + toks]), logits_to_keep=len(toks) + 1).logits[0, :-1]
+        probs = logits.float().softmax(-1)
+        for i, c in enumerate(closes):
+            # the first token holding the separator after `}`: where going on and ending part
+            sep = answer.index("]" if i == len(closes) - 1 else ",", c)
+            j = next(k for k, (a, b) in enumerate(offsets) if a <= sep < b)
+            right = int(probs[j].argmax()) == toks[j]
+            if i == len(closes) - 1:
+                last += 1
+                ends += right
+                p_end += float(probs[j, toks[j]])
+            else:
+                inner += 1
+                goes_on += right
+    return {"plans": last, "greedy_ends_at_the_last_step": ends, "mean_p_end_at_the_last_step": round(p_end / max(last, 1), 3),
+            "inner_steps": inner, "greedy_goes_on_after_inner_steps": goes_on}
+
+
+def main() -> None:
+    compare_models(plan_ends, 63)
+
+
+if __name__ == "__main__":
+    main()
