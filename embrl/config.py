@@ -101,7 +101,8 @@ class DataConfig:
     sft_step_rows: int = 0
     # copies of each trajectory's first-plan row (1 = the row once): with replan and step rows, 3 of 4 answers start
     # mid-plan and a small model learned to start there whatever the history said; copies share their micro-batch, so
-    # a copy costs its answer, not its prompt
+    # a copy costs its answer, not its prompt. SmolLM2 with 2 (and one step row) looped on its first plans
+    # (docs/results/repro_smol_first_plan_repeats_20261221): repro_smol keeps 1
     sft_first_plan_repeats: int = 1
     # the episodes rows are rendered from, as `embrl eval` builds them under eval.protocol: embrl_v0 | embodiedbench
     # (EmbodiedBench's per-scene action ids and instance numbering); a model is evaluated under the protocol it
