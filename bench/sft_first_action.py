@@ -14,7 +14,7 @@ import re
 from collections import Counter
 from typing import Dict, List, Tuple
 
-from bench.sft_id_accuracy import NAME, compare_models
+from bench.sft_id_accuracy import NAME, compare_models, prompt_ids
 
 HISTORY = "## The action history"
 STEP = re.compile(r"^Step \d+, action id \d+, (.*?), env feedback: (.*)$", re.M)
@@ -43,7 +43,7 @@ def first_actions(model, tok, rows, n: int) -> Dict[str, Dict[str, int]]:
         if m is None or not isinstance(prompt_text, str):
             continue
         kind = row_kind(prompt_text)
-        prompt = tok(tok.apply_chat_template(msgs[:-1], add_generation_prompt=True, tokenize=False), add_special_tokens=False)["input_ids"]
+        prompt = prompt_ids(tok, msgs)
         lead = tok(answer[: m.start(1)], add_special_tokens=False)["input_ids"]
         with torch.no_grad():
             gen = model.generate(torch.tensor([prompt + lead]), max_new_tokens=12, do_sample=False)[0, len(prompt) + len(lead):]

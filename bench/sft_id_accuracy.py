@@ -16,20 +16,29 @@ ID = re.compile(r'"action_id": (\d+)')
 NAME = re.compile(r'"action_name": "([^"]*)"')
 
 
-def accuracy(model, tok, rows, n: int) -> dict:
+def prompt_ids(tok, msgs) -> list:
+    """The row's prompt as the planner sees it: its chat template up to the assistant turn."""
+    return tok(tok.apply_chat_template(msgs[:-1], add_generation_prompt=True, tokenize=False), add_special_tokens=False)["input_ids"]
+
+
+def teacher_forced(model, tok, msgs):
+    """The expert answer's tokens, their character offsets, and the logits that predict each of them."""
     import torch
 
+    enc = tok(msgs[-1]["content"], add_special_tokens=False, return_offsets_mapping=True)
+    toks = enc["input_ids"]
+    with torch.no_grad():
+        logits = model(input_ids=torch.tensor([prompt_ids(tok, msgs) + toks]), logits_to_keep=len(toks) + 1).logits[0, :-1]
+    return toks, enc["offset_mapping"], logits
+
+
+def accuracy(model, tok, rows, n: int) -> dict:
     right = {"id": 0, "other": 0}
     count = {"id": 0, "other": 0}
     whole, ids, names, steps = 0, 0, 0, 0
     for row in rows[:n]:
-        msgs = row["messages"]
-        prompt = tok(tok.apply_chat_template(msgs[:-1], add_generation_prompt=True, tokenize=False), add_special_tokens=False)["input_ids"]
-        answer = msgs[-1]["content"]
-        enc = tok(answer, add_special_tokens=False, return_offsets_mapping=True)
-        toks, offsets = enc["input_ids"], enc["offset_mapping"]
-        with torch.no_grad():
-            logits = model(input_ids=torch.tensor([prompt + toks]), logits_to_keep=len(toks) + 1).logits[0, :-1]
+        answer = row["messages"][-1]["content"]
+        toks, offsets, logits = teacher_forced(model, tok, row["messages"])
         pred = logits.argmax(-1).tolist()
         spans = [m.span(1) for m in ID.finditer(answer)]
         name_spans = [m.span(1) for m in NAME.finditer(answer)]

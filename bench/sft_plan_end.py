@@ -11,35 +11,27 @@ from __future__ import annotations
 
 import re
 
-from bench.sft_id_accuracy import compare_models
+from bench.sft_id_accuracy import compare_models, teacher_forced
 
 STEP_CLOSE = re.compile(r"\}\s*[,\]]")  # a step object's `}` and the separator after it
 
 
 def plan_ends(model, tok, rows, n: int) -> dict:
-    import torch
-
     ends = goes_on = last = inner = 0
     p_end = 0.0
     for row in rows[:n]:
-        msgs = row["messages"]
-        answer = msgs[-1]["content"]
+        answer = row["messages"][-1]["content"]
         plan_at = answer.find('"executable_plan"')
-        closes = [m.start() for m in STEP_CLOSE.finditer(answer, plan_at)] if plan_at >= 0 else []
-        if not closes:
+        seps = [m.end() - 1 for m in STEP_CLOSE.finditer(answer, plan_at)] if plan_at >= 0 else []
+        if not seps:
             continue
-        prompt = tok(tok.apply_chat_template(msgs[:-1], add_generation_prompt=True, tokenize=False), add_special_tokens=False)["input_ids"]
-        enc = tok(answer, add_special_tokens=False, return_offsets_mapping=True)
-        toks, offsets = enc["input_ids"], enc["offset_mapping"]
-        with torch.no_grad():
-            logits = model(input_ids=torch.tensor([prompt + toks]), logits_to_keep=len(toks) + 1).logits[0, :-1]
+        toks, offsets, logits = teacher_forced(model, tok, row["messages"])
         probs = logits.float().softmax(-1)
-        for i, c in enumerate(closes):
-            # the first token holding the separator after `}`: where going on and ending part
-            sep = answer.index("]" if i == len(closes) - 1 else ",", c)
+        for sep in seps:
+            # the token holding the separator after `}`: where going on and ending part
             j = next(k for k, (a, b) in enumerate(offsets) if a <= sep < b)
             right = int(probs[j].argmax()) == toks[j]
-            if i == len(closes) - 1:
+            if answer[sep] == "]":
                 last += 1
                 ends += right
                 p_end += float(probs[j, toks[j]])
