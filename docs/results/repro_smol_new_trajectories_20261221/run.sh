@@ -4,6 +4,8 @@
 # ../shared's train split, not in the shipped subset, no task directory of valid_seen), rendered with the preset's data
 # settings; the preset's SFT settings otherwise. Then the spread evaluation and the teacher-forced benches.
 #   STAGE=sft|eval|bench|all (all: in that order)
+# Needs runs/repro_smol (the preset's seed-0 run: seed0/sft/model, data/extra_rows) and, for the bench stage,
+# runs/repro_smol_first_plans/eval (docs/results/repro_smol_spread_eval_20261221/run.sh STAGE=first).
 # Run from the repository root on an idle machine.
 set -euo pipefail
 export RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 DS_ACCELERATOR=cpu VLLM_ENABLE_V1_MULTIPROCESSING=0 \
