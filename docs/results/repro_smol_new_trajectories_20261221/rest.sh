@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # After run.sh: SFT->SFT and SFT->RFT from the model of run.sh (repro.sft_model), on the preset's 16 extra
-# trajectories (select.py kept the shipped subset out of the 100, so none of them was trained on), each evaluated on
+# trajectories (pick_trajectories.py kept the shipped subset out of the 100, so none of them was trained on), each evaluated on
 # the same 30 spread episodes. RFT_STEPS (default the preset's 6) bounds the RFT stage.
 set -euo pipefail
 export RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 DS_ACCELERATOR=cpu VLLM_ENABLE_V1_MULTIPROCESSING=0 \

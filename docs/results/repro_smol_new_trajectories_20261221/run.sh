@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # 2026-12-21, after docs/results/repro_smol_spread_eval_20261221/run.sh (it reads runs/repro_smol's seed-0 SFT model):
-# one more LoRA SFT epoch of the preset's SFT model on 100 ALFRED train trajectories it has not seen (select.py: from
+# one more LoRA SFT epoch of the preset's SFT model on 100 ALFRED train trajectories it has not seen (pick_trajectories.py: from
 # ../shared's train split, not in the shipped subset, no task directory of valid_seen), rendered with the preset's data
 # settings; the preset's SFT settings otherwise. Then the spread evaluation and the teacher-forced benches.
 #   STAGE=sft|eval|bench|all (all: in that order)
@@ -17,7 +17,7 @@ OUT=runs/repro_smol_new100
 stamp() { echo "== $(date -u +%H:%M:%S) $*"; }
 if [ "$STAGE" = sft ] || [ "$STAGE" = all ]; then
   mkdir -p $OUT
-  .venv/bin/python $HERE/select.py $OUT/trajectories.jsonl
+  PYTHONPATH=. .venv/bin/python $HERE/pick_trajectories.py $OUT/trajectories.jsonl
   .venv/bin/embrl data sft-expert --src $OUT/trajectories.jsonl --out $OUT/rows --config configs/repro_smol.yaml
   stamp sft "$(wc -l < $OUT/rows/sft.jsonl) rows"
   .venv/bin/embrl sft --config configs/repro_smol.yaml model.path=runs/repro_smol/seed0/sft/model \

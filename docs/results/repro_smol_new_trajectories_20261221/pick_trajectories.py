@@ -1,7 +1,10 @@
 """100 ALFRED train trajectories the shipped subset does not hold, spread over task types (sorted by type and id,
-then taken at even strides), none sharing a task directory with valid_seen. Writes JSON lines to argv[1]."""
+then taken at even strides as the repro takes its spread rows), none sharing a task directory with valid_seen. Writes
+JSON lines to argv[1]. Run with PYTHONPATH=. from the repository root."""
 import json
 import sys
+
+from launch.repro import _evenly
 
 SHARED = "../shared/data/alfred"
 taken = {json.loads(line)["task_id"] for line in open("data/alfred/alfred_subset_train.jsonl")}
@@ -9,8 +12,7 @@ seen_dirs = {json.loads(line)["task_dir"] for line in open(f"{SHARED}/alfred_val
 rows = [json.loads(line) for line in open(f"{SHARED}/alfred_train.jsonl")]
 pool = sorted((r for r in rows if r["task_id"] not in taken and r["task_dir"] not in seen_dirs),
               key=lambda r: (r["task_type"], r["task_id"]))
-n = 100
-pick = [pool[i * len(pool) // n] for i in range(n)]
+pick = _evenly(pool, 100)
 with open(sys.argv[1], "w") as f:
     for r in pick:
         f.write(json.dumps(r) + "\n")
