@@ -10,6 +10,7 @@ export RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 DS_ACCELERATOR=cpu VLLM_ENABLE_V1_MUL
   VLLM_CPU_KVCACHE_SPACE=${VLLM_CPU_KVCACHE_SPACE:-3} RAY_USAGE_STATS_ENABLED=0 TOKENIZERS_PARALLELISM=false
 OUT=runs/repro_smol_new100
 E=$OUT/repro/seed0/eval
+mkdir -p $E
 [ -e $E/base ] || cp -r runs/repro_smol/seed0/eval/base $E/base
 [ -e $E/sft ] || cp -r $OUT/eval $E/sft
 echo "== $(date -u +%H:%M:%S) repro seeds ${SEEDS:-0,1}, models ${MODELS:-base,sft,sft_sft,sft_rft}"
