@@ -1,5 +1,5 @@
 """Where the RFT learner's train pass spends its time on SmolLM2-135M: torch.profiler over one PolicyLearner.train_round,
-full fine-tuning against LoRA r16 on all 30 layers, on the same samples (bench/smol_phases.py found LoRA barely faster,
+full fine-tuning against LoRA r16 on all 30 layers and on the top 10, on the same samples (bench/smol_phases.py found LoRA barely faster,
 where FLOP counting expects about a third off). One process: the hf engine samples one group with the CPU prompt
 (data.prompt_actions=scene), then each learner trains on it once untimed (warm-up) and once under the profiler.
 
@@ -58,7 +58,9 @@ def main() -> None:
         s.advantage = 1.0 if i % 2 else -1.0
     ntok = sum(len(s.response_ids) for s in samples)
     print(f"{len(samples)} samples, prompt tokens {sorted({len(s.prompt_ids) for s in samples})}, response tokens {ntok}", flush=True)
-    for name, over in (("full fine-tuning", []), ("LoRA r16, all layers", ["learner.lora_rank=16", "learner.lora_alpha=32"])):
+    for name, over in (("full fine-tuning", []), ("LoRA r16, all layers", ["learner.lora_rank=16", "learner.lora_alpha=32"]),
+                       # the layers below the adapters need no backward, their attention over the prompt included
+                       ("LoRA r16, top 10 layers", ["learner.lora_rank=16", "learner.lora_alpha=32", "learner.lora_layers=10"])):
         learner = PolicyLearner(model, _cfg(model, a.prompts, a.gen, over), total_steps=10)
         learner.train_round(samples, None, None, len(samples), ntok)  # warm-up: allocator, optimizer state
         t = time.time()
