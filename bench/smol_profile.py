@@ -57,7 +57,9 @@ def main() -> None:
     for i, s in enumerate(samples):
         s.advantage = 1.0 if i % 2 else -1.0
     ntok = sum(len(s.response_ids) for s in samples)
-    print(f"{len(samples)} samples, prompt tokens {sorted({len(s.prompt_ids) for s in samples})}, response tokens {ntok}", flush=True)
+    longest = max(len(s.response_ids) for s in samples)  # the rows are padded to it: the passes run len(samples) x longest
+    print(f"{len(samples)} samples, prompt tokens {sorted({len(s.prompt_ids) for s in samples})}, response tokens {ntok}, "
+          f"longest {longest}", flush=True)
     for name, over in (("full fine-tuning", []), ("LoRA r16, all layers", ["learner.lora_rank=16", "learner.lora_alpha=32"]),
                        # the layers below the adapters need no backward, their attention over the prompt included
                        ("LoRA r16, top 10 layers", ["learner.lora_rank=16", "learner.lora_alpha=32", "learner.lora_layers=10"])):
