@@ -39,24 +39,36 @@ VARIANTS = [
 ]
 
 
-def one(model: str, over: list, prompts: int, gen: int, out: str) -> dict:
-    import torch
-
+def step_config(model: str, prompts: int, gen: int, out: str, over: list):
+    """One RFT step's config on SmolLM2: `prompts` EB-ALFRED prompts x 4 samples of at most `gen` tokens, micro-batch 4."""
     from embrl.config import load_config
-    from embrl.data.rft_dataset import build_rft_samples
-    from embrl.learner.policy import PolicyLearner
-    from embrl.rollout.types import PromptRequest, SamplingParams
 
-    cfg = load_config(os.path.join(ROOT, "configs", "test_cpu.yaml"), [
+    return load_config(os.path.join(ROOT, "configs", "test_cpu.yaml"), [
         f"model.path={model}", "model.build_tiny_if_missing=false", "data.action_space=eb_alfred", "data.prompt_template=eb_alfred",
         "data.prompt_max_len=3400", "rollout.n_samples_per_prompt=4", f"rollout.generate_max_len={gen}", "rollout.temperature=1.0",
         f"rft.rollout_batch_size={prompts}", f"rft.train_batch_size={4 * prompts}", "rft.micro_train_batch_size=4", "rft.max_epochs=1",
         "learner.learning_rate=1e-5", "resources.use_gpu=false", f"logging.output_dir={out}", *over])
-    torch.set_num_threads(cfg.resources.actor_threads)
+
+
+def first_step_requests(cfg, model: str, prompts: int) -> list:
+    """The first step of different trajectories: different scenes, as a round's prompts are; seeded, so reruns sample alike."""
+    from embrl.data.rft_dataset import build_rft_samples
+    from embrl.rollout.types import PromptRequest
+
     rows, _ = build_rft_samples(os.path.join(ROOT, cfg.data.src), cfg, tokenizer_path=model, progress=False)
-    # the first step of different trajectories: different scenes, as a round's prompts are
     firsts = [r for r in rows if r["step"] == 0][:prompts]
-    reqs = [PromptRequest((0, i), r["id"], r["message"], r["label"], 4, 1234 + i) for i, r in enumerate(firsts)]
+    return [PromptRequest((0, i), r["id"], r["message"], r["label"], 4, 1234 + i) for i, r in enumerate(firsts)]
+
+
+def one(model: str, over: list, prompts: int, gen: int, out: str) -> dict:
+    import torch
+
+    from embrl.learner.policy import PolicyLearner
+    from embrl.rollout.types import SamplingParams
+
+    cfg = step_config(model, prompts, gen, out, over)
+    torch.set_num_threads(cfg.resources.actor_threads)
+    reqs = first_step_requests(cfg, model, prompts)
     t = time.time()
     if cfg.rollout.backend == "vllm":
         from embrl.rollout.vllm_backend import VLLMBackend

@@ -1,6 +1,6 @@
 """Where the RFT learner's train pass spends its time on SmolLM2-135M: torch.profiler over one PolicyLearner.train_round,
-full fine-tuning against LoRA r16 on all 30 layers and on the top 10, on the same samples (bench/smol_phases.py found LoRA barely faster,
-where FLOP counting expects about a third off). One process: the hf engine samples one group with the CPU prompt
+full fine-tuning against LoRA r16 on all 30 layers and on the top 10, on the same samples (bench/smol_phases.py found LoRA barely faster
+than a third of the matmul FLOPs would suggest). One process: the hf engine samples one group with the CPU prompt
 (data.prompt_actions=scene), then each learner trains on it once untimed (warm-up) and once under the profiler.
 
     python bench/smol_profile.py --model runs/models/smollm2 [--gen 128] [--prompts 1] [--top 12]
@@ -18,15 +18,8 @@ if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
 
-def _cfg(model: str, prompts: int, gen: int, over: list):
-    from embrl.config import load_config
-
-    return load_config(os.path.join(ROOT, "configs", "test_cpu.yaml"), [
-        f"model.path={model}", "model.build_tiny_if_missing=false", "data.action_space=eb_alfred", "data.prompt_template=eb_alfred",
-        "data.prompt_max_len=3400", "data.prompt_actions=scene", "rollout.n_samples_per_prompt=4", f"rollout.generate_max_len={gen}",
-        "rollout.temperature=1.0", f"rft.rollout_batch_size={prompts}", f"rft.train_batch_size={4 * prompts}", "rft.micro_train_batch_size=4",
-        "rft.max_epochs=1", "rft.old_logprobs=auto", "learner.learning_rate=1e-5", "learner.share_prefix=true", "resources.use_gpu=false",
-        "resources.actor_threads=2", "logging.output_dir=runs/smol_profile", *over])
+# the step bench's config with its speed levers on (old log-probs from the train pass, as `train_round(samples, None, ...)`)
+LEVERS = ["data.prompt_actions=scene", "learner.share_prefix=true", "resources.actor_threads=2", "rft.old_logprobs=auto"]
 
 
 def main() -> None:
@@ -39,17 +32,16 @@ def main() -> None:
     import torch
     from torch.profiler import ProfilerActivity, profile
 
-    from embrl.data.rft_dataset import build_rft_samples
+    from bench.smol_phases import first_step_requests, step_config
     from embrl.learner.policy import PolicyLearner
     from embrl.rollout.hf import HFBackend
-    from embrl.rollout.types import PromptRequest, SamplingParams
+    from embrl.rollout.types import SamplingParams
 
     model = os.path.abspath(a.model)
-    cfg = _cfg(model, a.prompts, a.gen, [])
+    out = os.path.join(ROOT, "runs", "smol_profile")
+    cfg = step_config(model, a.prompts, a.gen, out, LEVERS)
     torch.set_num_threads(cfg.resources.actor_threads)
-    rows, _ = build_rft_samples(os.path.join(ROOT, cfg.data.src), cfg, tokenizer_path=model, progress=False)
-    firsts = [r for r in rows if r["step"] == 0][:a.prompts]
-    reqs = [PromptRequest((0, i), r["id"], r["message"], r["label"], 4, 1234 + i) for i, r in enumerate(firsts)]
+    reqs = first_step_requests(cfg, model, a.prompts)
     engine = HFBackend(model, cfg.model, "cpu")
     params = SamplingParams(cfg.rollout.temperature, cfg.rollout.top_p, cfg.rollout.top_k, cfg.rollout.generate_max_len)
     samples = [s for g in engine.generate(reqs, params, 0) for s in g.samples]
@@ -63,7 +55,7 @@ def main() -> None:
     for name, over in (("full fine-tuning", []), ("LoRA r16, all layers", ["learner.lora_rank=16", "learner.lora_alpha=32"]),
                        # the layers below the adapters need no backward, their attention over the prompt included
                        ("LoRA r16, top 10 layers", ["learner.lora_rank=16", "learner.lora_alpha=32", "learner.lora_layers=10"])):
-        learner = PolicyLearner(model, _cfg(model, a.prompts, a.gen, over), total_steps=10)
+        learner = PolicyLearner(model, step_config(model, a.prompts, a.gen, out, LEVERS + over), total_steps=10)
         learner.train_round(samples, None, None, len(samples), ntok)  # warm-up: allocator, optimizer state
         t = time.time()
         with profile(activities=[ProfilerActivity.CPU]) as prof:
