@@ -392,6 +392,9 @@ class ReproConfig:
     # trajectories for SFT->SFT and SFT->RFT (default: the part of data.src alternated away from SFT); with
     # sft_model, point this at trajectories that SFT did not train on
     extra_src: Optional[str] = None
+    # more SFT trajectories: every row of this file joins the SFT trajectories taken from data.src (none may be an
+    # extra trajectory); e.g. data/alfred/alfred_subset_train_more.jsonl, 100 train trajectories outside the subset
+    sft_more_src: Optional[str] = None
     # tiny: each seed's base is a small model from random weights (model.tiny); model: the pretrained model at
     # model.path (e.g. SmolLM2 from `embrl model import-gguf`), which SFT starts from
     base_from: str = "tiny"
@@ -797,7 +800,8 @@ def _check_repro_habitat(cfg: EmbrlConfig) -> None:
     except HabitatDataError as e:
         raise ConfigError(f"'repro.habitat_src': {e}") from e
     # EB-Habitat is the out-of-domain half: SFT and RFT must never read from it
-    for key, path in (("data.src", cfg.data.src), ("repro.extra_src", R.extra_src), ("repro.out_dir", R.out_dir)):
+    for key, path in (("data.src", cfg.data.src), ("repro.extra_src", R.extra_src), ("repro.sft_more_src", R.sft_more_src),
+                      ("repro.out_dir", R.out_dir)):
         if path is not None and under(path, R.habitat_src):
             raise ConfigError(f"'{key}' ({path}) is under 'repro.habitat_src' ({R.habitat_src}): no EB-Habitat data may "
                               "enter SFT or RFT")
@@ -904,7 +908,7 @@ def validate(cfg: EmbrlConfig) -> None:
                           f"(got {r.max_staleness})")
     if r.importance_correction == "tis" and r.tis_cap <= 0:
         raise ConfigError(f"'rft.tis_cap' must be > 0 (got {r.tis_cap})")
-    for key in ("base_model", "sft_model", "extra_src"):
+    for key in ("base_model", "sft_model", "extra_src", "sft_more_src"):
         path = getattr(cfg.repro, key)
         if path is not None and not os.path.exists(path):
             raise ConfigError(f"'repro.{key}' does not exist: {path}")

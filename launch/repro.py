@@ -38,6 +38,36 @@ def _split_source(src: str, out_dir: str, n_sft: int, n_extra: int, spread: bool
     return paths
 
 
+def _add_sft_more(srcs: Dict[str, str], more_src: str) -> None:
+    """Every row of `more_src` joins the SFT trajectories; an extra trajectory among them would let SFT see the data that
+    SFT->SFT and SFT->RFT are compared on."""
+    with open(more_src) as f:
+        more = [line for line in f if line.strip()]
+    with open(srcs["extra"]) as f:
+        extra = {json.loads(line)["task_id"] for line in f if line.strip()}
+    for i, line in enumerate(more, 1):
+        try:
+            task = json.loads(line)["task_id"]
+        except (ValueError, KeyError, TypeError) as e:
+            raise ConfigError(f"'repro.sft_more_src' ({more_src}) row {i}: not a trajectory with a task_id ({e})") from e
+        if task in extra:
+            raise ConfigError(f"'repro.sft_more_src' ({more_src}) row {i}: {task} is one of the extra trajectories "
+                              "(SFT->SFT and SFT->RFT train on them; SFT must not)")
+    with open(srcs["sft"], "a") as f:
+        f.writelines(more)
+
+
+def training_sources(cfg: EmbrlConfig, data: str) -> Dict[str, str]:
+    """The SFT and the extra trajectories' files under `data`, as the repro trains on them."""
+    R = cfg.repro
+    srcs = _split_source(cfg.data.src, data, R.sft_trajectories, R.extra_trajectories, R.extra_spread, R.sft_spread)
+    if R.extra_src:
+        srcs["extra"] = _take(R.extra_src, os.path.join(data, "extra_trajectories.jsonl"), R.extra_trajectories)
+    if R.sft_more_src:
+        _add_sft_more(srcs, R.sft_more_src)
+    return srcs
+
+
 def _no_habitat_in_training(paths: Dict[str, str], habitat_src) -> None:
     """The paths SFT and RFT read; EB-Habitat must stay unseen for the comparison to be out-of-domain."""
     for what, path in paths.items():
@@ -268,11 +298,9 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
     root = R.out_dir
     t0 = time.time()
     data = os.path.join(root, "data")
-    srcs = _split_source(cfg.data.src, data, R.sft_trajectories, R.extra_trajectories, R.extra_spread, R.sft_spread)
-    if R.extra_src:
-        srcs["extra"] = _take(R.extra_src, os.path.join(data, "extra_trajectories.jsonl"), R.extra_trajectories)
+    srcs = training_sources(cfg, data)
     _no_habitat_in_training({"data.src": cfg.data.src, "SFT trajectories": srcs["sft"], "extra trajectories": srcs["extra"],
-                             "SFT/RFT data directory": data}, R.habitat_src)
+                             "SFT/RFT data directory": data, "more SFT trajectories": R.sft_more_src}, R.habitat_src)
     if R.sft_model is None:
         build_sft_expert(srcs["sft"], os.path.join(data, "sft_rows"), cfg, progress=False)
     build_sft_expert(srcs["extra"], os.path.join(data, "extra_rows"), cfg, progress=False)
@@ -292,6 +320,16 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
     starved_online: Dict[int, Dict[str, Any]] = {}
     shared = None
     one_sft = R.shared_sft or R.sft_model is not None  # one base + SFT model for every seed
+
+    def evaluate_models(seed: int, sd: str, models) -> None:
+        for name, path in models:
+            if path is None or name not in R.models:
+                continue
+            for sub, res, kv in evals:
+                t = time.time()
+                _evaluate_once(cfg, res, name, path, seed, one_sft, os.path.join(sd, sub, name), kv)
+                timings[sub] = timings.get(sub, 0) + time.time() - t
+
     for seed in R.seeds:
         sd = os.path.join(root, f"seed{seed}")
         t = time.time()
@@ -304,6 +342,8 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
         if not room_checked:  # a model from scratch has its tokenizer once the first SFT is built
             _check_generation_room(cfg, sft, data)
             room_checked = True
+        # base's and SFT's rows first: they are in the table before the seed's SFT->SFT and RFT run (hours on CPU)
+        evaluate_models(seed, sd, (("base", base), ("sft", sft)))
         t = time.time()
         sft_sft = os.path.join(sd, "sft_sft", "model")
         if "sft_sft" not in R.models:
@@ -333,18 +373,12 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
             if rft_online is not None:
                 online[seed] = {"token_budget": budget, "generated_tokens": _generated_tokens(os.path.dirname(rft_online))}
         timings["rft_online"] = timings.get("rft_online", 0) + time.time() - t
-        for name, path in (("base", base), ("sft", sft), ("sft_sft", sft_sft), ("sft_rft", rft), ("sft_rft_online", rft_online)):
-            if path is None or name not in R.models:
-                continue
-            for sub, res, kv in evals:
-                t = time.time()
-                _evaluate_once(cfg, res, name, path, seed, one_sft, os.path.join(sd, sub, name), kv)
-                timings[sub] = timings.get(sub, 0) + time.time() - t
+        evaluate_models(seed, sd, (("sft_sft", sft_sft), ("sft_rft", rft), ("sft_rft_online", rft_online)))
     table = aggregate(results)
     out = {"models": table, "seeds": list(R.seeds), "per_seed": results, "timings_s": timings, "wall_s": time.time() - t0,
            "rft_action_space": R.rft_action_space, "eval_src": R.eval_src, "eval_splits": R.eval_splits,
            "shared_sft": one_sft, "warmup_epochs": R.warmup_epochs,
-           "sft_model": R.sft_model, "base_model": R.base_model, "extra_src": R.extra_src,
+           "sft_model": R.sft_model, "base_model": R.base_model, "extra_src": R.extra_src, "sft_more_src": R.sft_more_src,
            "extra_trajectories": _count_rows(srcs["extra"]), "starved": starved}
     if "sft_rft_online" in R.models:
         out["online"] = {"per_seed": online, "starved": starved_online, "overrides": list(R.online_overrides)}

@@ -35,16 +35,18 @@ def test_imported_model_has_the_gguf_models_logits(smol):
 
 
 def test_repro_smol_limits_hold_the_expert_answers_in_smollm2s_tokenizer(smol, tmp_path):
-    """configs/repro_smol.yaml's generation limits against its own 116 trajectories' expert answers: they pass, and
-    the 160 tokens it had before (which cut 90 of 197 answers and starved RFT) is refused naming the key."""
+    """configs/repro_smol.yaml's generation limits against its own 216 trajectories' expert answers (100 SFT ones of
+    the subset, its 100 more, 16 extra): they pass, and the 160 tokens it had before (which cut 90 of the 197 answers
+    of the first 116) is refused naming the key."""
     from embrl.config import ConfigError, load_config
     from embrl.data.sft_expert import build_sft_expert
-    from launch.repro import _check_generation_room, _split_source
+    from launch.repro import _check_generation_room, training_sources
     from tests.conftest import CONFIGS, SUBSET_TRAIN
 
     cfg = load_config(os.path.join(CONFIGS, "repro_smol.yaml"), [f"model.path={smol}", f"data.src={SUBSET_TRAIN}"])
-    R, data = cfg.repro, str(tmp_path)
-    srcs = _split_source(cfg.data.src, data, R.sft_trajectories, R.extra_trajectories, R.extra_spread, R.sft_spread)
+    data = str(tmp_path)
+    srcs = training_sources(cfg, data)
+    assert sum(1 for _ in open(srcs["sft"])) == 200 and sum(1 for _ in open(srcs["extra"])) == 16
     build_sft_expert(srcs["sft"], os.path.join(data, "sft_rows"), cfg, progress=False)
     build_sft_expert(srcs["extra"], os.path.join(data, "extra_rows"), cfg, progress=False)
     _check_generation_room(cfg, smol, data)

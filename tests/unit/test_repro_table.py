@@ -201,6 +201,47 @@ def test_sft_trajectories_spread_over_the_task_types(tmp_path):
         assert not {r["task_id"] for r in sft} & {json.loads(x)["task_id"] for x in open(paths["extra"])}
 
 
+def test_more_sft_trajectories_join_sft_and_never_the_extra_ones(tmp_path):
+    """repro.sft_more_src: every row of the file joins the SFT trajectories; one that is an extra trajectory, or a row
+    without a task_id, stops the repro naming the key, the file and the row."""
+    import launch.repro as repro
+    from embrl.config import ConfigError, load_config
+
+    alfred = os.path.join(os.path.dirname(__file__), "..", "..", "data", "alfred")
+    more = os.path.join(alfred, "alfred_subset_train_more.jsonl")
+    cfg = load_config(CONFIG, ["repro.sft_trajectories=100", "repro.extra_trajectories=16", "repro.sft_spread=true",
+                               f"repro.sft_more_src={more}"])
+    paths = repro.training_sources(cfg, str(tmp_path / "ok"))
+    sft = [json.loads(x)["task_id"] for x in open(paths["sft"])]
+    extra = {json.loads(x)["task_id"] for x in open(paths["extra"])}
+    assert len(sft) == len(set(sft)) == 200 and sft[100:] == [json.loads(x)["task_id"] for x in open(more)]
+    assert len(extra) == 16 and not set(sft) & extra
+    bad = tmp_path / "bad.jsonl"
+    bad.write_text(open(more).readline() + open(paths["extra"]).readlines()[3])
+    with pytest.raises(ConfigError, match=r"'repro.sft_more_src' \(.*bad.jsonl\) row 2: .* is one of the extra trajectories"):
+        repro.training_sources(load_config(CONFIG, ["repro.extra_trajectories=16", f"repro.sft_more_src={bad}"]), str(tmp_path / "b"))
+    bad.write_text(open(more).readline() + '{"task": 1}\n')
+    with pytest.raises(ConfigError, match=r"row 2: not a trajectory with a task_id"):
+        repro.training_sources(load_config(CONFIG, [f"repro.sft_more_src={bad}"]), str(tmp_path / "c"))
+    with pytest.raises(ConfigError, match=r"'repro.sft_more_src' does not exist: .*nope.jsonl"):
+        load_config(CONFIG, [f"repro.sft_more_src={tmp_path / 'nope.jsonl'}"])
+
+
+def test_the_shipped_more_trajectories_are_train_rows_the_subset_and_valid_seen_do_not_hold():
+    """data/alfred/alfred_subset_train_more.jsonl (repro_smol's more SFT data): 100 trajectories of every task type,
+    none in the shipped train subset, none of a task folder the evaluation's valid_seen holds (../shared's whole
+    split when it is there)."""
+    alfred = os.path.join(os.path.dirname(__file__), "..", "..", "data", "alfred")
+    more = [json.loads(x) for x in open(os.path.join(alfred, "alfred_subset_train_more.jsonl"))]
+    subset = {json.loads(x)["task_id"] for x in open(os.path.join(alfred, "alfred_subset_train.jsonl"))}
+    seen = os.path.join(os.path.dirname(__file__), "..", "..", "..", "shared", "data", "alfred", "alfred_valid_seen.jsonl")
+    if not os.path.exists(seen):
+        seen = os.path.join(alfred, "alfred_subset_valid_seen.jsonl")
+    seen_dirs = {json.loads(x)["task_dir"] for x in open(seen)}
+    assert len(more) == len({r["task_id"] for r in more}) == 100 and len({r["task_type"] for r in more}) == 7
+    assert not {r["task_id"] for r in more} & subset and not {r["task_dir"] for r in more} & seen_dirs
+
+
 def test_the_repro_trains_on_the_protocol_it_evaluates(tmp_path):
     import launch.repro as repro
     from embrl.config import ConfigError, load_config
