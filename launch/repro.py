@@ -44,14 +44,19 @@ def _add_sft_more(srcs: Dict[str, str], more_src: str) -> None:
     with open(more_src) as f:
         more = [line for line in f if line.strip()]
     with open(srcs["extra"]) as f:
-        extra = {json.loads(line)["task_id"] for line in f if line.strip()}
+        extra = [json.loads(line) for line in f if line.strip()]
+    # another trial of an extra trajectory's task folder is the same task in the same scene
+    taken = {r.get("task_id") for r in extra} | {r.get("task_dir") for r in extra}
+    taken.discard(None)
     for i, line in enumerate(more, 1):
         try:
-            task = json.loads(line)["task_id"]
+            row = json.loads(line)
+            task = row["task_id"]
         except (ValueError, KeyError, TypeError) as e:
             raise ConfigError(f"'repro.sft_more_src' ({more_src}) row {i}: not a trajectory with a task_id ({e})") from e
-        if task in extra:
-            raise ConfigError(f"'repro.sft_more_src' ({more_src}) row {i}: {task} is one of the extra trajectories "
+        hit = task if task in taken else row.get("task_dir") if row.get("task_dir") in taken else None
+        if hit:
+            raise ConfigError(f"'repro.sft_more_src' ({more_src}) row {i}: {hit} is one of the extra trajectories' "
                               "(SFT->SFT and SFT->RFT train on them; SFT must not)")
     with open(srcs["sft"], "a") as f:
         f.writelines(more)
@@ -295,6 +300,8 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
     pretrained_base(cfg)  # before anything trains
     if "sft_rft_online" in R.models:  # the online stage's config (its overrides, online keys) too
         _check_online_stage(cfg, R.out_dir)
+    if not R.reuse:  # a fresh run into an old out_dir must not pick up that run's SFT checkpoints (other data maybe)
+        cfg = _with(cfg, sft__resume=None)
     root = R.out_dir
     t0 = time.time()
     data = os.path.join(root, "data")
@@ -379,7 +386,8 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
            "rft_action_space": R.rft_action_space, "eval_src": R.eval_src, "eval_splits": R.eval_splits,
            "shared_sft": one_sft, "warmup_epochs": R.warmup_epochs,
            "sft_model": R.sft_model, "base_model": R.base_model, "extra_src": R.extra_src, "sft_more_src": R.sft_more_src,
-           "extra_trajectories": _count_rows(srcs["extra"]), "starved": starved}
+           "sft_trajectories": None if R.sft_model else _count_rows(srcs["sft"]), "extra_trajectories": _count_rows(srcs["extra"]),
+           "starved": starved}
     if "sft_rft_online" in R.models:
         out["online"] = {"per_seed": online, "starved": starved_online, "overrides": list(R.online_overrides)}
     if R.habitat_src:

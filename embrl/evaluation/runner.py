@@ -160,7 +160,8 @@ def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tas
     failures = Counter(failure_cause(r, e.policy) for r in records if not r["task_success"])
     result = {"policy": e.policy, "domain": e.domain, "protocol": e.protocol, "summary": summary, "failures": dict(failures.most_common()),
               "invalid_actions": invalid_action_rules(records), "episodes": len(records),
-              "max_episodes": e.max_episodes, "episode_pick": e.episode_pick}
+              "max_episodes": e.max_episodes, "episode_pick": e.episode_pick,
+              "backend": e.backend if e.policy == "model" else None}
     with open(os.path.join(e.out, "summary.json"), "w") as f:
         json.dump(result, f, indent=2)
     with open(os.path.join(e.out, "summary.md"), "w") as f:

@@ -218,8 +218,12 @@ def test_more_sft_trajectories_join_sft_and_never_the_extra_ones(tmp_path):
     assert len(extra) == 16 and not set(sft) & extra
     bad = tmp_path / "bad.jsonl"
     bad.write_text(open(more).readline() + open(paths["extra"]).readlines()[3])
-    with pytest.raises(ConfigError, match=r"'repro.sft_more_src' \(.*bad.jsonl\) row 2: .* is one of the extra trajectories"):
+    with pytest.raises(ConfigError, match=r"'repro.sft_more_src' \(.*bad.jsonl\) row 2: .* is one of the extra trajectories'"):
         repro.training_sources(load_config(CONFIG, ["repro.extra_trajectories=16", f"repro.sft_more_src={bad}"]), str(tmp_path / "b"))
+    other_trial = dict(json.loads(open(paths["extra"]).readlines()[5]), task_id="trial_T0", trial="trial_T0")  # its task folder
+    bad.write_text(open(more).readline() + json.dumps(other_trial) + "\n")
+    with pytest.raises(ConfigError, match=r"row 2: .*-\d+ is one of the extra trajectories'"):
+        repro.training_sources(load_config(CONFIG, ["repro.extra_trajectories=16", f"repro.sft_more_src={bad}"]), str(tmp_path / "d"))
     bad.write_text(open(more).readline() + '{"task": 1}\n')
     with pytest.raises(ConfigError, match=r"row 2: not a trajectory with a task_id"):
         repro.training_sources(load_config(CONFIG, [f"repro.sft_more_src={bad}"]), str(tmp_path / "c"))
