@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import time
 from collections import Counter
 from typing import Any, Dict, List, Optional
 
@@ -90,6 +91,7 @@ def _eb_prompt_fn(files: PromptFiles, n_shot: int):
 
 
 def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: Optional[int] = None) -> Dict[str, Any]:
+    started = time.time()
     e = cfg.eval
     habitat = e.domain == "eb_habitat"
     if not habitat and e.protocol == "embodiedbench":
@@ -110,14 +112,14 @@ def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: Option
     if own:
         policy, with_image = make_policy(cfg)
     try:
-        return _evaluate(cfg, policy, with_image, batch_size, tasks, habitat_eps, habitat_examples, files)
+        return _evaluate(cfg, policy, with_image, batch_size, tasks, habitat_eps, habitat_examples, files, started)
     finally:
         if own:
             getattr(getattr(policy, "engine", None), "shutdown", lambda: None)()
 
 
 def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tasks, habitat_eps, habitat_examples,
-              files: Optional[PromptFiles]) -> Dict[str, Any]:
+              files: Optional[PromptFiles], started: float) -> Dict[str, Any]:
     e = cfg.eval
     os.makedirs(e.out, exist_ok=True)
     image_dir = os.path.join(e.out, "images") if with_image else None
@@ -161,7 +163,8 @@ def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tas
     result = {"policy": e.policy, "domain": e.domain, "protocol": e.protocol, "summary": summary, "failures": dict(failures.most_common()),
               "invalid_actions": invalid_action_rules(records), "episodes": len(records),
               "max_episodes": e.max_episodes, "episode_pick": e.episode_pick,
-              "backend": e.backend if e.policy == "model" else None}
+              "backend": e.backend if e.policy == "model" else None,
+              "seconds": time.time() - started}  # the engine's start included
     with open(os.path.join(e.out, "summary.json"), "w") as f:
         json.dump(result, f, indent=2)
     with open(os.path.join(e.out, "summary.md"), "w") as f:

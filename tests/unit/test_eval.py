@@ -80,6 +80,7 @@ def test_expert_and_random_policies_through_the_cli(tmp_path):
         summary = json.load(open(tmp_path / policy / "summary.json"))
         assert check(summary["summary"]["base"]), summary
         assert summary["backend"] is None  # no model, no engine
+        assert 0 < summary["seconds"] < 120
         # every invalid action, by the rule it broke (random actions: mostly objects the scene does not hold)
         invalid = sum(json.load(open(f))["num_invalid_actions"] for f in (tmp_path / policy / "episodes").glob("*/*.json"))
         assert sum(summary["invalid_actions"].values()) == invalid and (invalid == 0) == (policy == "expert")
