@@ -54,7 +54,7 @@ def _add_sft_more(srcs: Dict[str, str], more_src: str) -> None:
             task = row["task_id"]
         except (ValueError, KeyError, TypeError) as e:
             raise ConfigError(f"'repro.sft_more_src' ({more_src}) row {i}: not a trajectory with a task_id ({e})") from e
-        hit = task if task in taken else row.get("task_dir") if row.get("task_dir") in taken else None
+        hit = next((k for k in (task, row.get("task_dir")) if k in taken), None)
         if hit:
             raise ConfigError(f"'repro.sft_more_src' ({more_src}) row {i}: {hit} is one of the extra trajectories' "
                               "(SFT->SFT and SFT->RFT train on them; SFT must not)")
