@@ -1,6 +1,6 @@
 """The table of a `make repro-smol` run that has not finished (results.json is written at the end), from the
 evaluation summaries its stages leave: mean ± spread over the seeds evaluated so far, with their count.
-Usage: python docs/results/repro_smol_full_20261221/partial_table.py runs/repro_smol"""
+Usage (from the repository root, which holds `launch`): PYTHONPATH=. python docs/results/repro_smol_full_20261221/partial_table.py runs/repro_smol"""
 import glob
 import json
 import os
