@@ -66,6 +66,8 @@ def test_repro_smol_fast_variant(smol, tmp_path):
     for tag in ("train/reward", "train/policy_loss", "train/response_length", "train/format_rewards"):
         assert math.isfinite(h[tag]), (tag, h[tag])
     assert 0 < h["train/response_length"] <= 24
+    # the fixture's rewards differ within the group, so the step has a gradient (a zero one leaves the weights as they were)
+    assert h["train/grad_norm"] > 0, {k: h[k] for k in ("train/reward", "train/grad_norm", "train/response_length")}
     (rft_model,) = (out / "seed0" / "rft" / "checkpoints").glob("*/model/model.safetensors")
     moved = load_file(str(rft_model))
     assert set(moved) == set(sft) and not torch.equal(moved["model.layers.29.self_attn.q_proj.weight"], sft["model.layers.29.self_attn.q_proj.weight"])
