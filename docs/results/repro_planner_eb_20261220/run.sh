@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The 256-wide planner's table (README, "The 256-wide planner") rerun under EmbodiedBench's protocol: the same
+# The 256-wide planner's table (docs/experiments.md, "The 256-wide planner") rerun under EmbodiedBench's protocol: the same
 # recipe as 2026-12-13 (warm-up on prompt tails, grouped full-prompt SFT, then the 3-seed repro), every stage
 # rendered and evaluated with data.protocol / eval.protocol=embodiedbench (EmbodiedBench's prompt files from
 # ../shared, n_shot 0 as make repro-mini). Run from the repository root; writes under runs/.
