@@ -9,7 +9,7 @@ from typing import Any, Dict
 
 import ray
 
-from embrl.rollout.types import PromptRequest
+from embrl.samples import PromptRequest
 
 
 @ray.remote

@@ -9,7 +9,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import ray
 
 from embrl.learner.batching import trained_tokens
-from embrl.rollout.types import Sample
+from embrl.samples import Sample
 
 
 class LearnerLost(RuntimeError):

@@ -13,9 +13,10 @@ import ray
 
 from actors.env_worker import EnvWorker
 from actors.placement import wait_ready
-from embrl.evaluation.eb_prompts import training_prompt_files
+from embrl.eb_prompts import training_prompt_files
 from embrl.online import episode_stats, load_habitat_episodes, load_task_records
-from embrl.rollout.types import PromptRequest, Sample
+from embrl.round_result import RoundResult
+from embrl.samples import PromptRequest, Sample
 
 STAT_KEYS = ("generate_seconds", "env_seconds", "turns", "generated_tokens", "episodes")
 
@@ -54,56 +55,13 @@ class OnlineRollout:
         cfg = self.d.cfg
         return EnvWorker.options(num_cpus=cfg.online.env_num_cpus).remote(cfg, self.d.model_path, j, self._tasks)
 
-    def generate_round(self, prompts: List[PromptRequest]) -> List[Dict[str, Any]]:
-        d = self.d
-        queue = list(prompts)
-        free = list(range(len(self.workers)))
-        load = Counter()
-        inflight: Dict[Any, tuple] = {}
-        reward_refs = []
+    def generate_round(self, prompts: List[PromptRequest]) -> List[RoundResult]:
+        """Each task group goes to a free env worker, paired with the least busy engine, in the engine pool's loop."""
         t0 = time.time()
-        while queue or inflight:
-            while queue and free:
-                usable = [i for i in range(len(d.engines)) if i not in d._unsynced]
-                if not usable:
-                    raise RuntimeError(f"no rollout engine can play the remaining {len(queue)} groups: engines "
-                                       f"{sorted(d._unsynced)} were replaced and wait for the next weight sync")
-                i = min(usable, key=lambda k: (load[k], k))
-                j, req = free.pop(0), queue.pop(0)
-                engine = d.engines[i]
-                inflight[self.workers[j].rollout.remote(req, engine)] = (j, i, engine, req)
-                load[i] += 1
-            done, _ = ray.wait(list(inflight), num_returns=1)
-            j, i, engine, req = inflight.pop(done[0])
-            load[i] -= 1
-            try:
-                out = ray.get(done[0])
-            except ray.exceptions.RayActorError:  # the env worker died mid-episode: a new one plays the group again
-                d.counters["env_workers_replaced"] += 1
-                self.workers[j] = self._start_worker(j)
-                wait_ready({f"replacement env worker {j}": self.workers[j].ready.remote()}, d.cfg.rollout.start_timeout_s)
-                queue.insert(0, req)
-                free.append(j)
-                continue
-            free.append(j)
-            if out.get("engine_lost"):
-                if d.engines[i] is engine:  # the first report replaces it; the others saw the same death
-                    d._replace_engine(i)
-                d.counters["groups_replayed"] += 1
-                queue.insert(0, req)
-                continue
-            stats, group = out["stats"], out["group"]
-            self.acc.update({k: stats[k] for k in STAT_KEYS})
-            if group is None:  # its turns never reach the reward worker, which counts everyone else's tokens
-                d.counters["groups_dropped_overlong"] += 1
-                d.counters["tokens_generated"] += stats["generated_tokens"]
-                continue
-            self.generated += [s.episode for s in group.samples]
-            d.counters["groups_generated"] += 1
-            d.counters["samples_generated"] += len(group.samples)
-            reward_refs.append(d.reward.process.remote([group]))
+        job = _EpisodeRound(self, list(prompts))
+        self.d.pool.run(job)
         self.acc["wall_seconds"] += time.time() - t0
-        return ray.get(reward_refs)
+        return ray.get(job.reward_refs)
 
     def metrics(self, trained: List[Sample]) -> Dict[str, float]:
         """Throughput of the rounds since the last call (episodes/s and generated tokens/s over their wall time; the
@@ -131,3 +89,70 @@ class OnlineRollout:
                 ray.kill(w)
             except Exception:  # already dead
                 pass
+
+
+class _EpisodeRound:
+    """The engine pool's job for one online round: calls are env workers' episodes, each using one engine. A group
+    whose worker or engine dies mid-episode is played again from the start."""
+
+    def __init__(self, online: OnlineRollout, queue: List[PromptRequest]):
+        self.o, self.d, self.queue = online, online.d, queue
+        self.free = list(range(len(online.workers)))
+        self.calls = 0
+        self.reward_refs: List[Any] = []
+
+    def dispatch(self, pool: Any) -> None:
+        while self.queue and self.free:
+            i = pool.least_busy()
+            if i is None:
+                return  # idle() names the engines
+            j, req = self.free.pop(0), self.queue.pop(0)
+            pool.track(self.o.workers[j].rollout.remote(req, pool.engines[i]), i, (j, req), self)
+            self.calls += 1
+
+    def waiting(self) -> List[Any]:
+        return []
+
+    def done(self) -> bool:
+        return not self.queue and not self.calls
+
+    def idle(self) -> None:
+        raise RuntimeError(f"no rollout engine can play the remaining {len(self.queue)} groups: engines "
+                           f"{sorted(self.d.pool.unsynced)} were replaced and wait for the next weight sync")
+
+    def on_lost(self, call: Any) -> None:
+        """The env worker died mid-episode: a new one plays the group again."""
+        self.calls -= 1
+        j, req = call.work
+        d = self.d
+        d.counters["env_workers_replaced"] += 1
+        self.o.workers[j] = self.o._start_worker(j)
+        wait_ready({f"replacement env worker {j}": self.o.workers[j].ready.remote()}, d.cfg.rollout.start_timeout_s)
+        self.queue.insert(0, req)
+        self.free.append(j)
+
+    def on_result(self, call: Any, out: Dict[str, Any]) -> None:
+        self.calls -= 1
+        j, req = call.work
+        d = self.d
+        self.free.append(j)
+        if out.get("engine_lost"):
+            if d.pool.engines[call.engine] is call.handle:  # the first report replaces it; the others saw the same death
+                d.pool.replace(call.engine)
+            d.counters["groups_replayed"] += 1
+            self.queue.insert(0, req)
+            return
+        stats, group = out["stats"], out["group"]
+        self.o.acc.update({k: stats[k] for k in STAT_KEYS})
+        if group is None:  # its turns never reach the reward worker, which counts everyone else's tokens
+            d.counters["groups_dropped_overlong"] += 1
+            d.counters["tokens_generated"] += stats["generated_tokens"]
+            return
+        self.o.generated += [s.episode for s in group.samples]
+        d.counters["groups_generated"] += 1
+        d.counters["samples_generated"] += len(group.samples)
+        self.reward_refs.append(d.reward.process.remote([group]))
+
+    def on_other(self, ref: Any) -> None:
+        raise AssertionError("an online round waits on no other results")
+

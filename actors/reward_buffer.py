@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import time
-from collections import Counter
 from typing import Any, Dict, List, Optional
 
 import ray
 
 from embrl.buffer import GroupBuffer
-from embrl.multiturn import trained_values
 from embrl.reward_filter import GroupScorer
-from embrl.rollout.types import Group
+from embrl.round_result import RoundResult, summarize
+from embrl.samples import Group
 
 
 @ray.remote
@@ -53,29 +52,10 @@ class RewardWorker:
         return True
 
     def process(self, groups: List[Group], histories: Optional[Dict[str, Dict[float, float]]] = None,
-                min_pass: Optional[float] = None) -> Dict[str, Any]:
+                min_pass: Optional[float] = None) -> RoundResult:
         """Scores, filters, advantages; accepted groups go straight into the buffer. Returns statistics only."""
         t0 = time.time()
         batch = self.scorer.process(groups, histories, min_pass)
         if batch.accepted:
             ray.get(self.buffer.add.remote(batch.accepted))
-        out = {
-            "stats": batch.sample_stats(),
-            "reasons": dict(batch.reasons),
-            "groups": len(batch.accepted) + len(batch.rejected),  # decided here (a partly drawn group counts once, when decided)
-            "kept": len(batch.accepted),
-            "samples": sum(len(g.samples) for g in groups),  # scored here: every generated sample once
-            # the tokens the engines sampled for them (a trajectory's planner turns, not the environment's feedback)
-            "generated_tokens": sum(len(trained_values(s, s.response_ids)) for g in groups for s in g.samples),
-            "continued": [list(k) for k in batch.continued],
-            "early_dropped": batch.early_dropped,
-            "kept_by_version": sorted(Counter(g.policy_version for g in batch.accepted for _ in g.samples).items()),
-            "kept_samples": sum(len(g.samples) for g in batch.accepted),
-            "kept_uids": [g.uid for g in batch.accepted],
-            "rejected_uids": [g.uid for g in batch.rejected],
-            "versions": sorted({g.policy_version for g in groups}),
-            "score_seconds": time.time() - t0,
-        }
-        if self.scorer.filter.partial_rule == "history":  # what the driver's prompt history records
-            out["decided"] = [[list(g.key), g.uid, [s.accuracy_reward for s in g.samples], g.kept] for g in batch.accepted + batch.rejected]
-        return out
+        return summarize(batch, groups, time.time() - t0, self.scorer.exp.partial_rule == "history")

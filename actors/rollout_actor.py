@@ -8,7 +8,7 @@ from typing import Any, Deque, Dict, List, Optional, Tuple
 
 import ray
 
-from embrl.rollout.types import Group, PromptRequest, SamplingParams
+from embrl.samples import Group, PromptRequest, SamplingParams
 
 
 def make_backend(cfg: Any, model_path: str, engine_id: int, tokenizer: Optional[str] = None):

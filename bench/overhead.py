@@ -42,7 +42,7 @@ def bench_overhead(driver_fn: Callable, row: Callable, smoke: bool = False) -> N
             t = time.perf_counter()
             res = d.generate_round(prompts)
             per.append((time.perf_counter() - t) / samples)
-            score.append(sum(r["score_seconds"] for r in res) / samples)
+            score.append(sum(r.score_seconds for r in res) / samples)
         row("overhead", "round per sample, zero-cost engines", statistics.median(per) * 1e6, "us/sample",
             f"median of {rounds} rounds of {samples} samples, 2 engines, 4 prompts per call")
         row("overhead", "  of it: scoring + filter (reward worker busy)", statistics.median(score) * 1e6, "us/sample", "overlaps the engines' calls")

@@ -2,7 +2,7 @@
 
 Sections: reward scoring throughput; orchestration overhead (mock engines, zero and realistic latency); engine
 scaling and balanced vs static dispatch under stragglers; generation wasted by the filter with and without
-`filter.skip_rounds`; learner padding with and without length grouping; weight-sync seconds against model size;
+`experimental.partial_group`; learner padding with and without length grouping; weight-sync seconds against model size;
 the synchronous loop against the asynchronous (one-step off-policy) mode; TRL's GRPOTrainer against embrl on long
 and short prompts (bench/trl_compare.py); framework overhead with engines that cost nothing (bench/zero_mock.py);
 online multi-turn RFT's throughput (episodes/s, generated tokens/s, share of time in the environment).
@@ -124,24 +124,26 @@ def _scaling_cfg(shared: str, engines: int, *over: str):
         "rollout.mock.straggler_prob=0.2", "rollout.mock.straggler_factor=5", *over])
 
 
-def _scaling_run(shared: str, actors, engines: int, rounds: int, *over: str) -> Dict[str, float]:
+def _scaling_run(shared: str, actors, engines: int, rounds: int, *over: str, static: bool = False) -> Dict[str, float]:
     """`rounds` fills on sleeping engines (bench/sleep_engines.py), each followed at once by taking a training round
     from the buffer (no learner). Returns the steady-state window's wall time and ideal (below), the trained samples
     per second, the mean engine idle time between calls and the work per trained sample (a call's delay shared by
     its groups)."""
     import ray
 
-    from bench.sleep_engines import lean_driver
+    from bench.sleep_engines import StaticSplitRound, lean_driver
 
     cfg = _scaling_cfg(shared, engines, *over)
     d = lean_driver(cfg, engines, actors)
+    if static:  # the baseline: micro-batch j always goes to engine j % n, whoever is free
+        d.round_job = StaticSplitRound
     trained, ends = [], [time.time()]  # the pool's clock (same machine)
     for _ in range(rounds):
         d.fill_round(0, 0)
         trained.append([tuple(g.key) for g in ray.get(d.buffer.pop_round.remote(cfg.rft.train_batch_size))])
         ends.append(time.time())
     d.drain_stream()  # the stream's last micro-batches: nothing left running into the next run
-    calls = ray.get(d.pool.calls.remote())
+    calls = ray.get(d.lanes.calls.remote())
     # steady state: rounds 2..R, from the end of round 1 to the end of round R (a run's first round starts with idle
     # engines, and a finite run ends with each engine part way through a call: those are once per run, not per round).
     # Ideal: the engine work done inside that window (calls cut at its edges; with the stream some of it is the next
@@ -166,7 +168,7 @@ def _scaling_run(shared: str, actors, engines: int, rounds: int, *over: str) -> 
 def bench_scaling(shared: str) -> None:
     """Engines that cost no CPU (one async actor, a sleep per call), the mock's latency model with stragglers (5x on
     a seeded 20% of calls): round makespan against the ideal, throughput against linear, with the round barrier
-    (each round waits for its last micro-batch) and with `rollout.stream=true` (free engines go on to the next
+    (each round waits for its last micro-batch) and with `experimental.stream=true` (free engines go on to the next
     round's micro-batches), and the barrier's balanced dispatch against a static split."""
     from bench.sleep_engines import lean_actors, shutdown_lean
 
@@ -182,7 +184,7 @@ def _scaling_loop(shared: str, actors, rounds: int) -> None:
     base = {}
     for n in (1, 4) if SMOKE else (1, 4, 16, 64):
         res = {mode: _scaling_run(shared, actors, n, rounds, *over) for mode, over in
-               (("barrier", ()), ("stream", ("rollout.stream=true",)))}
+               (("barrier", ()), ("stream", ("experimental.stream=true",)))}
         for mode in ("barrier", "stream"):
             r = res[mode]
             b = base.setdefault(mode, r)
@@ -194,7 +196,7 @@ def _scaling_loop(shared: str, actors, rounds: int) -> None:
             row("scaling", f"{n:>2} engines, {mode}: throughput / linear", r["tput"] / linear, "ratio",
                 f"{r['tput']:.0f} samples/s vs linear {linear:.0f} (n x the 1-engine {mode} rate, per unit of work)")
         if n in ((4,) if SMOKE else (4, 16)):
-            st = _scaling_run(shared, actors, n, rounds, "rollout.dispatch=static")
+            st = _scaling_run(shared, actors, n, rounds, static=True)
             row("scaling", f"{n:>2} engines: static-split / balanced makespan", st["wall"] / res["barrier"]["wall"], "ratio",
                 f"{st['wall']:.2f}s vs {res['barrier']['wall']:.2f}s (barrier)")
 
@@ -202,7 +204,7 @@ def _scaling_loop(shared: str, actors, rounds: int) -> None:
 def bench_filter_waste(shared: str) -> None:
     """A mock curriculum where many prompts are too easy or too hard (the mock policy, whose accuracy grows with its
     version): generated per trained sample for the same steps, paper behaviour (every prompt every episode, whole
-    groups) against filter.skip_rounds=2 and filter.partial_group's rules. The learner is left out
+    groups) against experimental.partial_group's rules. The learner is left out
     (bench/sleep_engines.py's lean loop: a step takes a round and moves the engines one version on), since the mock
     learns by version alone: every arm's policy is the same at each step (equal progress by construction), and "acc"
     is the original accuracy of what the second half of the steps generated. Three seeds per arm (the prompt order
@@ -211,21 +213,19 @@ def bench_filter_waste(shared: str) -> None:
     from bench.sleep_engines import lean_actors, lean_driver, lean_train, shutdown_lean
     from embrl.config import load_config
 
-    history = ("filter.partial_group=2", "filter.partial_rule=history")
-    auto = ("filter.partial_min_pass=null",)  # the threshold from the run's cost of a kept group
-    history1 = ("filter.partial_group=1", "filter.partial_rule=history", *auto)
-    arms = [("paper (whole groups)", ()), ("skip_rounds=2", ("filter.skip_rounds=2",)),
-            ("partial_group=2, feasible", ("filter.partial_group=2",)),
-            ("partial_group=2, prefix", ("filter.partial_group=2", "filter.partial_rule=prefix")),
+    history = ("experimental.partial_group=2", "experimental.partial_rule=history")
+    auto = ("experimental.partial_min_pass=null",)  # the threshold from the run's cost of a kept group
+    history1 = ("experimental.partial_group=1", "experimental.partial_rule=history", *auto)
+    arms = [("paper (whole groups)", ()),
+            ("partial_group=2, feasible", ("experimental.partial_group=2",)),
+            ("partial_group=2, prefix", ("experimental.partial_group=2", "experimental.partial_rule=prefix")),
             ("partial_group=2, history", history)]
     if not SMOKE:
         arms += [("partial_group=2, history, auto", (*history, *auto)),
                  ("partial_group=1, history, auto", history1),
-                 ("partial_group=2, history, auto + skip_rounds=2", (*history, *auto, "filter.skip_rounds=2")),
-                 ("partial_group=1, history, auto + skip_rounds=2", (*history1, "filter.skip_rounds=2")),
                  # bounds that 2 of 4 samples can rule out: there the exact rule saves, and the same groups train
                  ("bounds [0.75, 1], whole groups", ("filter.lower=0.75", "filter.upper=1.0")),
-                 ("bounds [0.75, 1], partial_group=2, feasible", ("filter.lower=0.75", "filter.upper=1.0", "filter.partial_group=2"))]
+                 ("bounds [0.75, 1], partial_group=2, feasible", ("filter.lower=0.75", "filter.upper=1.0", "experimental.partial_group=2"))]
     steps, seeds = (4, 1) if SMOKE else (24, 3)
     out = {}
     for name, over in arms:
@@ -267,7 +267,7 @@ def bench_learner(shared: str) -> None:
     from embrl.config import load_config
     from embrl.learner.batching import micro_batches
     from embrl.learner.policy import PolicyLearner
-    from embrl.rollout.types import Sample
+    from embrl.samples import Sample
 
     rng = random.Random(0)
     samples = []
@@ -343,7 +343,7 @@ def bench_engine(shared: str) -> None:
     from bench.trl_compare import short_rows
     from embrl.config import load_config
     from embrl.rollout.hf import HFBackend
-    from embrl.rollout.types import PromptRequest, SamplingParams
+    from embrl.samples import PromptRequest, SamplingParams
 
     base = load_from_disk(f"{shared}/rft-text/hf").to_list()[:16]
     cases = {"short": (short_rows(base), 16 if not SMOKE else 2, 8 if not SMOKE else 2, 64 if not SMOKE else 8, 1),
@@ -389,7 +389,7 @@ def bench_prefix(shared: str) -> None:
     list, and a group's 4 samples share their whole prompt; share_prefix runs those tokens once per micro-batch."""
     from embrl.config import load_config
     from embrl.learner.policy import PolicyLearner
-    from embrl.rollout.types import Sample
+    from embrl.samples import Sample
 
     rng = random.Random(0)
     system = [rng.randrange(20, 2000) for _ in range(200 if SMOKE else 1800)]
@@ -572,8 +572,8 @@ def main() -> None:
     SMOKE = args.smoke
     import ray
 
-    from actors.driver import prepare_inputs
     from embrl.config import load_config
+    from embrl.run_inputs import prepare_inputs
 
     shared = tempfile.mkdtemp(prefix="embrl-bench-")
     prepare_inputs(load_config(os.path.join(ROOT, "configs", "test_cpu.yaml"), [f"model.path={shared}/tiny-text", f"data.dataset_dir={shared}/rft-text",

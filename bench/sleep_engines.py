@@ -14,9 +14,10 @@ from typing import Any, Dict, List
 
 import ray
 
+from actors.rounds import BarrierRound
 from bench.zero_mock import ZeroCostMock
 from embrl.rollout.mock import MockBackend
-from embrl.rollout.types import SamplingParams
+from embrl.samples import SamplingParams
 
 
 @ray.remote(num_cpus=0, max_concurrency=4096)
@@ -82,6 +83,33 @@ class Lane:
         self.version = _Method(lambda: pool.lane_version.remote(lane))
 
 
+class StaticSplitRound(BarrierRound):
+    """The scaling benchmark's baseline: micro-batch j belongs to engine j % n (a fixed split, as without a pool that
+    dispatches to whichever engine is free). Whole groups only."""
+
+    def __init__(self, cfg, reward, prompts, history=None):
+        super().__init__(cfg, reward, prompts, history)
+        if self.k:
+            raise ValueError("the static split takes whole groups only (experimental.partial_group=0)")
+        self.own = None  # engine -> its micro-batches, made once the pool says how many engines there are
+
+    def _remaining(self) -> int:
+        return sum(map(len, self.own.values())) if self.own is not None else len(self.queue)
+
+    def dispatch(self, pool) -> None:
+        if self.own is None:
+            n = len(pool.engines)
+            self.own, self.queue = {i: self.queue[i::n] for i in range(n)}, []
+        for i in pool.free():
+            if self.own[i]:
+                pool.generate(i, self.own[i].pop(0), self)
+                self.calls += 1
+
+    def on_lost(self, call) -> None:
+        self.calls -= 1
+        self.own[call.engine].insert(0, call.work)
+
+
 def lean_actors(cfg, answers: str = "fixed"):
     """The buffer, the reward worker and the engine pool, reusable across lean drivers (reset() between runs)."""
     from actors.reward_buffer import BufferActor, RewardWorker
@@ -94,15 +122,22 @@ def lean_actors(cfg, answers: str = "fixed"):
 
 
 def lean_driver(cfg, engines: int, actors=None):
-    """An RFTDriver with the buffer, the reward worker and `engines` sleeping lanes, and no learner: enough for
-    fill_round / generate_round (the caller pops rounds from the buffer itself). `actors` from lean_actors (reset
-    here), or new ones."""
+    """An RFTDriver with the buffer, the reward worker and `engines` sleeping lanes in its engine pool, and no
+    learner: enough for fill_round / generate_round / collect_round. `d.lanes` is the SleepEnginePool actor.
+    `actors` from lean_actors (reset here), or new ones."""
+    from collections import Counter
+
     from actors.driver import RFTDriver
+    from actors.engine_pool import EnginePool
+    from actors.experimental.stream import Stream
 
     d = RFTDriver(cfg)
-    d.buffer, d.reward, d.pool = actors or lean_actors(cfg)
-    ray.get([d.pool.reset.remote(), d.buffer.load_state_dict.remote({"groups": [], "total_in": 0, "total_out": 0})])
-    d.engines = [Lane(d.pool, i) for i in range(engines)]
+    d.buffer, d.reward, d.lanes = actors or lean_actors(cfg)
+    ray.get([d.lanes.reset.remote(), d.buffer.load_state_dict.remote({"groups": [], "total_in": 0, "total_out": 0})])
+    d.counters = Counter()
+    d.pool = EnginePool(cfg, d.model_path, [], d.counters, engines=[Lane(d.lanes, i) for i in range(engines)])
+    if cfg.experimental.stream:
+        d.stream = Stream(cfg, d.reward)
     return d
 
 
@@ -112,26 +147,27 @@ def shutdown_lean(actors) -> None:
 
 
 def lean_train(d, steps: int) -> List[Dict[str, Any]]:
-    """The synchronous loop of RFTDriver.train_step without a learner: fill, drop stale groups, take a round, and
+    """The driver's synchronous loop without a learner: collect_round (fill, drop stale groups, take a round), then
     "train" by moving the engines to the next version (the mock policy learns by version alone). Returns, per step,
     the original accuracy of what the step generated (None when it generated nothing) and the round's groups."""
+    from actors.driver import FilterStarvation
     from embrl.metrics import mean
 
-    cfg, out = d.cfg, []
+    out = []
     for _ in range(steps):
-        gen = d.fill_round(d.version, d.version)
-        stale = ray.get(d.buffer.drop_stale.remote(d.version - cfg.rft.max_staleness))
-        d.counters["samples_stale_dropped"] += stale["samples"]
-        groups = ray.get(d.buffer.pop_round.remote(cfg.rft.train_batch_size))
-        d._count(gen["results"])
-        if not groups:
+        try:
+            got = d.collect_round()
+        except FilterStarvation:  # the arm's filter kept nothing: its run ends here
+            got = None
+        if got is None:
             break
+        gen, groups, _ = got
         d.counters["samples_trained"] += sum(len(g.samples) for g in groups)
         d.trained_groups += [{"step": d.step + 1, "key": list(g.key), "version": g.policy_version, "samples": len(g.samples),
                               "metric": g.metric} for g in groups]
-        acc = [a for r in gen["results"] for a in r["stats"]["accuracy_original"]]
+        acc = [a for r in gen.results for a in r.stats["accuracy_original"]]
         out.append({"step": d.step + 1, "accuracy_original": mean(acc) if acc else None, "groups": len(groups)})
         d.step += 1
         d.version += 1
-        ray.get(d.pool.set_version.remote(d.version))
+        ray.get(d.lanes.set_version.remote(d.version))
     return out

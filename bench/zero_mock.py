@@ -15,7 +15,7 @@ import json
 from typing import List
 
 from embrl.rollout.mock import MockBackend
-from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams
+from embrl.samples import Group, PromptRequest, Sample, SamplingParams
 
 
 class ZeroCostMock(MockBackend):

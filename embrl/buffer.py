@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Dict, List
 
-from embrl.rollout.types import Group, Sample
+from embrl.samples import Group, Sample
 
 
 class GroupBuffer:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import hashlib
+import os
 import re
 
 _UNSAFE = re.compile(r"[^A-Za-z0-9_.-]")
@@ -21,3 +22,9 @@ def safe_filename(value: object) -> str:
         return name
     digest = hashlib.sha256(text.encode("utf-8", "surrogatepass")).hexdigest()[:10]
     return f"{name[:MAX_LEN]}-{digest}"
+
+
+def under(path: str, root: str) -> bool:
+    """Whether path is root or inside it, links resolved."""
+    p, r = os.path.realpath(path), os.path.realpath(root)
+    return p == r or p.startswith(r.rstrip(os.sep) + os.sep)

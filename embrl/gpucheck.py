@@ -83,7 +83,7 @@ def vl_samples(model_dir: str, image: str, n: int = 4, response_len: int = 12, s
     """A group of n samples of one image prompt with random responses and fixed advantages."""
     from embrl.models.processor import load_processor, tokenizer_of
     from embrl.rollout.hf import prompt_inputs
-    from embrl.rollout.types import Sample
+    from embrl.samples import Sample
 
     proc = load_processor(model_dir, learner_cfg("float32").model)
     prompt = prompt_inputs(proc, vl_message(image))["input_ids"][0].tolist()
@@ -183,7 +183,7 @@ def check_hf_engine_logprobs(ctx: Dict[str, Any]) -> str:
     from embrl.loss import token_logprobs
     from embrl.rollout.hf import HFBackend, prompt_inputs
     from embrl.rollout.processed import processed_logprobs
-    from embrl.rollout.types import PromptRequest, SamplingParams
+    from embrl.samples import PromptRequest, SamplingParams
 
     device = ctx["device"]
     # float32: the check is of the convention (which distribution), not of bf16 rounding between cached and full passes

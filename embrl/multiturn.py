@@ -8,7 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
-from embrl.rollout.types import Sample
+from embrl.samples import Sample
 
 
 @dataclass

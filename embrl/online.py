@@ -8,19 +8,40 @@ rollout engine, so every turn of a group comes from that engine's current policy
 from __future__ import annotations
 
 import json
+import os
 import time
 from dataclasses import dataclass
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
+from embrl.errors import ConfigError
 from embrl.evaluation.protocol import EpisodeState, step_once
 from embrl.multiturn import DROP, OK, Turn, check_context, feedback_ids, trajectory_sample
 from embrl.prompts import check_length, user_message
-from embrl.rollout.types import Group, PromptRequest, Sample, request_seed
+from embrl.samples import Group, PromptRequest, Sample, request_seed
 
 GenerateFn = Callable[[List[PromptRequest]], List[Group]]
 
 
 # ---------------------------------------------------------------------------------------------- tasks
+
+
+def check_inputs(cfg: Any) -> None:
+    """reward.mode=online: what its episodes come from (ALFRED trajectories, or EmbodiedBench's habitat configs and a
+    generated set), before anything starts."""
+    o = cfg.online
+    if cfg.reward.mode != "online":
+        return
+    if o.domain == "eb_habitat":
+        from embrl.envs.habitat_tasks import EVAL_SUBSETS, TRAIN
+
+        if not o.habitat_src or not os.path.isdir(o.habitat_src):
+            raise ConfigError("'online.domain'=eb_habitat needs 'online.habitat_src': the directory of EmbodiedBench's habitat "
+                              f"configs (instructions.yaml, dataset.yaml); got {o.habitat_src}")
+        if o.habitat_subset not in EVAL_SUBSETS + (TRAIN,):
+            raise ConfigError(f"'online.habitat_subset' is '{o.habitat_subset}', not an EB-Habitat set ({', '.join(EVAL_SUBSETS + (TRAIN,))})")
+    elif not os.path.exists(o.src or cfg.data.src):
+        raise ConfigError(f"'reward.mode'=online runs episodes of the ALFRED trajectories in 'online.src' (null: 'data.src'); "
+                          f"not found: {o.src or cfg.data.src}")
 
 
 def load_task_records(src: str, max_tasks: Optional[int], protocol: str) -> Tuple[List[Dict[str, Any]], Dict[str, Any], List[str]]:

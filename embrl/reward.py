@@ -12,6 +12,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
 
+from embrl.errors import ConfigError
 from embrl.plan import REQUIRED_KEYS, is_int_id, normalize_name, parse_label, parse_response, plan_items
 
 PACKAGED_ACTION_MAP = os.path.join(os.path.dirname(__file__), "assets", "alfred_action_map.json")
@@ -54,6 +55,26 @@ def _load_action_map_cached(path: str) -> Dict[int, str]:
 def load_action_map(path: Optional[str] = None) -> Dict[int, str]:
     """id -> lower-cased action name; the packaged 225-action RFT map by default."""
     return _load_action_map_cached(os.path.abspath(path or PACKAGED_ACTION_MAP))
+
+
+def check_action_map(path: Optional[str]) -> None:
+    """`reward.action_map`, before anything starts: a JSON object of id -> action name."""
+    if not path:
+        return
+    if not os.path.isfile(path):
+        raise ConfigError(f"'reward.action_map' file not found: {path}")
+    try:
+        load_action_map(path)
+    except (ValueError, TypeError, AttributeError, RecursionError) as e:
+        raise ConfigError(f"'reward.action_map' {path} must be a JSON object of id -> action name "
+                          f"(e.g. {{\"0\": \"goto alarmclock\"}}): {type(e).__name__}: {e}") from e
+
+
+def check_inputs(cfg: Any) -> None:
+    """The files `reward.*` names (the action map and the reward file), before anything starts."""
+    check_action_map(cfg.reward.action_map)
+    if cfg.reward.reward_file and not os.path.isfile(cfg.reward.reward_file):
+        raise ConfigError(f"'reward.reward_file' file not found: {cfg.reward.reward_file}")
 
 
 def format_reward(obj: Optional[dict], action_map: Mapping[int, str], weights: Sequence[float]) -> tuple:

@@ -8,9 +8,10 @@ from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional
 
 from embrl.advantage import group_advantages
-from embrl.filter import can_still_pass, filter_group
+from embrl.experimental.partial_groups import can_still_pass
+from embrl.filter import filter_group
 from embrl.reward import RewardRules, call_reward_func, load_action_map, load_reward_file, score_response
-from embrl.rollout.types import Group
+from embrl.samples import Group
 
 
 @dataclass
@@ -18,8 +19,8 @@ class ScoredBatch:
     accepted: List[Group]
     rejected: List[Group]
     reasons: Counter = field(default_factory=Counter)
-    continued: List[tuple] = field(default_factory=list)  # keys of partly drawn groups worth finishing (filter.partial_group)
-    early_dropped: int = 0  # rejected groups of which only the first filter.partial_group samples were drawn
+    continued: List[tuple] = field(default_factory=list)  # keys of partly drawn groups worth finishing (experimental.partial_group)
+    early_dropped: int = 0  # rejected groups of which only the first experimental.partial_group samples were drawn
 
     def sample_stats(self) -> Dict[str, List[float]]:
         all_s = [s for g in self.accepted + self.rejected for s in g.samples]
@@ -46,6 +47,7 @@ class GroupScorer:
             self.action_map = load_action_map(cfg.reward.action_map)
         self.user_fn = load_reward_file(cfg.reward.reward_file) if cfg.reward.reward_file else None
         self.filter = cfg.filter
+        self.exp = cfg.experimental  # partial groups
         self.estimator = cfg.rft.advantage_estimator
         self.mode = cfg.reward.mode
         self.online_weights = (cfg.reward.progress_weight, cfg.reward.turn_format_weight)
@@ -80,15 +82,15 @@ class GroupScorer:
 
     def process(self, groups: List[Group], histories: Optional[Dict[str, Dict[float, float]]] = None,
                 min_pass: Optional[float] = None) -> ScoredBatch:
-        """Whole groups are decided by the filter; with filter.partial_group a group arrives in two parts: its first
+        """Whole groups are decided by the filter; with experimental.partial_group a group arrives in two parts: its first
         k samples (kept aside when the group can still pass, else rejected) and the rest, after which the whole
         group gets exactly the decision an undivided one would. `histories` (uid -> the prompt's earlier metric
-        values and their weights, embrl.prompt_history) and `min_pass` (the threshold, when filter.partial_min_pass
-        is null: the caller's PromptHistory.min_pass) feed filter.partial_rule=history."""
+        values and their weights, embrl.experimental.prompt_history) and `min_pass` (the threshold, when experimental.partial_min_pass
+        is null: the caller's PromptHistory.min_pass) feed experimental.partial_rule=history."""
         out = ScoredBatch([], [])
         histories = histories or {}
         if min_pass is None:
-            min_pass = self.filter.partial_min_pass
+            min_pass = self.exp.partial_min_pass
         for g in groups:
             g.policy_version  # raises if the group mixes versions
             self._score(g, out)
@@ -99,11 +101,11 @@ class GroupScorer:
                     raise ValueError(f"prompt group {g.uid} {g.key}: samples from index {first} arrived without its first {first}")
                 g = Group(g.key, g.uid, head.samples + g.samples)
                 g.policy_version  # both parts by one policy
-            elif self.filter.partial_group and len(g.samples) < self.n:
-                if self.filter.partial_rule == "history" and min_pass is None:
-                    raise ValueError("filter.partial_min_pass=null (auto): the caller passes the threshold (PromptHistory.min_pass)")
+            elif self.exp.partial_group and len(g.samples) < self.n:
+                if self.exp.partial_rule == "history" and min_pass is None:
+                    raise ValueError("experimental.partial_min_pass=null (auto): the caller passes the threshold (PromptHistory.min_pass)")
                 if can_still_pass([s.accuracy_reward for s in g.samples], self.n, self.filter.metric, self.filter.lower,
-                                  self.filter.upper, self.filter.partial_rule, histories.get(g.uid), min_pass):
+                                  self.filter.upper, self.exp.partial_rule, histories.get(g.uid), min_pass):
                     self.partial[g.key] = g
                     out.continued.append(g.key)
                     continue

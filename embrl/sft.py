@@ -122,8 +122,8 @@ def steps_per_epoch(train_set: List[Any], per_step: int, group_by_prompt: bool) 
 
 
 def split_eval(examples: List[Any], fraction: float, rng: random.Random) -> Tuple[List[Any], List[Any]]:
-    """The held-out rows and the training rows, shuffled. Identical rows (data.sft_first_plan_repeats' copies) fall on
-    one side, so the eval loss is never measured on a row that also trains; without copies the draw is a plain
+    """The held-out rows and the training rows, shuffled. Identical rows (two trajectories with the same prompt and plan)
+    fall on one side, so the eval loss is never measured on a row that also trains; without copies the draw is a plain
     shuffle of the rows (same permutation, same split)."""
     same: Dict[tuple, List[Any]] = {}
     for ex in examples:

@@ -14,6 +14,11 @@ from typing import List, Optional
 
 from embrl.config import ConfigError, load_config, to_yaml
 from embrl.errors import InputError
+from launch.inputs import check_inputs
+from launch.repro_config import ReproRunConfig, load_repro_config
+
+# the sections other commands add to the schema (`repro.*`): a preset may hold them; a command that is not theirs skips them
+OTHER_SECTIONS = tuple(ReproRunConfig.SECTIONS)
 
 EXIT_CONFIG = 2
 EXIT_RUN = 3
@@ -24,19 +29,23 @@ def _add_config_args(p: argparse.ArgumentParser, default: Optional[str] = None) 
     p.add_argument("overrides", nargs="*", metavar="key=value", help="dotted overrides, e.g. filter.lower=0.2")
 
 
-def _cfg(args):
-    return load_config(args.config, args.overrides)
+def _cfg(args, inputs: Optional[str] = None):
+    """The command's config, and (`inputs`: the command's name in launch/inputs.py) the files it reads checked."""
+    cfg = load_config(args.config, args.overrides, skip=OTHER_SECTIONS)
+    if inputs:
+        check_inputs(cfg, inputs)
+    return cfg
 
 
 def cmd_config_show(args) -> int:
-    print(to_yaml(_cfg(args)), end="")
+    print(to_yaml(load_repro_config(args.config, args.overrides)), end="")  # every section, the repro's too
     return 0
 
 
 def cmd_score(args) -> int:
     from embrl.scoring import score_file
 
-    cfg = _cfg(args)
+    cfg = _cfg(args, "score")
     report = score_file(args.input, args.out, cfg)
     for err in report.errors:
         print(f"warning: {err}", file=sys.stderr)
@@ -68,7 +77,7 @@ def cmd_model_import_gguf(args) -> int:
 def cmd_data_alfred(args) -> int:
     from embrl.data.rft_dataset import build_rft_dataset
 
-    cfg = _cfg(args)
+    cfg = _cfg(args, "data alfred")
     stats = build_rft_dataset(args.src, args.out, cfg, images_root=args.images_root, tokenizer_path=args.tokenizer)
     print(json.dumps(stats, indent=2))
     return 0
@@ -77,7 +86,7 @@ def cmd_data_alfred(args) -> int:
 def cmd_data_sft_expert(args) -> int:
     from embrl.data.sft_expert import build_sft_expert
 
-    cfg = _cfg(args)
+    cfg = _cfg(args, "data sft-expert")
     stats = build_sft_expert(args.src, args.out, cfg, examples_path=args.examples)
     print(json.dumps(stats, indent=2))
     return 0
@@ -104,18 +113,20 @@ def _before_ray(cfg) -> None:
 
 
 def cmd_train(args) -> int:
-    cfg = _cfg(args)
+    cfg = _cfg(args, "train")
     _before_ray(cfg)
-    from actors.driver import print_summary, run_training
+    from actors.driver import run_training
+    from embrl.step_metrics import format_summary
 
     summary = run_training(cfg)
-    print_summary(summary)
+    print(format_summary(summary))
     print(json.dumps({k: v for k, v in summary.items() if k != "history"}, indent=2, default=str))
     return 0
 
 
 def cmd_dry_run(args) -> int:
-    cfg = load_config(args.config or _default_preset("dry_run.yaml"), args.overrides)
+    cfg = load_config(args.config or _default_preset("dry_run.yaml"), args.overrides, skip=OTHER_SECTIONS)
+    check_inputs(cfg, "train")
     _before_ray(cfg)
     from actors.driver import run_dry_run
 
@@ -135,7 +146,7 @@ def cmd_sft(args) -> int:
 def cmd_eval(args) -> int:
     from embrl.evaluation.runner import run_eval
 
-    cfg = _cfg(args)
+    cfg = _cfg(args, "eval")
     if cfg.eval.policy == "model":
         _check_cuda(cfg, "eval.policy=model")
     run_eval(cfg)
@@ -145,16 +156,16 @@ def cmd_eval(args) -> int:
 def cmd_submit(args) -> int:
     from launch.submit import submit
 
-    cfg = _cfg(args)  # validated here, before anything is uploaded
+    cfg = _cfg(args, "train")  # validated here, before anything is uploaded
     res = submit(args.address, args.config, args.overrides, wait=not args.no_wait, timeout_s=args.timeout, use_gpu=cfg.resources.use_gpu)
     print(f"job {res['job_id']}: {res['status']}")
     return 0 if res["status"] in ("SUCCEEDED", "PENDING") else EXIT_RUN
 
 
 def cmd_repro(args) -> int:
-    cfg = load_config(args.config or _default_preset("repro_mini.yaml"), args.overrides)
+    cfg = load_repro_config(args.config or _default_preset("repro_mini.yaml"), args.overrides)
     _before_ray(cfg)
-    from launch.repro import run_repro
+    from launch.repro import run_repro  # which checks its inputs before anything trains
 
     run_repro(cfg)
     return 0

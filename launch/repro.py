@@ -12,8 +12,11 @@ import statistics
 import time
 from typing import Any, Dict
 
-from embrl.config import ConfigError, EmbrlConfig, under
+from embrl.config import ConfigError
+from embrl.filenames import under
 from embrl.memory import trim_heap
+from launch.inputs import check_inputs
+from launch.repro_config import ReproRunConfig
 
 DOMAINS = {"eb_alfred": "EB-ALFRED = in-domain (seen)", "eb_habitat": "EB-Habitat = out-of-domain (unseen)"}
 
@@ -62,7 +65,7 @@ def _add_sft_more(srcs: Dict[str, str], more_src: str) -> None:
         f.writelines(more)
 
 
-def training_sources(cfg: EmbrlConfig, data: str) -> Dict[str, str]:
+def training_sources(cfg: ReproRunConfig, data: str) -> Dict[str, str]:
     """The SFT and the extra trajectories' files under `data`, as the repro trains on them."""
     R = cfg.repro
     srcs = _split_source(cfg.data.src, data, R.sft_trajectories, R.extra_trajectories, R.extra_spread, R.sft_spread)
@@ -81,7 +84,7 @@ def _no_habitat_in_training(paths: Dict[str, str], habitat_src) -> None:
                               "may enter SFT or RFT")
 
 
-def _training_protocol(cfg: EmbrlConfig) -> EmbrlConfig:
+def _training_protocol(cfg: ReproRunConfig) -> ReproRunConfig:
     """Every model is evaluated under the protocol it trained on: EmbodiedBench's ids and numbering and, with its
     prompt files (the evaluation's), its prompt in the SFT rows and RFT prompts."""
     d, e, R = cfg.data, cfg.eval, cfg.repro
@@ -100,7 +103,7 @@ def _training_protocol(cfg: EmbrlConfig) -> EmbrlConfig:
     return _with(cfg, data__prompt_dir=folder)
 
 
-def _with(cfg: EmbrlConfig, **kv) -> EmbrlConfig:
+def _with(cfg: ReproRunConfig, **kv) -> ReproRunConfig:
     c = copy.deepcopy(cfg)
     for dotted, value in kv.items():
         obj = c
@@ -140,12 +143,12 @@ def _generated_tokens(ckpt_path: str) -> int:
     if "tokens_generated" not in st["counters"]:
         raise ConfigError(f"{ckpt_path}: this RFT checkpoint predates the generated-token count, so SFT->RFT online cannot be "
                           "given the same budget: delete that seed's rft/ directory and rerun with repro.reuse=true")
-    # generated and scored before the checkpoint, counted when a next step takes them (rollout.stream, async_rollout)
+    # generated and scored before the checkpoint, counted when a next step takes them (experimental.stream, async_rollout)
     later = list(st.get("stream_carry") or []) + list((st.get("prefetched") or {}).get("results") or [])
     return int(st["counters"]["tokens_generated"]) + sum(int(r.get("generated_tokens", 0)) for r in later)
 
 
-def _rft_cfg(cfg: EmbrlConfig, sft: str, extra_src: str, data: str, sd: str, seed: int) -> EmbrlConfig:
+def _rft_cfg(cfg: ReproRunConfig, sft: str, extra_src: str, data: str, sd: str, seed: int) -> ReproRunConfig:
     space = cfg.repro.rft_action_space
     return _with(cfg, model__path=sft, model__build_tiny_if_missing=False, data__src=extra_src,
                  data__dataset_dir=os.path.join(data, f"rft_{space}"), data__action_space=space,
@@ -153,18 +156,19 @@ def _rft_cfg(cfg: EmbrlConfig, sft: str, extra_src: str, data: str, sd: str, see
                  rft__seed=seed, rollout__seed=1234 + seed, learner__seed=seed, checkpoint__save_dir=os.path.join(sd, "rft", "checkpoints"))
 
 
-def _check_online_stage(cfg: EmbrlConfig, root: str) -> None:
+def _check_online_stage(cfg: ReproRunConfig, root: str) -> None:
     """Before anything trains: the online stage's config as each seed will build it, and (repro.reuse) that every kept
     offline SFT->RFT checkpoint counted its generated tokens, the online budget."""
     for seed in cfg.repro.seeds:
         sd = os.path.join(root, f"seed{seed}")
-        _online_cfg(_rft_cfg(cfg, cfg.model.path, cfg.data.src, os.path.join(root, "data"), sd, seed), cfg, cfg.data.src, sd, None)
+        check_inputs(_online_cfg(_rft_cfg(cfg, cfg.model.path, cfg.data.src, os.path.join(root, "data"), sd, seed), cfg, cfg.data.src, sd, None),
+                     "train")
         done = _finished_rft(os.path.join(sd, "rft", "checkpoints"), cfg.rft.max_steps, cfg.rft.num_episodes) if cfg.repro.reuse else None
         if done and "sft_rft" in cfg.repro.models:
             _generated_tokens(done)
 
 
-def _online_cfg(rft_cfg: EmbrlConfig, cfg: EmbrlConfig, extra_src: str, sd: str, budget) -> EmbrlConfig:
+def _online_cfg(rft_cfg: ReproRunConfig, cfg: ReproRunConfig, extra_src: str, sd: str, budget) -> ReproRunConfig:
     """SFT->RFT online: the offline stage's settings, the same trajectories as whole episodes, its own output."""
     from embrl.config import with_overrides
 
@@ -174,7 +178,7 @@ def _online_cfg(rft_cfg: EmbrlConfig, cfg: EmbrlConfig, extra_src: str, sd: str,
     return with_overrides(c, cfg.repro.online_overrides, "repro.online_overrides")
 
 
-def _train_rft(rft_cfg: EmbrlConfig, seed: int) -> str:
+def _train_rft(rft_cfg: ReproRunConfig, seed: int) -> str:
     from actors.driver import run_training
 
     res = run_training(rft_cfg)
@@ -186,7 +190,7 @@ def _train_rft(rft_cfg: EmbrlConfig, seed: int) -> str:
     return res["checkpoint"]
 
 
-def _rft_stage(rcfg: EmbrlConfig, seed: int, done, starved: Dict[int, Any], what: str, label: str, logs: list, labels: list):
+def _rft_stage(rcfg: ReproRunConfig, seed: int, done, starved: Dict[int, Any], what: str, label: str, logs: list, labels: list):
     """An RFT stage's model (a kept checkpoint's, or trained now), or None when its filter starved: one seed's policy
     giving the filter nothing is a result of the comparison, not a reason to lose the others. Its log joins the
     curves when it trained at least one step."""
@@ -221,7 +225,7 @@ def _take(src: str, dst: str, n: int) -> str:
     return dst
 
 
-def _build_base(cfg: EmbrlConfig, out: str, seed: int) -> str:
+def _build_base(cfg: ReproRunConfig, out: str, seed: int) -> str:
     from embrl.models.tiny import build_tiny_model
 
     size = copy.deepcopy(cfg.model.tiny)
@@ -229,7 +233,7 @@ def _build_base(cfg: EmbrlConfig, out: str, seed: int) -> str:
     return build_tiny_model(cfg.model.kind, out, size, corpus_src=cfg.data.src)
 
 
-def pretrained_base(cfg: EmbrlConfig):
+def pretrained_base(cfg: ReproRunConfig):
     """The pretrained model SFT starts from (repro.base_model, or model.path with repro.base_from=model), or None
     when each seed builds a small model from random weights."""
     R = cfg.repro
@@ -240,7 +244,7 @@ def pretrained_base(cfg: EmbrlConfig):
     return path
 
 
-def _check_generation_room(cfg: EmbrlConfig, tokenizer_dir: str, data: str) -> None:
+def _check_generation_room(cfg: ReproRunConfig, tokenizer_dir: str, data: str) -> None:
     """The generation limits against the expert's answers in the model's tokenizer (embrl/data/target_room.py)."""
     from transformers import AutoTokenizer
 
@@ -262,7 +266,7 @@ def _check_generation_room(cfg: EmbrlConfig, tokenizer_dir: str, data: str) -> N
         print(w)
 
 
-def _base_and_sft(cfg: EmbrlConfig, R: Any, data: str, sd: str, seed: int):
+def _base_and_sft(cfg: ReproRunConfig, R: Any, data: str, sd: str, seed: int):
     from embrl.sft import run_sft
 
     pretrained = pretrained_base(cfg)
@@ -281,12 +285,13 @@ def _base_and_sft(cfg: EmbrlConfig, R: Any, data: str, sd: str, seed: int):
     return base, sft
 
 
-def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
+def run_repro(cfg: ReproRunConfig) -> Dict[str, Any]:
     from embrl.data.sft_expert import build_sft_expert
     from embrl.plot import plot
     from embrl.sft import run_sft
 
     R = cfg.repro
+    check_inputs(cfg, "repro")  # the files its keys and stages name, before anything trains
     if cfg.eval.protocol == "embodiedbench":  # its prompt files are checked before anything trains
         from embrl.evaluation.runner import prompt_files
 
@@ -404,7 +409,7 @@ def run_repro(cfg: EmbrlConfig) -> Dict[str, Any]:
     return out
 
 
-def _evaluate_once(cfg: EmbrlConfig, res: Dict[str, Dict[int, Any]], name: str, path: str, seed: int, one_sft: bool, out: str,
+def _evaluate_once(cfg: ReproRunConfig, res: Dict[str, Dict[int, Any]], name: str, path: str, seed: int, one_sft: bool, out: str,
                    kv: Dict[str, Any]) -> None:
     from embrl.evaluation.runner import evaluate
 

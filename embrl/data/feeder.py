@@ -6,7 +6,7 @@ from __future__ import annotations
 import random
 from typing import Any, Dict, List
 
-from embrl.rollout.types import PromptRequest, request_seed
+from embrl.samples import PromptRequest, request_seed
 
 
 class PromptFeeder:
@@ -17,8 +17,6 @@ class PromptFeeder:
         self.n, self.seed, self.rollout_seed, self.shuffle = n_samples, seed, rollout_seed, shuffle
         self.episode, self.pos = 0, 0
         self._order = self._make_order(0)
-        self.skip_until: Dict[str, int] = {}  # uid -> first episode it may be sent again (filter.skip_rounds)
-        self.skipped = 0
 
     def _make_order(self, episode: int) -> List[int]:
         order = list(range(len(self.rows)))
@@ -40,28 +38,16 @@ class PromptFeeder:
                     break
                 self._order = self._make_order(self.episode)
             row = self.rows[self._order[self.pos]]
-            if self.skip_until.get(row["id"], -1) > self.episode:
-                self.pos += 1
-                self.skipped += 1
-                continue
             key = (self.episode, self.pos)
             out.append(PromptRequest(key, row["id"], row["message"], list(row["label"]), self.n, request_seed(self.rollout_seed, row["id"], self.episode, version)))
             self.pos += 1
         return out
 
-    def mark_filtered(self, uids: List[str], rounds: int) -> None:
-        """Prompts whose groups the filter dropped rest for `rounds` episodes: their groups are likely to be
-        uninformative again (all solved or all failed), and generating them is the cost the filter wastes."""
-        for uid in uids:
-            self.skip_until[uid] = self.episode + 1 + rounds
-
     def state_dict(self) -> Dict[str, Any]:
-        return {"episode": self.episode, "pos": self.pos, "skip_until": self.skip_until, "skipped": self.skipped}
+        return {"episode": self.episode, "pos": self.pos}
 
     def load_state_dict(self, state: Dict[str, Any]) -> None:
         self.episode, self.pos = state["episode"], state["pos"]
-        self.skip_until = dict(state.get("skip_until", {}))
-        self.skipped = state.get("skipped", 0)
         self._order = self._make_order(self.episode)
 
     def steps_per_episode_estimate(self, train_batch_size: int) -> int:

@@ -20,10 +20,11 @@ from embrl.data.alfred import (
     rft_actions,
     step_image,
 )
-from embrl.errors import InputError
-from embrl.evaluation.eb_prompts import eb_prompt, training_prompt_files
+from embrl.eb_prompts import eb_prompt, training_prompt_files
+from embrl.errors import ConfigError, InputError
 from embrl.filenames import safe_filename
 from embrl.prompts import check_length, eval_prompt, prompt_action_ids, rft_prompt, user_message
+from embrl.reward import check_action_map
 
 
 def _eb_alfred_steps(traj, protocol: str = "embrl_v0", expert_find: str = "receptacle"):
@@ -61,6 +62,13 @@ def _describe(values: List[int]) -> Dict[str, float]:
     return {"min": min(values), "mean": round(statistics.fmean(values), 2), "max": max(values)}
 
 
+def check_inputs(cfg: Any) -> None:
+    """`embrl data alfred`'s files (and a training run's, which builds its dataset when missing), before anything
+    starts: the action map of the rft225 space and EmbodiedBench's prompt files (data.prompt_dir)."""
+    check_action_map(cfg.reward.action_map)
+    training_prompt_files(cfg.data)
+
+
 def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tokenizer_path: Optional[str] = None,
                       image_dir: Optional[str] = None, progress: bool = True):
     """Returns (rows, stats). Deterministic for the same input and config."""
@@ -69,8 +77,6 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
     count_tokens = _token_counter(tokenizer_path)
     files = training_prompt_files(d)
     if files is not None and (d.prompt_template != "eb_alfred" or d.action_space != "eb_alfred"):
-        from embrl.config import ConfigError
-
         raise ConfigError("'data.prompt_dir' renders EB-ALFRED's prompt with its per-scene ids: RFT needs 'data.prompt_template'="
                           f"eb_alfred and 'data.action_space'=eb_alfred (got {d.prompt_template}, {d.action_space})")
     report = ConversionReport()

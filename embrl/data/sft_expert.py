@@ -16,10 +16,10 @@ from tqdm import tqdm
 
 from embrl.actions import ActionSpace
 from embrl.data.alfred import ConversionReport, read_trajectories
+from embrl.eb_prompts import eb_prompt, training_prompt_files
 from embrl.envs.episode import Episode, ExpertError, build_episode
 from embrl.envs.render import render_world
 from embrl.errors import InputError
-from embrl.evaluation.eb_prompts import eb_prompt, training_prompt_files
 from embrl.filenames import safe_filename
 from embrl.prompts import eval_prompt, prompt_action_ids
 
@@ -155,8 +155,6 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
                 "images": images,
                 "task_id": ep.uid, "task_type": ep.task_type, "num_actions": len(ep.expert_actions),
             })
-            first = rows[-1]
-            rows += [{**copy.deepcopy(first), "first_plan_copy": i} for i in range(1, cfg.data.sft_first_plan_repeats)]
             counts[ep.task_type] += 1
             n_steps = solve_len  # replanning after the goal is reached means nothing
 
@@ -186,9 +184,14 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
             srng = random.Random(f"{cfg.data.seed}:{ep.uid}:{ann_idx}:steps")
             for k in sorted(srng.sample(starts, min(cfg.data.sft_step_rows, len(starts)))):
                 mid_task_row(*expert_state(ep, k), k, "step")
-    return rows, {"rows": len(rows), "first_plan_copies": sum("first_plan_copy" in r for r in rows), "task_types": {k: v for k, v in counts.items() if k not in ("skipped", "replan_rows", "step_rows")},
+    return rows, {"rows": len(rows), "task_types": {k: v for k, v in counts.items() if k not in ("skipped", "replan_rows", "step_rows")},
                   "replan_rows": counts["replan_rows"], "step_rows": counts["step_rows"], "skipped": counts["skipped"], "bad_rows": len(report.errors),
                   "errors": (report.errors + errors)[:100]}
+
+
+def check_inputs(cfg: Any) -> None:
+    """`embrl data sft-expert`'s files, before anything is written: EmbodiedBench's prompt files (data.prompt_dir)."""
+    training_prompt_files(cfg.data)
 
 
 def build_sft_expert(src: str, out: str, cfg: Any, examples_path: Optional[str] = None, progress: bool = True) -> Dict[str, Any]:

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Dict, List, Sequence
 
-from embrl.config import ConfigError
+from embrl.errors import ConfigError
 
 
 def assistant_lengths(rows: Sequence[dict], tokenizer) -> List[int]:

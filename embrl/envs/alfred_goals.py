@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, List, Optional, Tuple
 from embrl.envs.scene import Entity
 
 if TYPE_CHECKING:
-    from embrl.envs.alfred_env import Goal, SymbolicWorld
+    from embrl.envs.alfred_world import Goal, SymbolicWorld
 
 _STATE = {"pick_clean_then_place_in_recep": "clean", "pick_heat_then_place_in_recep": "hot", "pick_cool_then_place_in_recep": "cold"}
 

@@ -11,7 +11,8 @@ from typing import Dict, List, Optional, Tuple
 from PIL import Image
 
 from embrl.actions import eb_alfred_objects
-from embrl.envs.alfred_env import AlfredEnv, Goal, InvalidAction, SymbolicWorld
+from embrl.envs.alfred_env import AlfredEnv
+from embrl.envs.alfred_world import Goal, InvalidAction, SymbolicWorld
 from embrl.envs.limits import MAX_ENV_STEPS, MAX_INVALID_ACTIONS
 from embrl.envs.render import render_world
 from embrl.envs.scene import FIXED_EXTRA, ROOM_RECEPTACLES, Entity, Scene, eb_name, room_of, stable_choice

@@ -15,7 +15,8 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import yaml
 
-from embrl.envs.habitat_world import ARTICULATED, BY_HANDLE, BY_MARKER, RECEPTACLES, Condition, HabitatEnv, HabitatScene
+from embrl.envs.habitat_env import HabitatEnv
+from embrl.envs.habitat_world import ARTICULATED, BY_HANDLE, BY_MARKER, RECEPTACLES, Condition, HabitatScene
 
 EVAL_SUBSETS = ("base", "common_sense", "complex_instruction", "spatial_relationship", "visual_appearance", "long_horizon")
 TRAIN = "train"

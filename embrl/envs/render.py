@@ -10,7 +10,7 @@ from PIL import Image
 from embrl.envs.drawing import SIZE, draw_view
 
 if TYPE_CHECKING:  # the world imports this module to draw itself
-    from embrl.envs.alfred_env import SymbolicWorld
+    from embrl.envs.alfred_world import SymbolicWorld
 
 __all__ = ["SIZE", "render_world"]
 

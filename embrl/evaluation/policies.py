@@ -7,7 +7,7 @@ import json
 import random
 from typing import Any, List, Sequence
 
-from embrl.rollout.types import PromptRequest, SamplingParams
+from embrl.samples import PromptRequest, SamplingParams
 
 
 class ExpertPolicy:

@@ -10,14 +10,15 @@ import time
 from collections import Counter
 from typing import Any, Dict, List, Optional
 
+from embrl.eb_prompts import PLAN_SCHEMA, PromptFiles, eb_prompt, load_prompt_files
 from embrl.envs.episode import ExpertError, build_episode
-from embrl.evaluation.eb_prompts import PLAN_SCHEMA, PromptFiles, eb_prompt, load_prompt_files
+from embrl.errors import ConfigError
 from embrl.evaluation.invalid import invalid_action_rules, rule_table
 from embrl.evaluation.policies import ExpertPolicy, ModelPolicy, RandomPolicy
 from embrl.evaluation.protocol import EpisodeState, episode_record, run_protocol, summarize
 from embrl.evaluation.tasks import load_habitat_tasks, load_tasks
 from embrl.filenames import safe_filename
-from embrl.rollout.types import SamplingParams
+from embrl.samples import SamplingParams
 
 _RECORD = re.compile(r"^\d{3,}__.+\.json$")  # <index>__<task>.json, as _evaluate writes them
 
@@ -72,9 +73,23 @@ def failure_cause(rec: Dict[str, Any], policy: str = "model") -> str:
     return "plan ended before the goal held"
 
 
-def prompt_files(cfg: Any) -> PromptFiles:
-    from embrl.config import ConfigError
+def check_inputs(cfg: Any) -> None:
+    """`embrl eval`'s files, before anything starts: with eval.domain=eb_habitat, EmbodiedBench's habitat configs and
+    the sets named (EB-ALFRED's trajectories and prompt files are read before any model loads: evaluate)."""
+    e = cfg.eval
+    if e.domain != "eb_habitat":
+        return
+    from embrl.envs.habitat_tasks import EVAL_SUBSETS, TRAIN
 
+    if not e.habitat_src or not os.path.isdir(e.habitat_src):
+        raise ConfigError("'eval.domain'=eb_habitat needs 'eval.habitat_src': the directory of EmbodiedBench's habitat "
+                          f"configs (instructions.yaml, dataset.yaml, habitat_examples.json); got {e.habitat_src}")
+    for name in e.subsets:
+        if name not in EVAL_SUBSETS + (TRAIN,):
+            raise ConfigError(f"'eval.subsets' names '{name}', not an EB-Habitat set ({', '.join(EVAL_SUBSETS + (TRAIN,))})")
+
+
+def prompt_files(cfg: Any) -> PromptFiles:
     e = cfg.eval
     folder = e.prompt_dir or (os.path.dirname(os.path.abspath(e.splits)) if e.splits else None)
     if folder is None:
@@ -95,8 +110,6 @@ def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: Option
     e = cfg.eval
     habitat = e.domain == "eb_habitat"
     if not habitat and e.protocol == "embodiedbench":
-        from embrl.config import ConfigError
-
         # embrl's own prompt options, which EmbodiedBench's prompt (its whole list, id first) has no place for
         for key, default, what in (("prompt_actions", "all", "shortens"), ("action_list_order", "id_first", "reorders")):
             value = getattr(cfg.data, key)

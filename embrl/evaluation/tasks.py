@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from typing import Dict, List, Optional
 
 from embrl.data.alfred import read_trajectories
+from embrl.errors import ConfigError
 
 
 @dataclass
@@ -37,8 +38,6 @@ def picked(n_rows: int, n: Optional[int], pick: str = "first") -> List[int]:
 
 def load_tasks(src: Optional[str], splits: Optional[str], subsets: List[str], max_episodes: Optional[int],
                pick: str = "first") -> List[EvalTask]:
-    from embrl.config import ConfigError
-
     if not src:
         raise ConfigError("'eval.src' must name ALFRED trajectories (JSON lines or tree); with 'eval.splits' they are the valid_seen ones")
     recs = _records(src)
@@ -70,7 +69,6 @@ def load_tasks(src: Optional[str], splits: Optional[str], subsets: List[str], ma
 def load_habitat_tasks(src: Optional[str], subsets: List[str], max_episodes: Optional[int], seed: int = 0):
     """EB-Habitat's sets generated from the user's habitat configs: [(subset, index, episode)], and the in-context
     examples of the EB-Habitat prompt. No subsets named = the six evaluation sets (`train` only when named)."""
-    from embrl.config import ConfigError
     from embrl.envs.habitat_tasks import EVAL_SUBSETS, TRAIN, generate, load_habitat
 
     if not src:

@@ -8,7 +8,7 @@ from typing import Any, Dict, List, Sequence
 import torch
 
 from embrl.models.processor import VLProcessor
-from embrl.rollout.types import Sample
+from embrl.samples import Sample
 
 
 def response_start(samples: Sequence[Sample]) -> int:

@@ -24,7 +24,7 @@ from embrl.learner.stats import add as add_stats
 from embrl.loss import entropy_from_logits, policy_loss, tis_weights, token_logprobs
 from embrl.models.processor import load_processor, tokenizer_of
 from embrl.models.tiny import load_model
-from embrl.rollout.types import Sample, tensor_checksum
+from embrl.samples import Sample, tensor_checksum
 
 
 def _dist():

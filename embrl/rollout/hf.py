@@ -12,7 +12,7 @@ from embrl.models.processor import VLProcessor, chat_text, load_processor, token
 from embrl.models.tiny import load_model
 from embrl.rollout.receiver import SleepState, WeightReceiver
 from embrl.rollout.sampler import sample_requests
-from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams, sampling_seed, tensor_checksum
+from embrl.samples import Group, PromptRequest, Sample, SamplingParams, sampling_seed, tensor_checksum
 
 
 def prompt_inputs(proc, message: str) -> Dict[str, Any]:

@@ -11,7 +11,7 @@ from typing import Any, Dict, List
 
 from embrl.actions import ActionSpace, rft225
 from embrl.rollout.receiver import SleepState, WeightReceiver
-from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams, tensor_checksum
+from embrl.samples import Group, PromptRequest, Sample, SamplingParams, tensor_checksum
 
 
 def tokenizer_json(model_path: str) -> str:
@@ -98,7 +98,7 @@ class MockBackend(WeightReceiver, SleepState):
             prompt_ids = list(req.prompt_ids) if req.prompt_ids is not None else self._encode(text_prompt(req.message))[-self.prompt_tokens:]
             space = ActionSpace("episode", list(req.action_space)) if req.action_space else None
             for _ in range(req.start):  # a continuation replays the draws of the group's first samples: its samples are
-                self._response(req.label, acc, rng, space)  # those of an undivided group (filter.partial_group)
+                self._response(req.label, acc, rng, space)  # those of an undivided group (experimental.partial_group)
             samples = []
             for i in range(req.start, req.start + req.n):
                 text = self._response(req.label, acc, rng, space)

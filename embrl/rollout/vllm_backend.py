@@ -17,7 +17,7 @@ from typing import Any, Dict, List
 from embrl.models.processor import chat_text
 from embrl.models.tiny import model_kind
 from embrl.rollout.receiver import SleepState
-from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams, sampling_seed
+from embrl.samples import Group, PromptRequest, Sample, SamplingParams, sampling_seed
 
 WORKER_EXTENSION = "embrl.rollout.vllm_worker.WeightSyncExtension"
 

@@ -81,6 +81,6 @@ class WeightSyncExtension:
             return open_ipc(handles, self._load)
 
     def weights_checksum(self) -> str:
-        from embrl.rollout.types import tensor_checksum
+        from embrl.samples import tensor_checksum
 
         return tensor_checksum(dict(_model(self).named_parameters()))

@@ -64,7 +64,7 @@ def test_every_section_prints_finite_rows(tmp_path):
     # the async section's step/accuracy rows survive steps that generated nothing
     assert {r["what"] for r in by["async"]} >= {"seconds per step, sync", "seconds per step, async", "seconds per step, async, max_staleness=2"}
     waste = {r["what"].split(", ", 1)[1]: r["value"] for r in by["filter"] if r["what"].startswith("generated/trained samples, ")}
-    assert set(waste) == {"paper (whole groups)", "skip_rounds=2", "partial_group=2, feasible", "partial_group=2, prefix",
+    assert set(waste) == {"paper (whole groups)", "partial_group=2, feasible", "partial_group=2, prefix",
                           "partial_group=2, history"}
     assert all(v >= 1 for v in waste.values())
     # these bounds drop only groups without a spread, which 2 of 4 samples cannot decide: the exact rule changes nothing
@@ -102,7 +102,7 @@ def test_zero_cost_mock_answers_without_tokenizer_and_keeps_the_latency_model():
     from bench.zero_mock import ZeroCostMock
     from embrl.config import load_config
     from embrl.reward import RewardRules, load_action_map, score_response
-    from embrl.rollout.types import PromptRequest, SamplingParams
+    from embrl.samples import PromptRequest, SamplingParams
 
     mock = load_config(None, ["rollout.mock.latency_base_s=0.05", "rollout.mock.latency_per_token_s=0.0"]).rollout.mock
     eng = ZeroCostMock(mock, tokenizer=object())  # a tokenizer given is not used

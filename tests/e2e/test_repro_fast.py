@@ -68,10 +68,10 @@ V0 = ["eval.protocol=embrl_v0", "data.protocol=embrl_v0", "data.prompt_actions=s
 def test_repro_from_a_pretrained_sft_shares_it_across_seeds(tmp_path):
     """repro.sft_model: no base/SFT is trained; the shared models are evaluated once (greedy, same episodes), the
     per-seed stages twice, and SFT->SFT / SFT->RFT use the trajectories in repro.extra_src."""
-    from embrl.config import load_config
     from embrl.models.tiny import build_tiny_model
+    from launch.repro_config import load_repro_config
 
-    cfg = load_config(os.path.join(ROOT, "configs", "repro_mini.yaml"), ["model.tiny.hidden_size=64", "model.tiny.num_attention_heads=2",
+    cfg = load_repro_config(os.path.join(ROOT, "configs", "repro_mini.yaml"), ["model.tiny.hidden_size=64", "model.tiny.num_attention_heads=2",
                                                                          "model.tiny.num_key_value_heads=1", "model.tiny.intermediate_size=128",
                                                                          "model.tiny.num_hidden_layers=1"])
     base = build_tiny_model("qwen2", str(tmp_path / "base"), cfg.model.tiny, corpus_src=os.path.join(ROOT, cfg.data.src))
@@ -113,10 +113,10 @@ def test_a_seed_whose_filter_starves_is_reported_and_the_others_go_on(tmp_path):
     """A random-weight "SFT" model earns no accuracy, so the accuracy filter keeps no group and RFT raises
     FilterStarvation: the repro records it for that seed, still evaluates base, SFT and SFT->SFT, writes the table
     and exits 0."""
-    from embrl.config import load_config
     from embrl.models.tiny import build_tiny_model
+    from launch.repro_config import load_repro_config
 
-    cfg = load_config(os.path.join(ROOT, "configs", "repro_mini.yaml"), ["model.tiny.hidden_size=64", "model.tiny.num_hidden_layers=1"])
+    cfg = load_repro_config(os.path.join(ROOT, "configs", "repro_mini.yaml"), ["model.tiny.hidden_size=64", "model.tiny.num_hidden_layers=1"])
     base = build_tiny_model("qwen2", str(tmp_path / "base"), cfg.model.tiny, corpus_src=os.path.join(ROOT, cfg.data.src))
     out = tmp_path / "repro"
     env = dict(os.environ, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", DS_ACCELERATOR="cpu")
@@ -136,10 +136,10 @@ def test_online_rft_beside_offline_at_the_same_generated_tokens(tmp_path):
     """configs/repro_mini_online.yaml (sizes shrunk): SFT->RFT online starts from the same SFT model as SFT->RFT and
     stops at the first step whose generation reaches the tokens the offline stage generated (here a random-weight
     "SFT" whose offline filter starves: the tokens it burned are the budget); both are evaluated into the table."""
-    from embrl.config import load_config
     from embrl.models.tiny import build_tiny_model
+    from launch.repro_config import load_repro_config
 
-    cfg = load_config(os.path.join(ROOT, "configs", "repro_mini_online.yaml"), ["model.tiny.hidden_size=64", "model.tiny.num_hidden_layers=1"])
+    cfg = load_repro_config(os.path.join(ROOT, "configs", "repro_mini_online.yaml"), ["model.tiny.hidden_size=64", "model.tiny.num_hidden_layers=1"])
     base = build_tiny_model("qwen2", str(tmp_path / "base"), cfg.model.tiny, corpus_src=os.path.join(ROOT, cfg.data.src))
     out = tmp_path / "repro"
     env = dict(os.environ, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", DS_ACCELERATOR="cpu")

@@ -38,12 +38,13 @@ def test_repro_smol_limits_hold_the_expert_answers_in_smollm2s_tokenizer(smol, t
     """configs/repro_smol.yaml's generation limits against its own 216 trajectories' expert answers (100 SFT ones of
     the subset, its 100 more, 16 extra): they pass, and the 160 tokens it had before (which cut 90 of the 197 answers
     of the first 116) is refused naming the key."""
-    from embrl.config import ConfigError, load_config
+    from embrl.config import ConfigError
     from embrl.data.sft_expert import build_sft_expert
     from launch.repro import _check_generation_room, training_sources
+    from launch.repro_config import load_repro_config
     from tests.conftest import CONFIGS, SUBSET_TRAIN
 
-    cfg = load_config(os.path.join(CONFIGS, "repro_smol.yaml"), [f"model.path={smol}", f"data.src={SUBSET_TRAIN}"])
+    cfg = load_repro_config(os.path.join(CONFIGS, "repro_smol.yaml"), [f"model.path={smol}", f"data.src={SUBSET_TRAIN}"])
     data = str(tmp_path)
     srcs = training_sources(cfg, data)
     assert sum(1 for _ in open(srcs["sft"])) == 200 and sum(1 for _ in open(srcs["extra"])) == 16

@@ -18,12 +18,14 @@ from tests.integration.conftest import mock_cfg
 pytestmark = [pytest.mark.ray]
 
 
-@pytest.mark.parametrize("sync", ["object_store", "nccl"])
-def test_engine_killed_mid_round_is_replaced_and_accounting_is_exact(ray_cluster, shared_models, tmp_path, sync):
+@pytest.mark.parametrize("sync,extra", [("object_store", ()), ("nccl", ()), ("object_store", ("experimental.stream=true",))],
+                         ids=["object_store", "nccl", "stream"])
+def test_engine_killed_mid_round_is_replaced_and_accounting_is_exact(ray_cluster, shared_models, tmp_path, sync, extra):
     """On the broadcast path the dead engine's workers were members of the weight group: every member joins a new
-    one at the next sync (with the old group the broadcast would wait for a dead receiver)."""
+    one at the next sync (with the old group the broadcast would wait for a dead receiver). With the stream an engine
+    holds two calls: both fail with its death, and it is replaced once."""
     cfg = mock_cfg(tmp_path, shared_models, "rft.max_steps=3", "rollout.mock.latency_base_s=0.3", "filter.lower=0.25", "filter.upper=0.75",
-                   f"rollout.sync_backend={sync}")
+                   f"rollout.sync_backend={sync}", *extra)
     d = RFTDriver(cfg)
     d.start()
     killed = []

@@ -65,7 +65,7 @@ def test_old_logprobs_from_the_training_forward_come_back_in_the_samples_order_f
     repeats a micro-batch with weight 0) and a lent rank (1 sample)."""
     import random
 
-    from embrl.rollout.types import Sample
+    from embrl.samples import Sample
 
     rng = random.Random(0)
 

@@ -1,4 +1,4 @@
-"""rollout.stream (no round barrier) through the real loop, and filter.partial_group through the driver's own
+"""experimental.stream (no round barrier) through the real loop, and experimental.partial_group through the driver's own
 generation code on engines that cost no CPU (bench/sleep_engines.py: lanes of one async actor running the mock
 policy) without a learner: a "step" takes a round from the buffer and moves the engines to the next version."""
 
@@ -8,6 +8,7 @@ import pytest
 import ray
 
 from bench.sleep_engines import lean_actors, lean_driver, lean_train, shutdown_lean
+from embrl.round_result import add_counts
 from tests.integration.conftest import mock_cfg
 
 pytestmark = pytest.mark.ray
@@ -36,7 +37,7 @@ def lean(ray_cluster, shared_models, tmp_path_factory):
 
 def _run(d, steps):
     hist = lean_train(d, steps)
-    d._count(d.drain_stream())
+    add_counts(d.counters, d.drain_stream())
     c = d.counters
     left = ray.get(d.buffer.num_samples.remote())
     assert c["samples_generated"] == c["samples_scored"]  # every sample scored once
@@ -51,12 +52,12 @@ def test_partial_groups_train_exactly_what_whole_groups_do(lean, tmp_path):
     # bounds where 2 of 4 samples can decide a group: the feasible rule stops those early and trains the same groups
     common = ("rollout.mock.accuracy=0.6", "filter.lower=0.75", "filter.upper=1.0", "rft.max_generation_rounds=12")
     runs = {}
-    for name, over in (("whole", ()), ("partial", ("filter.partial_group=2",))):
+    for name, over in (("whole", ()), ("partial", ("experimental.partial_group=2",))):
         d = lean(tmp_path / name, 2, *common, *over)
         _run(d, 3)
         runs[name] = ([(g["key"], g["version"], g["metric"]) for g in d.trained_groups], dict(d.counters))
-        # rollout.stream off: the barrier fill, nothing left running and every round on policy
-        assert not d._s_inflight and not d._s_queue and all(g["version"] == g["step"] - 1 for g in d.trained_groups)
+        # experimental.stream off: the barrier fill, nothing left running and every round on policy
+        assert d.stream is None and not d.pool.inflight and all(g["version"] == g["step"] - 1 for g in d.trained_groups)
     assert runs["partial"][0] == runs["whole"][0]
     whole, part = runs["whole"][1], runs["partial"][1]
     assert part["groups_early_dropped"] > 0 and part["samples_generated"] < whole["samples_generated"]
@@ -66,9 +67,9 @@ def test_partial_groups_train_exactly_what_whole_groups_do(lean, tmp_path):
 def test_history_rule_stops_groups_the_exact_rule_cannot_and_records_every_decided_sample(lean, tmp_path):
     # the curriculum's bounds on 4 samples: no 2 samples decide a group, so only the prompt's history can stop one
     common = ("rollout.mock.accuracy=0.5", "rollout.mock.per_prompt_spread=0.6", "filter.lower=0.25", "filter.upper=0.75",
-              "data.max_samples=16", "rft.max_generation_rounds=12", "filter.partial_group=2")
+              "data.max_samples=16", "rft.max_generation_rounds=12", "experimental.partial_group=2")
     # the auto threshold: the driver's per-round cost estimate, which the checkpoint must carry too
-    rule = ("filter.partial_rule=history", "filter.history_decay=1.0", "filter.partial_min_pass=null")
+    rule = ("experimental.partial_rule=history", "experimental.history_decay=1.0", "experimental.partial_min_pass=null")
     d = lean(tmp_path / "history", 2, *common, *rule)
     _run(d, 2)
     state = json.loads(json.dumps(d.driver_state()))  # what a checkpoint writes, history included
@@ -84,7 +85,7 @@ def test_history_rule_stops_groups_the_exact_rule_cannot_and_records_every_decid
     # a driver restored from the checkpoint state goes on exactly as the uninterrupted one: same decisions, same groups
     resumed = lean(tmp_path / "resumed", 2, *common, *rule)
     resumed.load_driver_state(state)
-    ray.get(resumed.pool.set_version.remote(resumed.version))
+    ray.get(resumed.lanes.set_version.remote(resumed.version))
     lean_train(resumed, 2)  # (its counters hold the first two steps, its trained_groups the last two only)
     assert resumed.prompt_history.state_dict() == d.prompt_history.state_dict() and dict(resumed.counters) == dict(c)
     assert [(g["key"], g["metric"]) for g in resumed.trained_groups] == [(g["key"], g["metric"]) for g in d.trained_groups[-len(resumed.trained_groups):]]
@@ -100,7 +101,7 @@ def test_stream_through_the_real_loop(ray_cluster, shared_models, tmp_path):
     from tests.integration.test_rft_loop import _run as run_loop
 
     # stragglers (5x on 30% of calls) and small rounds: the lookahead trains, and what arrives too late is dropped
-    s = run_loop(mock_cfg(tmp_path, shared_models, "rollout.stream=true", "rft.max_steps=3", "rollout.mock.latency_base_s=0.03",
+    s = run_loop(mock_cfg(tmp_path, shared_models, "experimental.stream=true", "rft.max_steps=3", "rollout.mock.latency_base_s=0.03",
                           "rollout.mock.straggler_prob=0.3", "rft.rollout_batch_size=4", "checkpoint.save_final=false"), keep_buffer=True)
     assert s["steps"] == 3 and set(s["engine_versions"]) == {3}
     _accounting(s)  # generated = scored = filtered + trained + stale-dropped + left in the buffer; no group twice

@@ -12,7 +12,7 @@ os.environ.setdefault("VLLM_CPU_KVCACHE_SPACE", "1")
 
 from embrl.config import load_config  # noqa: E402
 from embrl.models.tiny import build_tiny_model  # noqa: E402
-from embrl.rollout.types import PromptRequest, SamplingParams  # noqa: E402
+from embrl.samples import PromptRequest, SamplingParams  # noqa: E402
 from tests.conftest import CONFIGS, SUBSET_TRAIN  # noqa: E402
 
 pytestmark = [pytest.mark.vllm, pytest.mark.slow]

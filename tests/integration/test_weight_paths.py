@@ -37,7 +37,7 @@ def _run(tmp, shared, *extra):
     d.start()
     try:
         d.run()
-        return {"synced": d.synced, "history": d.history, "path": d._sync_path(),
+        return {"synced": d.synced, "history": d.history, "path": d.sync.path,
                 "learner": d.learner.collective("checksum", True),  # collective: ZeRO-3 gathers on every rank
                 "engines": ray.get([e.weights_checksum.remote() for e in d.engines]),
                 "fingerprint": d.learner.collective("trainable_fingerprint"),

@@ -5,6 +5,8 @@ import sys
 import pytest
 
 from embrl.config import ConfigError, load_config
+from launch.inputs import check_inputs
+from launch.repro_config import ReproRunConfig, load_repro_config
 from tests.conftest import CONFIGS, ROOT
 
 PAPER = os.path.join(CONFIGS, "rft_paper.yaml")
@@ -50,15 +52,43 @@ def test_batch_divisibility_names_both_keys():
         (["reward.format_weights=[0.5,0.5]"], "reward.format_weights"),
         (["rollout.n_samples_per_prompt=1"], "rollout.n_samples_per_prompt"),
         (["resources.colocate_all=true", "rollout.num_engines=4"], "resources.colocate_all"),
-        (["reward.action_map=/no/such/map.json"], "reward.action_map"),
         (["model.nosuch.deep=1"], "model.nosuch"),
-        (["repro.sft_model=/no/such/sft"], "repro.sft_model"),
-        (["repro.base_model=configs"], "repro.base_model"),
+        (["repro.models=[sft,sft_rtf]"], "repro.models"),
+        (["repro.habitat_episodes_per_subset=3"], "repro.habitat_episodes_per_subset"),
     ],
 )
 def test_bad_values_name_their_key(override, key):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
-        load_config(PAPER, override)
+        load_repro_config(PAPER, override)
+
+
+@pytest.mark.parametrize(
+    "override, key, command",
+    [
+        (["reward.action_map=/no/such/map.json"], "reward.action_map", "train"),
+        (["reward.action_map=configs/rft_paper.yaml"], "reward.action_map", "data alfred"),
+        (["reward.reward_file=/no/such/reward.py"], "reward.reward_file", "score"),
+        (["repro.sft_model=/no/such/sft"], "repro.sft_model", "repro"),
+        (["repro.base_model=configs"], "repro.base_model", "repro"),
+    ],
+)
+def test_bad_input_files_name_their_key_when_the_command_that_reads_them_starts(override, key, command):
+    """The config checks read no file (any command loads this config); the command that reads the file names it."""
+    cfg = load_repro_config(PAPER, override)
+    with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
+        check_inputs(cfg, command)
+
+
+def test_other_commands_skip_the_repro_section():
+    """A preset's `repro:` section and `repro.*` overrides are the repro's: the other commands drop them unread."""
+    preset = os.path.join(CONFIGS, "cpu_planner.yaml")
+    c = load_config(preset, ["repro.models=[nonsense]", "repro.nokey=1"], skip=tuple(ReproRunConfig.SECTIONS))
+    assert not hasattr(c, "repro") and c.model.kind == "qwen2"
+    with pytest.raises(ConfigError, match="unknown config key 'repro'"):
+        load_config(preset)
+    with pytest.raises(ConfigError, match=r"'repro\.models' must be"):
+        load_repro_config(preset, ["repro.models=[nonsense]"])
+    assert load_repro_config(preset).repro.out_dir == "runs/repro_planner"
 
 
 def test_overrides_apply_after_the_preset():
@@ -87,4 +117,19 @@ def test_cli_config_show_and_exit_code_2():
 def test_every_preset_validates():
     for name in os.listdir(CONFIGS):
         if name.endswith(".yaml"):
-            load_config(os.path.join(CONFIGS, name))
+            load_repro_config(os.path.join(CONFIGS, name))
+            load_config(os.path.join(CONFIGS, name), skip=tuple(ReproRunConfig.SECTIONS))
+
+
+def test_the_command_that_reads_a_bad_file_exits_2_before_it_starts(tmp_path, capsys):
+    """launch/inputs.py: a command checks the files it reads after loading its config and before anything is written
+    or started; a command that does not read them (config show) is not stopped by them."""
+    from launch.cli import main
+
+    out = tmp_path / "rows"
+    bad = ["data.protocol=embodiedbench", f"data.prompt_dir={tmp_path}"]  # no EmbodiedBench prompt files there
+    assert main(["data", "sft-expert", "--src", os.path.join(ROOT, "data", "alfred", "alfred_subset_train.jsonl"), "--out", str(out), *bad]) == 2
+    assert "'data.prompt_dir'" in capsys.readouterr().err and not out.exists()
+    assert main(["eval", "eval.domain=eb_habitat", "eval.policy=expert", f"eval.out={tmp_path}/eval"]) == 2
+    assert "eval.habitat_src" in capsys.readouterr().err and not (tmp_path / "eval").exists()
+    assert main(["config", "show", "reward.action_map=/no/such/map.json", *bad]) == 0

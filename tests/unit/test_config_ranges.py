@@ -7,6 +7,7 @@ import sys
 import pytest
 
 from embrl.config import RANGES, ConfigError, load_config, numeric_keys
+from launch import repro_config
 from launch.cli import main
 from tests.conftest import CONFIGS, ROOT
 
@@ -38,12 +39,15 @@ def test_every_numeric_key_has_a_range():
     keys = numeric_keys()
     assert len(keys) > 90
     assert set(keys) == set(RANGES), (set(keys) - set(RANGES), set(RANGES) - set(keys))
+    # the repro's own section (launch/repro_config.py) brings the ranges of its keys
+    keys, ranges = numeric_keys(repro_config.ReproRunConfig), {**RANGES, **repro_config.RANGES}
+    assert set(keys) == set(ranges) and all(k.startswith("repro.") for k in repro_config.RANGES), (set(keys) ^ set(ranges))
 
 
 @pytest.mark.parametrize("key, value", BAD)
 def test_bad_numeric_value_names_its_key(key, value):
     with pytest.raises(ConfigError, match=key.replace(".", r"\.")):
-        load_config(None, [f"{key}={value}"])
+        repro_config.load_repro_config(None, [f"{key}={value}"])
 
 
 @pytest.mark.parametrize("key, value", [("learner.learning_rate", "nan"), ("reward.single_step_penalty", "-1"),

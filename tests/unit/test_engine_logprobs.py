@@ -12,7 +12,7 @@ from embrl.config import load_config
 from embrl.loss import token_logprobs
 from embrl.models.tiny import build_tiny_model
 from embrl.rollout.processed import processed_logprobs
-from embrl.rollout.types import PromptRequest, SamplingParams
+from embrl.samples import PromptRequest, SamplingParams
 from tests.conftest import SUBSET_TRAIN
 
 

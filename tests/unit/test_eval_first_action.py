@@ -1,10 +1,10 @@
-"""bench/eval_first_action.py: the first executed action of each evaluated episode against the expert's plan."""
+"""bench/diagnostics/eval_first_action.py: the first executed action of each evaluated episode against the expert's plan."""
 
 import json
 
 import pytest
 
-from bench.eval_first_action import expert_names, read_episodes, tally
+from bench.diagnostics.eval_first_action import expert_names, read_episodes, tally
 from embrl.evaluation.tasks import _records
 from tests.conftest import SUBSET_VALID
 

@@ -7,9 +7,9 @@ import sys
 import pytest
 
 from embrl.config import load_config
-from embrl.evaluation.eb_prompts import PLAN_SCHEMA
+from embrl.eb_prompts import PLAN_SCHEMA
 from embrl.rollout.hf import HFBackend
-from embrl.rollout.types import PromptRequest, SamplingParams
+from embrl.samples import PromptRequest, SamplingParams
 from tests.conftest import ROOT
 
 pytest.importorskip("xgrammar")

@@ -11,6 +11,7 @@ import pytest
 
 from embrl.config import ConfigError, load_config
 from embrl.envs import habitat_world as hw
+from embrl.envs.habitat_env import HabitatEnv
 from embrl.envs.habitat_render import render_habitat, visible
 from embrl.envs.habitat_tasks import (
     EVAL_SUBSETS,
@@ -22,7 +23,7 @@ from embrl.envs.habitat_tasks import (
     make_episode,
     subset_sources,
 )
-from embrl.envs.habitat_world import Condition, HabitatEnv, HabitatScene
+from embrl.envs.habitat_world import Condition, HabitatScene
 from embrl.evaluation.policies import ExpertPolicy
 from embrl.evaluation.runner import evaluate
 from tests.conftest import ROOT, shared_path
@@ -231,10 +232,14 @@ def _cfg(tmp_path, policy, src, subsets=(), name="out"):
 
 
 def test_habitat_config_errors(tmp_path):
+    """The habitat configs are `embrl eval`'s input, checked when it starts (launch/inputs.py), not at every load."""
+    from embrl.evaluation.runner import check_inputs
+
     with pytest.raises(ConfigError, match="needs 'eval.habitat_src'"):
-        load_config(None, ["eval.domain=eb_habitat"])
+        check_inputs(load_config(None, ["eval.domain=eb_habitat"]))
     with pytest.raises(ConfigError, match="'eval.subsets' names 'kitchen'"):
-        _cfg(tmp_path, "expert", FIXTURE, ["kitchen"])
+        check_inputs(_cfg(tmp_path, "expert", FIXTURE, ["kitchen"]))
+    check_inputs(_cfg(tmp_path, "expert", FIXTURE, ["base"]))
     with pytest.raises(ConfigError, match="eval.domain"):
         load_config(None, ["eval.domain=eb_house"])
 

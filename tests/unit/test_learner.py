@@ -12,7 +12,7 @@ from embrl.data.feeder import PromptFeeder
 from embrl.learner.policy import PolicyLearner
 from embrl.learner.stats import finalize
 from embrl.models.tiny import build_tiny_model
-from embrl.rollout.types import Sample
+from embrl.samples import Sample
 from tests.conftest import SUBSET_TRAIN
 
 
@@ -98,19 +98,21 @@ def test_old_logprobs_from_the_training_forward_refuse_several_epochs(text_model
         lr.train_round(_samples(4), None, None, 4, 40)
 
 
-def test_feeder_skips_filtered_prompts_for_the_configured_episodes():
-    rows = [{"id": f"p{i}", "message": "[]", "label": ["goto bed"]} for i in range(4)]
-    f2 = PromptFeeder(rows, batch_size=2, episodes=3, n_samples=2, seed=0, rollout_seed=0, shuffle=False)
-    seen = [r.key[0] for r in f2.next_batch(0) + f2.next_batch(0)]
-    assert seen == [0, 0, 0, 0]
-    f2.mark_filtered(["p1"], rounds=1)  # rests during episode 1, back in episode 2
-    keys = [(r.key[0], r.uid) for _ in range(4) for r in f2.next_batch(0)]
-    assert [u for e, u in keys if e == 1] == ["p0", "p2", "p3"] and [u for e, u in keys if e == 2] == ["p0", "p1", "p2", "p3"]
-    assert f2.skipped == 1
-    state = copy.deepcopy(f2.state_dict())
-    f3 = PromptFeeder(rows, batch_size=2, episodes=3, n_samples=2, seed=0, rollout_seed=0, shuffle=False)
-    f3.load_state_dict(state)
-    assert f3.skip_until == {"p1": 2} and f3.exhausted
+def test_feeder_sends_every_prompt_once_an_episode_in_a_seeded_order_and_resumes_where_it_stopped():
+    rows = [{"id": f"p{i}", "message": "[]", "label": ["goto bed"]} for i in range(5)]
+    f = PromptFeeder(rows, batch_size=2, episodes=3, n_samples=2, seed=7, rollout_seed=0)
+    first = [(r.key, r.uid, r.seed) for r in f.next_batch(0) + f.next_batch(0)]
+    state = copy.deepcopy(f.state_dict())
+    rest = [(r.key, r.uid, r.seed) for _ in range(6) for r in f.next_batch(0)]
+    assert f.exhausted and f.next_batch(0) == []
+    everything = first + rest
+    for e in range(3):  # an episode boundary inside a batch: each episode still holds every prompt exactly once
+        assert sorted(u for k, u, _ in everything if k[0] == e) == [f"p{i}" for i in range(5)]
+    orders = [[u for k, u, _ in everything if k[0] == e] for e in range(3)]
+    assert orders[0] != orders[1] or orders[1] != orders[2]  # reshuffled per episode (seeded)
+    g = PromptFeeder(rows, batch_size=2, episodes=3, n_samples=2, seed=7, rollout_seed=0)
+    g.load_state_dict(state)
+    assert [(r.key, r.uid, r.seed) for _ in range(6) for r in g.next_batch(0)] == rest  # same prompts, keys and seeds
 
 
 def test_windowed_unmasked_logprobs_equal_the_full_masked_forward(text_model):

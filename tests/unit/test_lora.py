@@ -76,7 +76,7 @@ def test_lora_trains_the_adapters_only_and_syncs_merged_weights_that_an_engine_r
 
 
 def tensor_checksum_of(model):
-    from embrl.rollout.types import tensor_checksum
+    from embrl.samples import tensor_checksum
 
     return tensor_checksum(dict(model.named_parameters()))
 

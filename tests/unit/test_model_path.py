@@ -6,6 +6,7 @@ import pytest
 
 from embrl.config import load_config
 from embrl.models.tiny import ensure_model
+from launch.repro_config import load_repro_config
 from tests.conftest import CONFIGS
 
 
@@ -22,7 +23,7 @@ def test_default_does_not_build_a_random_model(tmp_path):
                                             ("rft_paper.yaml", False), ("sft_paper.yaml", False), ("cpu_planner.yaml", False),
                                             ("repro_mini.yaml", False)])
 def test_only_dry_run_and_test_presets_build_tiny_models(preset, builds):
-    assert load_config(os.path.join(CONFIGS, preset)).model.build_tiny_if_missing is builds
+    assert load_repro_config(os.path.join(CONFIGS, preset)).model.build_tiny_if_missing is builds
 
 
 def test_a_directory_with_other_files_is_never_filled_with_a_random_model(tmp_path):

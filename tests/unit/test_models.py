@@ -68,7 +68,7 @@ def test_hf_engine_prefills_a_groups_prompt_once_with_the_same_samples(built):
 
     from embrl.config import load_config
     from embrl.rollout.hf import HFBackend
-    from embrl.rollout.types import PromptRequest, SamplingParams
+    from embrl.samples import PromptRequest, SamplingParams
 
     msg = json.dumps([{"role": "user", "content": "## The available actions: find a Apple, pick up the Apple. ## Now the human instruction is: "
                                                  "put an apple on the table"}])
@@ -153,7 +153,7 @@ def test_vl_processor_keeps_content_parts_and_a_text_model_gets_the_same_text_fl
 def test_hf_engine_plans_with_a_chatml_text_model(chatml_model):
     from embrl.config import load_config
     from embrl.rollout.hf import HFBackend, prompt_inputs
-    from embrl.rollout.types import PromptRequest, SamplingParams
+    from embrl.samples import PromptRequest, SamplingParams
 
     eng = HFBackend(chatml_model, load_config(None).model)
     ids = prompt_inputs(eng.proc, _eval_message())["input_ids"][0].tolist()
@@ -225,7 +225,7 @@ def test_mock_engines_tokenizer_gives_transformers_ids_without_importing_it(buil
     from transformers import AutoTokenizer
 
     from embrl.rollout.mock import MockBackend, bare_tokenizer, tokenizer_json
-    from embrl.rollout.types import PromptRequest, SamplingParams
+    from embrl.samples import PromptRequest, SamplingParams
 
     cfg = load_config(None, [])
     for kind in ("qwen2", "qwen2_5_vl"):

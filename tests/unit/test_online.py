@@ -9,9 +9,9 @@ from embrl.config import ConfigError, load_config
 from embrl.learner.batching import collate, trained_tokens
 from embrl.loss import policy_loss, token_logprobs
 from embrl.multiturn import Turn, check_context, split_turns, trajectory_sample, trajectory_tokens, turn_spans
-from embrl.online import EpisodeRunner, Limits, load_task_records, online_reward
+from embrl.online import EpisodeRunner, Limits, check_inputs, load_task_records, online_reward
 from embrl.reward_filter import GroupScorer
-from embrl.rollout.types import Group, PromptRequest, Sample, SamplingParams
+from embrl.samples import Group, PromptRequest, Sample, SamplingParams
 from tests.conftest import SUBSET_TRAIN
 
 
@@ -137,9 +137,9 @@ def test_online_config_rules():
         load_config(None, ["reward.mode=online", "rft.async_rollout=true"])
     with pytest.raises(ConfigError, match="reward.mode"):
         load_config(None, ["reward.mode=both"])
-    with pytest.raises(ConfigError, match="online.src"):
-        load_config(None, ["reward.mode=online", "online.src=/nonexistent.jsonl"])
-    for over in (["filter.partial_group=2"], ["rollout.stream=true", "rft.max_staleness=1"]):
+    with pytest.raises(ConfigError, match="online.src"):  # the training run's input, checked when it starts
+        check_inputs(load_config(None, ["reward.mode=online", "online.src=/nonexistent.jsonl"]))
+    for over in (["experimental.partial_group=2"], ["experimental.stream=true", "rft.max_staleness=1"]):
         with pytest.raises(ConfigError, match="offline-only"):
             load_config(None, ["reward.mode=online", "rollout.n_samples_per_prompt=4", *over])
 
@@ -340,5 +340,9 @@ def test_online_eb_habitat_episodes_play_through_the_same_loop(tok):
     assert 0 < sum(s.episode["success"] for s in g.samples)
     cfg = load_config(None, ["reward.mode=online", "online.domain=eb_habitat", f"online.habitat_src={src}"])
     assert cfg.online.habitat_subset == "train"
+    check_inputs(cfg)
     with pytest.raises(ConfigError, match="online.habitat_src"):
-        load_config(None, ["reward.mode=online", "online.domain=eb_habitat"])
+        check_inputs(load_config(None, ["reward.mode=online", "online.domain=eb_habitat"]))
+    with pytest.raises(ConfigError, match="'online.habitat_subset' is 'kitchen'"):
+        check_inputs(load_config(None, ["reward.mode=online", "online.domain=eb_habitat", f"online.habitat_src={src}",
+                                        "online.habitat_subset=kitchen"]))

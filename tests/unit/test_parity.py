@@ -7,11 +7,11 @@ import os
 import pytest
 
 from embrl.config import load_config
+from embrl.eb_prompts import eb_prompt, load_prompt_files
 from embrl.envs.alfred_env import AlfredEnv, Goal, InvalidAction, SymbolicWorld, embodiedbench_space, goal_conditions
 from embrl.envs.alfred_goals import alfred_goal_conditions
 from embrl.envs.episode import build_episode
 from embrl.envs.scene import Scene
-from embrl.evaluation.eb_prompts import eb_prompt, load_prompt_files
 from embrl.evaluation.policies import ExpertPolicy
 from embrl.evaluation.protocol import BAD_FIRST_ID, EMPTY_PLAN, UNREADABLE, plan_ids
 from embrl.evaluation.runner import evaluate
@@ -416,14 +416,14 @@ def test_parity_training_rows_are_what_the_evaluation_shows_under_embodiedbench(
 
 def test_training_protocol_config_errors_name_the_key(tmp_path):
     from embrl.config import ConfigError
-    from embrl.data.rft_dataset import build_rft_samples
+    from embrl.data.rft_dataset import build_rft_samples, check_inputs
     from tests.unit.test_eval import write_prompt_files
 
     p = write_prompt_files(tmp_path / "p")
     with pytest.raises(ConfigError, match="'data.prompt_dir'.*'data.protocol'=embodiedbench"):
         load_config(None, [f"data.prompt_dir={p}"])
-    with pytest.raises(ConfigError, match="'data.prompt_dir'.*no eb_alfred_system_prompt.txt"):
-        load_config(None, ["data.protocol=embodiedbench", f"data.prompt_dir={tmp_path}"])
+    with pytest.raises(ConfigError, match="'data.prompt_dir'.*no eb_alfred_system_prompt.txt"):  # the files: when a command starts
+        check_inputs(load_config(None, ["data.protocol=embodiedbench", f"data.prompt_dir={tmp_path}"]))
     with pytest.raises(ConfigError, match="data.protocol"):
         load_config(None, ["data.protocol=ebench"])
     cfg = load_config(None, ["data.protocol=embodiedbench", f"data.prompt_dir={p}"])  # prompt_template rft

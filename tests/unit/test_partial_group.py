@@ -1,4 +1,4 @@
-"""filter.partial_group: the rule that decides after a group's first k samples whether to draw the rest, and the
+"""experimental.partial_group: the rule that decides after a group's first k samples whether to draw the rest, and the
 scorer that puts the two parts together (the decision for a finished group must be the undivided group's)."""
 
 import itertools
@@ -9,11 +9,12 @@ import random
 import pytest
 
 from embrl.config import ConfigError, load_config
-from embrl.filter import HISTORY_PRIOR, can_still_pass, filter_group, pass_probability
-from embrl.prompt_history import PromptHistory
+from embrl.experimental.partial_groups import HISTORY_PRIOR, can_still_pass, pass_probability
+from embrl.experimental.prompt_history import PromptHistory
+from embrl.filter import filter_group
 from embrl.reward_filter import GroupScorer
 from embrl.rollout.mock import MockBackend
-from embrl.rollout.types import PromptRequest, SamplingParams
+from embrl.samples import PromptRequest, SamplingParams
 
 
 @pytest.mark.parametrize("n", [4, 8])
@@ -166,7 +167,7 @@ def test_auto_threshold_is_the_cost_of_finishing_over_the_cost_of_a_kept_group()
                                          ("history", (0.25, 0.75))])
 def test_a_finished_group_gets_the_undivided_groups_decision(rule, bounds):
     lo, hi = bounds
-    cfg = _cfg(f"filter.lower={lo}", f"filter.upper={hi}", "filter.partial_group=2", f"filter.partial_rule={rule}")
+    cfg = _cfg(f"filter.lower={lo}", f"filter.upper={hi}", "experimental.partial_group=2", f"experimental.partial_rule={rule}")
     full_cfg = _cfg(f"filter.lower={lo}", f"filter.upper={hi}")
     engine, params = MockBackend(cfg.rollout.mock), SamplingParams(max_new_tokens=256)
     reqs = _requests(40)
@@ -176,10 +177,10 @@ def test_a_finished_group_gets_the_undivided_groups_decision(rule, bounds):
     # history: every prompt's last group was unanimous, all like its undivided group's first sample
     hist = {g.uid: {(1.0 if g.samples[0].accuracy_reward >= 1.0 else 0.0): 4.0} for g in whole.accepted + whole.rejected}
     first_parts = engine.generate([PromptRequest(r.key, r.uid, r.message, r.label, 2, r.seed) for r in reqs], params, 0)
-    if rule == "history":  # filter.partial_min_pass=null (auto): the driver passes the round's threshold
+    if rule == "history":  # experimental.partial_min_pass=null (auto): the driver passes the round's threshold
         with pytest.raises(ValueError, match="caller passes the threshold"):
-            GroupScorer(_cfg(f"filter.lower={lo}", f"filter.upper={hi}", "filter.partial_group=2", "filter.partial_rule=history",
-                             "filter.partial_min_pass=null")).process(first_parts, hist)
+            GroupScorer(_cfg(f"filter.lower={lo}", f"filter.upper={hi}", "experimental.partial_group=2", "experimental.partial_rule=history",
+                             "experimental.partial_min_pass=null")).process(first_parts, hist)
     first = scorer.process(first_parts, hist, 0.25) if rule == "history" else scorer.process(first_parts)
     by_key = {r.key: r for r in reqs}
     rest = engine.generate([PromptRequest(k, by_key[k].uid, by_key[k].message, by_key[k].label, 2, by_key[k].seed, start=2)
@@ -207,7 +208,7 @@ def test_a_finished_group_gets_the_undivided_groups_decision(rule, bounds):
 
 
 def test_rest_without_its_first_samples_is_an_error():
-    cfg = _cfg("filter.partial_group=2")
+    cfg = _cfg("experimental.partial_group=2")
     engine = MockBackend(cfg.rollout.mock)
     (r,) = _requests(1)
     rest = engine.generate([PromptRequest(r.key, r.uid, r.message, r.label, 2, r.seed, start=2)], SamplingParams(max_new_tokens=64), 0)
@@ -216,23 +217,24 @@ def test_rest_without_its_first_samples_is_an_error():
 
 
 def test_partial_group_and_stream_config_errors():
-    with pytest.raises(ConfigError, match="'filter.partial_group' \\(4\\) must be below 'rollout.n_samples_per_prompt'"):
-        _cfg("filter.partial_group=4")
+    with pytest.raises(ConfigError, match="'experimental.partial_group' \\(4\\) must be below 'rollout.n_samples_per_prompt'"):
+        _cfg("experimental.partial_group=4")
     with pytest.raises(ConfigError, match="needs 'filter.enabled'=true"):
-        _cfg("filter.partial_group=2", "filter.enabled=false")
+        _cfg("experimental.partial_group=2", "filter.enabled=false")
     with pytest.raises(ConfigError, match="do not combine"):
-        _cfg("filter.partial_group=2", "rollout.stream=true")
+        _cfg("experimental.partial_group=2", "experimental.stream=true")
     with pytest.raises(ConfigError, match="'rft.max_staleness' >= 2"):
-        _cfg("rollout.stream=true", "rft.async_rollout=true", "rft.max_staleness=1")
+        _cfg("experimental.stream=true", "rft.async_rollout=true", "rft.max_staleness=1")
     with pytest.raises(ConfigError, match="'rft.max_staleness' >= 1"):
-        _cfg("rollout.stream=true", "rft.max_staleness=0")
-    with pytest.raises(ConfigError, match="rollout.stream_depth"):
-        _cfg("rollout.stream_depth=0")
-    with pytest.raises(ConfigError, match="filter.partial_rule"):
-        _cfg("filter.partial_group=2", "filter.partial_rule=guess")
-    with pytest.raises(ConfigError, match="'filter.partial_rule'=history decides partly drawn groups: it needs 'filter.partial_group'"):
-        _cfg("filter.partial_rule=history")
-    with pytest.raises(ConfigError, match="'filter.partial_min_pass'=0"):
-        _cfg("filter.partial_group=2", "filter.partial_rule=history", "filter.partial_min_pass=0")
-    with pytest.raises(ConfigError, match="filter.history_decay"):
-        _cfg("filter.partial_group=2", "filter.partial_rule=history", "filter.history_decay=1.5")
+        _cfg("experimental.stream=true", "rft.max_staleness=0")
+    for gone in ("rollout.stream=true", "rollout.stream_depth=3", "filter.partial_group=2", "filter.skip_rounds=2", "rollout.dispatch=static"):
+        with pytest.raises(ConfigError, match="unknown config key"):  # moved under experimental.* or removed (issue 43)
+            _cfg(gone)
+    with pytest.raises(ConfigError, match="experimental.partial_rule"):
+        _cfg("experimental.partial_group=2", "experimental.partial_rule=guess")
+    with pytest.raises(ConfigError, match="'experimental.partial_rule'=history decides partly drawn groups: it needs 'experimental.partial_group'"):
+        _cfg("experimental.partial_rule=history")
+    with pytest.raises(ConfigError, match="'experimental.partial_min_pass'=0"):
+        _cfg("experimental.partial_group=2", "experimental.partial_rule=history", "experimental.partial_min_pass=0")
+    with pytest.raises(ConfigError, match="experimental.history_decay"):
+        _cfg("experimental.partial_group=2", "experimental.partial_rule=history", "experimental.history_decay=1.5")

@@ -47,9 +47,9 @@ def test_reuse_keeps_a_seeds_finished_base_and_sft(tmp_path, monkeypatch):
     with the SFT model missing, they are."""
     import embrl.sft
     import launch.repro as repro
-    from embrl.config import load_config
+    from launch.repro_config import load_repro_config
 
-    cfg = load_config(None, [])
+    cfg = load_repro_config(None, [])
     calls = []
 
     def fake_build(cfg, out, seed):
@@ -113,29 +113,35 @@ def test_both_domains_side_by_side_with_the_seen_unseen_header():
 def test_habitat_config_keys_and_training_paths_kept_out(tmp_path):
     """repro.habitat_src must be habitat configs and may not hold what SFT or RFT read; the per-set count needs it."""
     import launch.repro as repro
-    from embrl.config import ConfigError, load_config
+    from embrl.config import ConfigError
+    from launch.repro_config import check_inputs, load_repro_config
+
+    def load(over):  # the section's checks at every load, its files' when the repro starts
+        cfg = load_repro_config(None, over)
+        check_inputs(cfg)
+        return cfg
 
     fixture = os.path.join(os.path.dirname(__file__), "..", "fixtures", "habitat")
-    cfg = load_config(None, [f"repro.habitat_src={fixture}", "repro.habitat_episodes_per_subset=3"])
+    cfg = load([f"repro.habitat_src={fixture}", "repro.habitat_episodes_per_subset=3"])
     assert cfg.repro.habitat_episodes_per_subset == 3
     with pytest.raises(ConfigError, match="'repro.habitat_episodes_per_subset' is only used with 'repro.habitat_src'"):
-        load_config(None, ["repro.habitat_episodes_per_subset=3"])
+        load_repro_config(None, ["repro.habitat_episodes_per_subset=3"])
     with pytest.raises(ConfigError, match="repro.habitat_episodes_per_subset"):
-        load_config(None, [f"repro.habitat_src={fixture}", "repro.habitat_episodes_per_subset=0"])
+        load_repro_config(None, [f"repro.habitat_src={fixture}", "repro.habitat_episodes_per_subset=0"])
     with pytest.raises(ConfigError, match="'repro.habitat_src' must be the directory.*not a directory: .*nowhere"):
-        load_config(None, [f"repro.habitat_src={tmp_path / 'nowhere'}"])
+        load([f"repro.habitat_src={tmp_path / 'nowhere'}"])
     (tmp_path / "empty").mkdir()
     with pytest.raises(ConfigError, match="'repro.habitat_src'.*instructions.yaml"):
-        load_config(None, [f"repro.habitat_src={tmp_path / 'empty'}"])
+        load([f"repro.habitat_src={tmp_path / 'empty'}"])
     inside = os.path.join(fixture, "instructions.yaml")
     with pytest.raises(ConfigError, match="'data.src' .*instructions.yaml.* is under 'repro.habitat_src'"):
-        load_config(None, [f"repro.habitat_src={fixture}", f"data.src={inside}"])
+        load([f"repro.habitat_src={fixture}", f"data.src={inside}"])
     with pytest.raises(ConfigError, match="'repro.out_dir' .* is under 'repro.habitat_src'"):
-        load_config(None, [f"repro.habitat_src={fixture}", f"repro.out_dir={fixture}/run"])
+        load([f"repro.habitat_src={fixture}", f"repro.out_dir={fixture}/run"])
     # a link into the configs is the same place
     os.symlink(os.path.abspath(fixture), tmp_path / "link")
     with pytest.raises(ConfigError, match="'repro.extra_src'"):
-        load_config(None, [f"repro.habitat_src={fixture}", f"repro.extra_src={tmp_path / 'link' / 'dataset.yaml'}"])
+        load([f"repro.habitat_src={fixture}", f"repro.extra_src={tmp_path / 'link' / 'dataset.yaml'}"])
     # the run's own check of the paths it trains on
     with pytest.raises(ConfigError, match="the repro's extra trajectories .* is under 'repro.habitat_src'"):
         repro._no_habitat_in_training({"SFT trajectories": "data/alfred/x.jsonl", "extra trajectories": inside}, fixture)
@@ -147,9 +153,9 @@ def test_reuse_keeps_a_finished_habitat_evaluation(tmp_path, monkeypatch):
     EB-Habitat settings; a shared greedy model's later seeds copy the first seed's."""
     import embrl.evaluation.runner as runner
     import launch.repro as repro
-    from embrl.config import load_config
+    from launch.repro_config import load_repro_config
 
-    cfg = load_config(None, ["repro.seeds=[0,1]"])
+    cfg = load_repro_config(None, ["repro.seeds=[0,1]"])
     seen = []
 
     def fake_eval(ecfg):
@@ -205,11 +211,12 @@ def test_more_sft_trajectories_join_sft_and_never_the_extra_ones(tmp_path):
     """repro.sft_more_src: every row of the file joins the SFT trajectories; one that is an extra trajectory, or a row
     without a task_id, stops the repro naming the key, the file and the row."""
     import launch.repro as repro
-    from embrl.config import ConfigError, load_config
+    from embrl.config import ConfigError
+    from launch.repro_config import check_inputs, load_repro_config
 
     alfred = os.path.join(os.path.dirname(__file__), "..", "..", "data", "alfred")
     more = os.path.join(alfred, "alfred_subset_train_more.jsonl")
-    cfg = load_config(CONFIG, ["repro.sft_trajectories=100", "repro.extra_trajectories=16", "repro.sft_spread=true",
+    cfg = load_repro_config(CONFIG, ["repro.sft_trajectories=100", "repro.extra_trajectories=16", "repro.sft_spread=true",
                                f"repro.sft_more_src={more}"])
     paths = repro.training_sources(cfg, str(tmp_path / "ok"))
     sft = [json.loads(x)["task_id"] for x in open(paths["sft"])]
@@ -219,16 +226,16 @@ def test_more_sft_trajectories_join_sft_and_never_the_extra_ones(tmp_path):
     bad = tmp_path / "bad.jsonl"
     bad.write_text(open(more).readline() + open(paths["extra"]).readlines()[3])
     with pytest.raises(ConfigError, match=r"'repro.sft_more_src' \(.*bad.jsonl\) row 2: .* is one of the extra trajectories'"):
-        repro.training_sources(load_config(CONFIG, ["repro.extra_trajectories=16", f"repro.sft_more_src={bad}"]), str(tmp_path / "b"))
+        repro.training_sources(load_repro_config(CONFIG, ["repro.extra_trajectories=16", f"repro.sft_more_src={bad}"]), str(tmp_path / "b"))
     other_trial = dict(json.loads(open(paths["extra"]).readlines()[5]), task_id="trial_T0", trial="trial_T0")  # its task folder
     bad.write_text(open(more).readline() + json.dumps(other_trial) + "\n")
     with pytest.raises(ConfigError, match=r"row 2: .*-\d+ is one of the extra trajectories'"):
-        repro.training_sources(load_config(CONFIG, ["repro.extra_trajectories=16", f"repro.sft_more_src={bad}"]), str(tmp_path / "d"))
+        repro.training_sources(load_repro_config(CONFIG, ["repro.extra_trajectories=16", f"repro.sft_more_src={bad}"]), str(tmp_path / "d"))
     bad.write_text(open(more).readline() + '{"task": 1}\n')
     with pytest.raises(ConfigError, match=r"row 2: not a trajectory with a task_id"):
-        repro.training_sources(load_config(CONFIG, [f"repro.sft_more_src={bad}"]), str(tmp_path / "c"))
+        repro.training_sources(load_repro_config(CONFIG, [f"repro.sft_more_src={bad}"]), str(tmp_path / "c"))
     with pytest.raises(ConfigError, match=r"'repro.sft_more_src' does not exist: .*nope.jsonl"):
-        load_config(CONFIG, [f"repro.sft_more_src={tmp_path / 'nope.jsonl'}"])
+        check_inputs(load_repro_config(CONFIG, [f"repro.sft_more_src={tmp_path / 'nope.jsonl'}"]))
 
 
 def test_the_shipped_more_trajectories_are_train_rows_the_subset_and_valid_seen_do_not_hold():
@@ -248,20 +255,21 @@ def test_the_shipped_more_trajectories_are_train_rows_the_subset_and_valid_seen_
 
 def test_the_repro_trains_on_the_protocol_it_evaluates(tmp_path):
     import launch.repro as repro
-    from embrl.config import ConfigError, load_config
+    from embrl.config import ConfigError
+    from launch.repro_config import load_repro_config
     from tests.unit.test_eval import write_prompt_files
 
     folder = write_prompt_files(tmp_path / "eb")
     splits = os.path.join(folder, "eb_alfred_splits.json")
-    cfg = repro._training_protocol(load_config(CONFIG, [f"repro.eval_splits={splits}"]))
+    cfg = repro._training_protocol(load_repro_config(CONFIG, [f"repro.eval_splits={splits}"]))
     assert cfg.data.protocol == cfg.eval.protocol == "embodiedbench" and cfg.data.prompt_dir == folder
     assert cfg.data.n_shot == cfg.eval.n_shot == 0
     for over, match in ((["data.protocol=embrl_v0"], "'data.protocol' \\(embrl_v0\\) and 'eval.protocol' \\(embodiedbench\\) differ"),
                         (["data.n_shot=2"], "'data.n_shot' \\(2\\) and 'eval.n_shot' \\(0\\) differ"),
                         (["repro.rft_action_space=rft225"], "'repro.rft_action_space'=eb_alfred")):
         with pytest.raises(ConfigError, match=match):
-            repro._training_protocol(load_config(CONFIG, [f"repro.eval_splits={splits}", *over]))
-    v0 = load_config(CONFIG, ["eval.protocol=embrl_v0", "data.protocol=embrl_v0"])
+            repro._training_protocol(load_repro_config(CONFIG, [f"repro.eval_splits={splits}", *over]))
+    v0 = load_repro_config(CONFIG, ["eval.protocol=embrl_v0", "data.protocol=embrl_v0"])
     assert repro._training_protocol(v0).data.prompt_dir is None
 
 
@@ -270,11 +278,11 @@ def test_the_repro_trains_on_the_protocol_it_evaluates(tmp_path):
 def test_every_repro_preset_trains_on_the_protocol_it_evaluates(preset, tmp_path):
     """A preset whose data and eval protocols disagree stops `embrl repro` before anything trains."""
     import launch.repro as repro
-    from embrl.config import load_config
+    from launch.repro_config import load_repro_config
     from tests.unit.test_eval import write_prompt_files
 
     splits = os.path.join(write_prompt_files(tmp_path / "eb"), "eb_alfred_splits.json")
-    cfg = load_config(os.path.join(os.path.dirname(CONFIG), f"{preset}.yaml"), [f"repro.eval_splits={splits}"])
+    cfg = load_repro_config(os.path.join(os.path.dirname(CONFIG), f"{preset}.yaml"), [f"repro.eval_splits={splits}"])
     assert repro._training_protocol(cfg).data.protocol == cfg.eval.protocol
 
 
@@ -308,8 +316,9 @@ def test_online_stage_reuse_and_budget_follow_the_generated_tokens(tmp_path):
     by name; an online run whose generation reached the budget is finished (kept by repro.reuse), one below it is not.
     The stage's config is the offline one with reward.mode=online on the same trajectories, then the overrides."""
     from embrl import checkpoint as ckpt
-    from embrl.config import ConfigError, load_config
+    from embrl.config import ConfigError
     from launch.repro import _finished_rft, _generated_tokens, _online_cfg
+    from launch.repro_config import load_repro_config
 
     root = str(tmp_path / "checkpoints")
 
@@ -326,7 +335,7 @@ def test_online_stage_reuse_and_budget_follow_the_generated_tokens(tmp_path):
     assert _generated_tokens(below) == 9_999 and _finished_rft(root, 30, 40, 10_000) is None
     spent = save(5, {"tokens_generated": 10_250})
     assert _finished_rft(root, 30, 40, 10_000) == spent and _finished_rft(root, 30, 40) is None
-    cfg = load_config(os.path.join(os.path.dirname(CONFIG), "repro_mini_online.yaml"), ["eval.protocol=embrl_v0", "data.protocol=embrl_v0"])
+    cfg = load_repro_config(os.path.join(os.path.dirname(CONFIG), "repro_mini_online.yaml"), ["eval.protocol=embrl_v0", "data.protocol=embrl_v0"])
     o = _online_cfg(cfg, cfg, "data/alfred/alfred_subset_train.jsonl", str(tmp_path / "seed0"), 10_000)
     assert (o.reward.mode, o.online.src, o.online.protocol, o.rft.max_generated_tokens) == ("online", "data/alfred/alfred_subset_train.jsonl", "embrl_v0", 10_000)
     assert (o.reward.progress_weight, o.reward.turn_format_weight, o.filter.enabled, o.data.overlong) == (1.0, 1.0, False, "truncate")
@@ -340,7 +349,7 @@ def test_online_stage_reuse_and_budget_follow_the_generated_tokens(tmp_path):
                        (["repro.rft_action_space=rft225"], "'repro.rft_action_space'=eb_alfred"),
                        (["repro.models=[sft,sft_rft_onlin]"], "'repro.models' must be a non-empty list of .*sft_rft_online")):
         with pytest.raises(ConfigError, match=match):
-            c = load_config(online, bad)
+            c = load_repro_config(online, bad)
             _online_cfg(c, c, c.data.src, str(tmp_path), None)
     # from the command line: exit 2 before anything is written
     out = tmp_path / "never"
@@ -352,19 +361,20 @@ def test_online_stage_reuse_and_budget_follow_the_generated_tokens(tmp_path):
 def test_a_kept_offline_checkpoint_without_the_token_count_stops_the_online_repro_before_training(tmp_path):
     """repro.reuse on a repro-mini directory from before the count: refused up front, naming the checkpoint."""
     from embrl import checkpoint as ckpt
-    from embrl.config import ConfigError, load_config
+    from embrl.config import ConfigError
     from launch.repro import _check_online_stage
+    from launch.repro_config import load_repro_config
 
     root = tmp_path / "repro"
     tmp = ckpt.tmp_dir(str(root / "seed1" / "rft" / "checkpoints"), 30)
     with open(os.path.join(tmp, "driver_state.json"), "w") as f:
         json.dump({"step": 30, "feeder": {"episode": 3}, "counters": {"samples_generated": 10}}, f)
     ckpt.finalize(tmp, str(root / "seed1" / "rft" / "checkpoints"), 30, {"step": 30})
-    cfg = load_config(os.path.join(os.path.dirname(CONFIG), "repro_mini_online.yaml"),
+    cfg = load_repro_config(os.path.join(os.path.dirname(CONFIG), "repro_mini_online.yaml"),
                       ["eval.protocol=embrl_v0", "data.protocol=embrl_v0", f"repro.out_dir={root}", "repro.reuse=true"])
     with pytest.raises(ConfigError, match="seed1/rft/checkpoints/step_000030: this RFT checkpoint predates the generated-token count"):
         _check_online_stage(cfg, str(root))
-    _check_online_stage(load_config(os.path.join(os.path.dirname(CONFIG), "repro_mini_online.yaml"),
+    _check_online_stage(load_repro_config(os.path.join(os.path.dirname(CONFIG), "repro_mini_online.yaml"),
                                     ["eval.protocol=embrl_v0", "data.protocol=embrl_v0", f"repro.out_dir={root}"]), str(root))  # no reuse: retrained
 
 
@@ -372,10 +382,10 @@ def test_a_sigterm_in_the_rft_stage_stops_the_repro(monkeypatch):
     """SIGTERM makes an RFT run stop at a checkpoint and return; the repro must not then evaluate that half-trained
     model as its SFT->RFT row."""
     import actors.driver
-    from embrl.config import load_config
     from launch.repro import _train_rft
+    from launch.repro_config import load_repro_config
 
-    cfg = load_config(None, ["rft.max_steps=30"])
+    cfg = load_repro_config(None, ["rft.max_steps=30"])
     monkeypatch.setattr(actors.driver, "run_training", lambda c: {"stopped": True, "steps": 3, "checkpoint": "/x/step_000003"})
     with pytest.raises(SystemExit, match=r"stopped \(SIGTERM\) in seed 2's RFT at step 3 of 30; .*repro.reuse=true"):
         _train_rft(cfg, 2)
@@ -388,9 +398,9 @@ def test_reuse_evaluates_again_when_the_episodes_differ(tmp_path, monkeypatch):
     again; a summary from before these keys were recorded counts as the first max_episodes."""
     import embrl.evaluation.runner as runner
     import launch.repro as repro
-    from embrl.config import load_config
+    from launch.repro_config import load_repro_config
 
-    cfg = load_config(None, ["repro.reuse=true"])
+    cfg = load_repro_config(None, ["repro.reuse=true"])
     seen = []
 
     def fake_eval(ecfg):

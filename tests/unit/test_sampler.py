@@ -10,7 +10,7 @@ from embrl.config import load_config
 from embrl.models.tiny import build_tiny_model
 from embrl.rollout.processed import processed_log_softmax, processed_logprobs
 from embrl.rollout.sampler import _draw, sample_requests
-from embrl.rollout.types import PromptRequest, SamplingParams
+from embrl.samples import PromptRequest, SamplingParams
 from tests.conftest import SUBSET_TRAIN
 
 

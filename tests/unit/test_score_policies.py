@@ -1,8 +1,8 @@
-"""bench/score_policies.py: every policy is scored on the same prompts with the same request seeds."""
+"""bench/diagnostics/score_policies.py: every policy is scored on the same prompts with the same request seeds."""
 
 import pytest
 
-from bench.score_policies import requests_for, score_policy
+from bench.diagnostics.score_policies import requests_for, score_policy
 from embrl.config import load_config
 from embrl.data.rft_dataset import build_rft_dataset, load_rft_dataset
 from embrl.models.tiny import build_tiny_model

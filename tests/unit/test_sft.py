@@ -182,29 +182,16 @@ def test_step_rows_are_the_rft_per_step_prompts_answered_by_the_rest_of_the_expe
     assert without == [r for r in rows if "step_from" not in r]
 
 
-def test_first_plan_copies_repeat_each_first_plan_and_leave_the_other_rows_as_they_were(tmp_path):
-    """data.sft_first_plan_repeats=3: each trajectory's first-plan row three times, next to each other (one cluster:
-    they share their micro-batch), marked as copies; the replan and step rows are those of one copy."""
-    src = tmp_path / "five.jsonl"
-    src.write_text("".join([line for line in open(SUBSET_TRAIN) if line.strip()][::50][:5]))
-    over = ["data.render_observations=false", "data.sft_target=compact", "data.sft_replan_rows=1", "data.sft_step_rows=1"]
-    once, s1 = build_sft_rows(str(src), str(tmp_path / "a"), load_config(None, over), progress=False)
-    thrice, s3 = build_sft_rows(str(src), str(tmp_path / "b"), load_config(None, over + ["data.sft_first_plan_repeats=3"]), progress=False)
-    firsts = [r for r in once if "replan_from" not in r and "step_from" not in r]
-    assert len(firsts) == 5 and s1["first_plan_copies"] == 0
-    assert len(thrice) == len(once) + 10 and s3["first_plan_copies"] == 10 and s3["rows"] == len(thrice)
-    assert [r for r in thrice if "first_plan_copy" not in r] == once
-    for f in firsts:
-        at = thrice.index(f)
-        copies = thrice[at + 1: at + 3]
-        assert [c.pop("first_plan_copy") for c in copies] == [1, 2] and copies == [f, f]
+def test_the_removed_first_plan_repeats_key_is_refused_by_name():
+    """data.sft_first_plan_repeats (measured harmful, docs/results/repro_smol_first_plan_repeats_20261221) is gone: a
+    preset still naming it stops with the unknown key, not silently."""
     with pytest.raises(Exception, match="sft_first_plan_repeats"):
-        load_config(None, ["data.sft_first_plan_repeats=0"])
+        load_config(None, ["data.sft_first_plan_repeats=2"])
 
 
 def test_eval_split_keeps_identical_rows_on_one_side():
-    """A first plan's copies are never split between the held-out and the training rows; without copies the split is
-    the plain shuffle's."""
+    """Identical rows are never split between the held-out and the training rows; without them the split is the
+    plain shuffle's."""
     import random
 
     from embrl.data.sft_rows import SFTExample

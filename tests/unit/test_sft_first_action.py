@@ -1,4 +1,4 @@
-"""bench/sft_first_action.py: the first action a planner writes, by kind of row, against the expert plan."""
+"""bench/diagnostics/sft_first_action.py: the first action a planner writes, by kind of row, against the expert plan."""
 
 import json
 
@@ -33,7 +33,7 @@ class Scripted:
 def test_first_actions_by_row_kind(tmp_path):
     from transformers import AutoTokenizer
 
-    from bench.sft_first_action import first_actions, row_kind
+    from bench.diagnostics.sft_first_action import first_actions, row_kind
     from embrl.models.tiny import build_tiny_model
 
     d = str(tmp_path / "m")

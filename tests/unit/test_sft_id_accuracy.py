@@ -1,4 +1,4 @@
-"""bench/sft_id_accuracy.py: teacher-forced accuracy split into action-id tokens and the rest, whole ids counted."""
+"""bench/diagnostics/sft_id_accuracy.py: teacher-forced accuracy split into action-id tokens and the rest, whole ids counted."""
 
 import json
 from types import SimpleNamespace
@@ -29,7 +29,7 @@ class Oracle:
 def test_shares_split_by_id_tokens_and_whole_ids_counted(tmp_path):
     from transformers import AutoTokenizer
 
-    from bench.sft_id_accuracy import accuracy
+    from bench.diagnostics.sft_id_accuracy import accuracy
     from embrl.models.tiny import build_tiny_model
 
     d = str(tmp_path / "m")
@@ -48,7 +48,7 @@ def test_names_and_steps_counted_whichever_key_leads(tmp_path):
     """A missed name token costs that step, not the id; name-first rows (data.sft_plan_order) pair up the same way."""
     from transformers import AutoTokenizer
 
-    from bench.sft_id_accuracy import accuracy
+    from bench.diagnostics.sft_id_accuracy import accuracy
     from embrl.models.tiny import build_tiny_model
 
     d = str(tmp_path / "m")

@@ -1,4 +1,4 @@
-"""bench/sft_plan_end.py: where a planner ends its plan, teacher-forced on the expert answer."""
+"""bench/diagnostics/sft_plan_end.py: where a planner ends its plan, teacher-forced on the expert answer."""
 
 import json
 
@@ -31,7 +31,7 @@ class Teacher:
 def test_plan_ends_where_the_expert_ends_or_goes_on(tmp_path):
     from transformers import AutoTokenizer
 
-    from bench.sft_plan_end import plan_ends
+    from bench.diagnostics.sft_plan_end import plan_ends
     from embrl.models.tiny import build_tiny_model
 
     d = str(tmp_path / "m")

@@ -22,9 +22,9 @@ args=(--config configs/repro_smol.yaml model.path=runs/models/smollm2 repro.out_
       repro.eval_src=../shared/data/alfred/alfred_valid_seen.jsonl "repro.seeds=[0]" repro.reuse=true)
 if [ "$STAGE" = bench ]; then
   A=runs/repro_smol/seed0/sft/model B=$OUT/seed0/sft/model C=runs/repro_smol_first_plans/model
-  PYTHONPATH=. .venv/bin/python -m bench.sft_first_action --model $A --model $B --rows runs/repro_smol/data/extra_rows
-  PYTHONPATH=. .venv/bin/python -m bench.sft_plan_end --model $A --model $B --model $C --rows runs/repro_smol/data/extra_rows
-  PYTHONPATH=. .venv/bin/python -m bench.eval_first_action --src ../shared/data/alfred/alfred_valid_seen.jsonl \
+  PYTHONPATH=. .venv/bin/python -m bench.diagnostics.sft_first_action --model $A --model $B --rows runs/repro_smol/data/extra_rows
+  PYTHONPATH=. .venv/bin/python -m bench.diagnostics.sft_plan_end --model $A --model $B --model $C --rows runs/repro_smol/data/extra_rows
+  PYTHONPATH=. .venv/bin/python -m bench.diagnostics.eval_first_action --src ../shared/data/alfred/alfred_valid_seen.jsonl \
     --eval $OUT/seed0/eval/sft --eval runs/repro_smol_first_plans/eval
 elif [ "$STAGE" = sft ]; then
   stamp base and sft

@@ -31,9 +31,9 @@ if [ "$STAGE" = eval ] || [ "$STAGE" = all ]; then
 fi
 if [ "$STAGE" = bench ] || [ "$STAGE" = all ]; then
   stamp bench
-  PYTHONPATH=. .venv/bin/python -m bench.eval_first_action --eval runs/repro_smol_first_plans/eval --eval $OUT/eval \
+  PYTHONPATH=. .venv/bin/python -m bench.diagnostics.eval_first_action --eval runs/repro_smol_first_plans/eval --eval $OUT/eval \
     --src ../shared/data/alfred/alfred_valid_seen.jsonl --expert-find object | tee $OUT/eval_first_actions.txt
-  PYTHONPATH=. .venv/bin/python -m bench.sft_first_action --model runs/repro_smol/seed0/sft/model --model $OUT/sft/model \
+  PYTHONPATH=. .venv/bin/python -m bench.diagnostics.sft_first_action --model runs/repro_smol/seed0/sft/model --model $OUT/sft/model \
     --rows runs/repro_smol/data/extra_rows | tee $OUT/first_actions.jsonl
 fi
 stamp done

@@ -5,7 +5,7 @@
 #                the first 2)
 #   STAGE=first  one more LoRA SFT epoch of the SFT model on its 99 first-plan rows only (no history), the preset's SFT
 #                settings with one row a micro-batch (these rows share no prefix; 4 padded rows ran out of memory);
-#                then bench.sft_first_action on the 63 extra rows and the spread evaluation of that model
+#                then bench.diagnostics.sft_first_action on the 63 extra rows and the spread evaluation of that model
 # Run from the repository root on an idle machine.
 set -euo pipefail
 export RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER=0 DS_ACCELERATOR=cpu VLLM_ENABLE_V1_MULTIPROCESSING=0 \
@@ -25,7 +25,7 @@ stamp sft "$(wc -l < $OUT/rows/sft.jsonl) rows"
   sft.dataset=$OUT/rows sft.output_dir=$OUT sft.seed=1 sft.group_by_prompt=false \
   sft.per_device_batch_size=1 sft.grad_accum_steps=8
 stamp first actions
-PYTHONPATH=. .venv/bin/python -m bench.sft_first_action --model runs/repro_smol/seed0/sft/model --model $OUT/model \
+PYTHONPATH=. .venv/bin/python -m bench.diagnostics.sft_first_action --model runs/repro_smol/seed0/sft/model --model $OUT/model \
   --rows runs/repro_smol/data/extra_rows | tee $OUT/first_actions.jsonl
 stamp eval
 .venv/bin/embrl eval --config configs/repro_smol.yaml model.path=$OUT/model eval.policy=model eval.out=$OUT/eval \

@@ -2,7 +2,7 @@
 # Does SmolLM2 learn the action ids when each plan step names the action before its id (data.sft_plan_order)?
 # The same LoRA SFT (configs/repro_smol.yaml: top 10 layers, r16, 5e-4 cosine, 1 row x 4 accumulated) on the rows of
 # the same 60 shipped train trajectories (seeded shuffle; first-step + 1 replan row each), one epoch, in either order;
-# then teacher-forced accuracy (bench/sft_id_accuracy.py) on 20 first-step rows of 20 other trajectories.
+# then teacher-forced accuracy (bench/diagnostics/sft_id_accuracy.py) on 20 first-step rows of 20 other trajectories.
 # Run from the repository root after `embrl model import-gguf --out runs/models/smollm2`.
 set -euo pipefail
 OUT=${OUT:-runs/probe_order}
@@ -33,8 +33,8 @@ for order in id_first name_first; do
 done
 echo "== $(date -u +%H:%M:%S) accuracy"
 for order in id_first name_first; do
-  python -m bench.sft_id_accuracy --model runs/models/smollm2 --model $OUT/sft_$order/model --rows $OUT/held_$order --n 20 \
+  python -m bench.diagnostics.sft_id_accuracy --model runs/models/smollm2 --model $OUT/sft_$order/model --rows $OUT/held_$order --n 20 \
     | sed "s/^/$order held: /"
-  python -m bench.sft_id_accuracy --model $OUT/sft_$order/model --rows $OUT/train_$order --n 20 | sed "s/^/$order train: /"
+  python -m bench.diagnostics.sft_id_accuracy --model $OUT/sft_$order/model --rows $OUT/train_$order --n 20 | sed "s/^/$order train: /"
 done
 echo "== $(date -u +%H:%M:%S) done"

@@ -3,7 +3,7 @@ executed is the expert's first, a later step of the expert's plan (the plan star
 many of its invalid actions were put-downs with empty hands (what a plan that skips its pick-ups ends in). Reads the
 episode records `embrl eval` writes; no model runs.
 
-    python -m bench.eval_first_action --eval runs/repro_smol/seed0/eval/sft [--eval ...] \
+    python -m bench.diagnostics.eval_first_action --eval runs/repro_smol/seed0/eval/sft [--eval ...] \
         --src ../shared/data/alfred/alfred_valid_seen.jsonl [--expert-find object]
 
 `--expert-find object` (the default) is the expert the SmolLM2 SFT rows were written with (`data.expert_find`).

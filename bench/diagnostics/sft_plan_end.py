@@ -4,14 +4,14 @@ last step, how often the greedy token ends the plan and the mean probability of 
 other steps, how often the greedy token goes on. A planner that loops (`find, pick up, find, put down`, again, until
 the token limit) goes on at the last step.
 
-    python -m bench.sft_plan_end --model DIR --rows runs/repro_smol/data/extra_rows [--n 63]
+    python -m bench.diagnostics.sft_plan_end --model DIR --rows runs/repro_smol/data/extra_rows [--n 63]
 """
 
 from __future__ import annotations
 
 import re
 
-from bench.sft_id_accuracy import compare_models, teacher_forced
+from bench.diagnostics.sft_id_accuracy import compare_models, teacher_forced
 
 STEP_CLOSE = re.compile(r"\}\s*[,\]]")  # a step object's `}` and the separator after it
 

@@ -8,6 +8,8 @@ import os
 from dataclasses import dataclass
 from typing import List, Optional, Sequence
 
+from embrl.errors import ConfigError
+
 SYSTEM_PROMPT = "eb_alfred_system_prompt.txt"
 EXAMPLES = "eb_alfred_examples.json"
 LONG_HORIZON_EXAMPLES = "eb_alfred_long_horizon_examples.json"
@@ -40,8 +42,6 @@ class PromptFiles:
 
 
 def load_prompt_files(folder: str, key: str = "eval.prompt_dir") -> PromptFiles:
-    from embrl.config import ConfigError
-
     def need(name: str) -> str:
         path = os.path.join(folder, name)
         if not os.path.isfile(path):

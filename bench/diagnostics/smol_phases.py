@@ -8,7 +8,7 @@ into the engine's load_weights), so Ray's start-up and object-store copies are n
 2-core machine Ray's start alone timed out). Advantages are a fixed +-1 pattern: the reward does not change the
 cost. Each variant runs in its own process (vLLM keeps memory); they are cumulative, each adds one lever.
 
-    python bench/smol_phases.py --model runs/models/smollm2 --out runs/smol_phases [--only base,lora] [--prompts 2]
+    python bench/diagnostics/smol_phases.py --model runs/models/smollm2 --out runs/smol_phases [--only base,lora] [--prompts 2]
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ import subprocess
 import sys
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
@@ -53,7 +53,7 @@ def step_config(model: str, prompts: int, gen: int, out: str, over: list):
 def first_step_requests(cfg, model: str, prompts: int) -> list:
     """The first step of different trajectories: different scenes, as a round's prompts are; seeded, so reruns sample alike."""
     from embrl.data.rft_dataset import build_rft_samples
-    from embrl.rollout.types import PromptRequest
+    from embrl.samples import PromptRequest
 
     rows, _ = build_rft_samples(os.path.join(ROOT, cfg.data.src), cfg, tokenizer_path=model, progress=False)
     firsts = [r for r in rows if r["step"] == 0][:prompts]
@@ -64,7 +64,7 @@ def one(model: str, over: list, prompts: int, gen: int, out: str) -> dict:
     import torch
 
     from embrl.learner.policy import PolicyLearner
-    from embrl.rollout.types import SamplingParams
+    from embrl.samples import SamplingParams
 
     cfg = step_config(model, prompts, gen, out, over)
     torch.set_num_threads(cfg.resources.actor_threads)

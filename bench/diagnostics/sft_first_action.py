@@ -5,7 +5,7 @@ the expert plan's later actions (the plan started in the middle), or something e
 `find a Bathtub, put down` as the first plan of "carry a towel to the bath tub" has learned the step rows' answers
 without reading the history.
 
-    python -m bench.sft_first_action --model DIR --rows runs/repro_smol/data/extra_rows [--n 63]
+    python -m bench.diagnostics.sft_first_action --model DIR --rows runs/repro_smol/data/extra_rows [--n 63]
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ import re
 from collections import Counter
 from typing import Dict, List, Tuple
 
-from bench.sft_id_accuracy import NAME, compare_models, prompt_ids
+from bench.diagnostics.sft_id_accuracy import NAME, compare_models, prompt_ids
 
 HISTORY = "## The action history"
 STEP = re.compile(r"^Step \d+, action id \d+, (.*?), env feedback: (.*)$", re.M)

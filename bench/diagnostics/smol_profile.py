@@ -1,9 +1,9 @@
 """Where the RFT learner's train pass spends its time on SmolLM2-135M: torch.profiler over one PolicyLearner.train_round,
-full fine-tuning against LoRA r16 on all 30 layers and on the top 10, on the same samples (bench/smol_phases.py found LoRA barely faster
+full fine-tuning against LoRA r16 on all 30 layers and on the top 10, on the same samples (bench/diagnostics/smol_phases.py found LoRA barely faster
 than a third of the matmul FLOPs would suggest). One process: the hf engine samples one group with the CPU prompt
 (data.prompt_actions=scene), then each learner trains on it once untimed (warm-up) and once under the profiler.
 
-    python bench/smol_profile.py --model runs/models/smollm2 [--gen 128] [--prompts 1] [--top 12]
+    python bench/diagnostics/smol_profile.py --model runs/models/smollm2 [--gen 128] [--prompts 1] [--top 12]
 """
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import os
 import sys
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
@@ -32,10 +32,10 @@ def main() -> None:
     import torch
     from torch.profiler import ProfilerActivity, profile
 
-    from bench.smol_phases import first_step_requests, step_config
+    from bench.diagnostics.smol_phases import first_step_requests, step_config
     from embrl.learner.policy import PolicyLearner
     from embrl.rollout.hf import HFBackend
-    from embrl.rollout.types import SamplingParams
+    from embrl.samples import SamplingParams
 
     model = os.path.abspath(a.model)
     out = os.path.join(ROOT, "runs", "smol_profile")

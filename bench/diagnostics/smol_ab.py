@@ -3,7 +3,7 @@ train_round per setting, the settings taken in turn `--rounds` times, so a machi
 (other jobs on 2 cores) weighs every setting alike; the hf engine's generate for the full and the scene prompt too.
 Reports the median per setting.
 
-    python bench/smol_ab.py --model runs/models/smollm2 [--rounds 3] [--gen 64]
+    python bench/diagnostics/smol_ab.py --model runs/models/smollm2 [--rounds 3] [--gen 64]
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ import statistics
 import sys
 import time
 
-ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+ROOT = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))
 if ROOT not in sys.path:
     sys.path.insert(0, ROOT)
 
@@ -35,7 +35,7 @@ def main() -> None:
     from embrl.data.rft_dataset import build_rft_samples
     from embrl.learner.policy import PolicyLearner
     from embrl.rollout.hf import HFBackend
-    from embrl.rollout.types import PromptRequest, SamplingParams
+    from embrl.samples import PromptRequest, SamplingParams
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--model", required=True)

@@ -3,7 +3,7 @@ tokens of the action ids and the rest, and how many whole ids, whole names and w
 (every token of them). A cheap check (one forward per row, no generation) of whether a model learned the action
 list's name -> id lookup; with `data.sft_plan_order=name_first` rows the name comes first and the id is the lookup.
 
-    python -m bench.sft_id_accuracy --model DIR --rows runs/repro_smol/data/sft_rows [--n 20]
+    python -m bench.diagnostics.sft_id_accuracy --model DIR --rows runs/repro_smol/data/sft_rows [--n 20]
 """
 
 from __future__ import annotations

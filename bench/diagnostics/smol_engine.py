@@ -3,7 +3,7 @@ before, against one loop for the call (grouped-head attention on CPU, the engine
 data re-tokenized by SmolLM2 (about 2,900 tokens), 2 prompts x 4 samples, 32 new tokens, 2 threads, best of two.
 
     embrl model import-gguf --out runs/smol
-    python -m bench.smol_engine runs/smol [dataset_dir]   # from the repository root
+    python -m bench.diagnostics.smol_engine runs/smol [dataset_dir]   # from the repository root
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from bench.run_all import time_engine_arms
 from embrl.config import load_config
 from embrl.data.rft_dataset import load_rft_dataset
 from embrl.rollout.hf import HFBackend, prompt_inputs
-from embrl.rollout.types import PromptRequest, SamplingParams
+from embrl.samples import PromptRequest, SamplingParams
 
 
 def main(model_dir: str, dataset_dir: str) -> None:

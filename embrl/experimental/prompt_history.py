@@ -1,4 +1,4 @@
-"""Per-prompt history of the filter's per-sample values (filter.partial_rule=history): what a prompt's earlier
+"""Per-prompt history of the filter's per-sample values (experimental.partial_rule=history): what a prompt's earlier
 groups scored predicts whether its next group can pass, so a group whose first samples repeat a dropped pattern
 need not be drawn to the end."""
 
@@ -6,7 +6,8 @@ from __future__ import annotations
 
 from typing import Any, Dict, List, Sequence
 
-from embrl.filter import VALUE_GRID, sample_values
+from embrl.experimental.partial_groups import VALUE_GRID
+from embrl.filter import sample_values
 
 
 class PromptHistory:
@@ -18,7 +19,7 @@ class PromptHistory:
         self.samples, self.kept = 0, 0  # every decided group's samples (early-stopped ones too), and the groups kept
 
     def min_pass(self, n: int, k: int) -> float:
-        """filter.partial_min_pass=null: finishing a group costs n - k samples; stopping one that would have passed
+        """experimental.partial_min_pass=null: finishing a group costs n - k samples; stopping one that would have passed
         costs a kept group, about (samples per kept group) to replace. Finish when P x that >= n - k. The estimate
         starts from one kept group per 2n samples, so the first round neither stops everything nor nothing."""
         per_kept = (self.samples + 2 * n) / (self.kept + 1)

@@ -1,0 +1,1 @@
+"""The actors' side of the experimental options (see embrl/experimental/__init__.py)."""

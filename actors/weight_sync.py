@@ -1,0 +1,155 @@
+"""Learner -> engines after every update, by `rollout.sync_backend`; every transport and its checks live here.
+
+- "nccl": learner rank 0 and every engine worker in one broadcast group (NCCL on GPUs, gloo on CPU);
+- "ipc": every learner rank exports its (gathered) parameters behind handles its colocated engine opens (CUDA IPC on
+  GPUs, shared memory on CPU);
+- "object_store": the learner's trainable state through Ray's object store (CPU, and the GPU fallback).
+
+Each engine answers with the version it now holds and the fingerprint of the tensors that reached it; anything but
+the learner's stops the run instead of sampling from weights the learner never had. The same component gives a
+replacement engine the weights of the version the others hold. The tensor-level code (both sides) is in
+embrl/learner/weight_sync.py; the engine side of each transport in embrl/rollout/receiver.py and vllm_worker.py.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Dict, List, Optional, Tuple
+
+import ray
+
+from embrl.learner.weight_sync import check_synced, fingerprint, ipc_owner
+
+Held = Tuple[int, str]  # (version, fingerprint) an engine reports
+
+
+class WeightSync:
+    def __init__(self, cfg: Any, pool: Any, learner: Any):
+        self.cfg, self.pool, self.learner = cfg, pool, learner
+        self.path = cfg.rollout.sync_backend
+        self.version = 0  # what every engine holds
+        self._state = None  # object-store path: the weights of `version` (a replacement engine gets exactly these)
+        self._fp = ""
+        self._group_ready = False
+        self.check: Dict[str, float] = {}  # after an object-store sync: do ranks and engines agree (metrics)
+        pool.provision = self.provision
+
+    @property
+    def sleeps(self) -> bool:
+        """Colocated engines with sleep mode give their memory to the learner between generation and the update (not
+        in async mode, where they generate while the learner trains)."""
+        c = self.cfg
+        return c.rollout.enable_sleep and c.resources.colocate_all and not c.rft.async_rollout
+
+    def sleep(self) -> None:
+        if self.sleeps:
+            self.pool.call_all("sleep")
+
+    # ------------------------------------------------------------------ every engine, after an update
+    def sync(self, version: int) -> List[Held]:
+        self.version = version  # the learner's now: an engine replaced during the transfer gets exactly these weights
+        if self.sleeps:
+            self.pool.call_all("wake_up", ["weights"])  # weights back first: the update lands there
+        if self.path != "object_store":
+            self._state = None  # it was a replacement's copy of the previous version
+        if self.path == "nccl":
+            want, held = self._retried(self._broadcast, version)
+        elif self.path == "ipc":
+            want, held = self._retried(self._ipc, version)
+        else:
+            want, held = self._object_store(version)
+        if self.sleeps:
+            self.pool.call_all("wake_up", ["kv_cache"])
+        check_synced(held, version, want, self.path)
+        self.pool.unsynced.clear()
+        if self.path == "object_store":
+            self.check = self._weights_agree()
+        return held
+
+    def _retried(self, transfer, version: int) -> Tuple[str, List[Held]]:
+        """A collective transfer: an engine that dies during it is replaced and the whole transfer redone once (the
+        version is not yet in use, so nothing is trained or sampled twice)."""
+        for attempt in (1, 2):
+            self.pool.replace_dead()
+            try:
+                return transfer(version)
+            except (ray.exceptions.RayActorError, ray.exceptions.RayTaskError):
+                self._group_ready = False
+                if attempt == 2:
+                    raise
+        raise AssertionError("unreachable")
+
+    def _broadcast(self, version: int) -> Tuple[str, List[Held]]:
+        if not self._group_ready:
+            self._init_group()
+        rank0 = self.learner.ranks[0]
+        meta = ray.get(rank0.weight_meta.remote())
+        recv = [e.receive_broadcast.remote(meta, version) for e in self.pool.engines]
+        want = self.learner.collective("broadcast_weights")
+        return want, ray.get(recv)
+
+    def _init_group(self) -> None:
+        """Learner rank 0 + every engine worker (TP ranks included) in one group, rank 0 the learner, which binds the
+        rendezvous on its own node (the address and port come from there, not from the driver's host)."""
+        tp = self.cfg.rollout.tensor_parallel_size
+        engines = self.pool.engines
+        world = 1 + len(engines) * tp
+        addr, port = ray.get(self.learner.ranks[0].node_address.remote())
+        refs = [e.init_weight_group.remote(addr, port, 1 + i * tp, world) for i, e in enumerate(engines)]
+        refs.append(self.learner.ranks[0].init_weight_group.remote(addr, port, world))
+        ray.get(refs)
+        self._group_ready = True
+
+    def _ipc(self, version: int) -> Tuple[str, List[Held]]:
+        """Engine i opens the handles of the learner rank on its own GPU; the copies are released whatever happens."""
+        ranks = self.learner.ranks
+        try:
+            exports = ray.get([r.export_ipc.remote() for r in ranks])
+            held = ray.get([e.receive_ipc.remote(exports[ipc_owner(i, len(exports))]["handles"], version)
+                            for i, e in enumerate(self.pool.engines)])
+            return exports[0]["fingerprint"], held
+        finally:
+            ray.get([r.release_ipc.remote() for r in ranks])
+
+    def _object_store(self, version: int) -> Tuple[str, List[Held]]:
+        self._put_state()
+        refs = [e.update_weights.remote(self._state, version) for e in self.pool.engines]
+        held: List[Held] = []
+        for i, ref in enumerate(refs):
+            try:
+                held.append(ray.get(ref))
+            except ray.exceptions.RayActorError:  # died since the last round: its replacement gets the new weights
+                held.append(self.pool.replace(i))
+        return self._fp, held
+
+    def _put_state(self) -> None:
+        state = self.learner.collective("trainable_state")
+        self._state, self._fp = ray.put(state), fingerprint(state.items())
+
+    # ------------------------------------------------------------------ one engine, replaced
+    def provision(self, i: int) -> Optional[Held]:
+        """A replacement engine in slot i gets the weights of the version the others hold. Returns what it then
+        holds, or None when it sits out until the next sync (async mode on a broadcast/IPC path, where the learner
+        may already be past that version)."""
+        self._group_ready = False  # the dead engine's workers were in the broadcast group: every member joins a new one
+        if self.version == 0:
+            return (0, "")  # it loaded the initial weights itself
+        if self._state is None:
+            if self.cfg.rft.async_rollout:
+                self.pool.unsynced.add(i)
+                return None
+            self._put_state()  # sync mode: the learner is at self.version
+        held = ray.get(self.pool.engines[i].update_weights.remote(self._state, self.version))
+        check_synced([held], self.version, self._fp, "replacement")
+        return held
+
+    def _weights_agree(self) -> Dict[str, float]:
+        """After an object-store sync (CPU, or the GPU fallback): do all learner ranks hold the same weights, and
+        every engine the learner's? Checksums only; vLLM's fused parameter layout has other tensors, so its
+        engines are left out of the second."""
+        full = self.learner.call_all("checksum", False)
+        out = {"sync/learner_ranks_agree": float(len(set(full)) == 1)}
+        if self.cfg.rollout.backend != "vllm":
+            trainable = self.learner.collective("checksum", True)
+            engines = self.pool.call_all("weights_checksum")
+            out["sync/engines_match_learner"] = float(all(c in (trainable, full[0]) for c in engines))
+        return out
