@@ -370,8 +370,7 @@ class RFTDriver:
             add_counts(self.counters, self.drain_stream())
             self.stream.carry = []
         return {"steps": self.step, "policy_version": self.version, "counters": dict(self.counters), "budget_spent": self.budget_spent(),
-                "checkpoint": final or ckpt.latest_checkpoint(self.ckpt_root), "output_dir": self.out_dir,
-                "stopped": bool(self.stop_requested)}
+                "checkpoint": final or ckpt.latest_checkpoint(self.ckpt_root), "output_dir": self.out_dir, "stopped": bool(self.stop_requested)}
 
 
 def run_training(cfg: EmbrlConfig) -> Dict[str, Any]:

@@ -1,6 +1,6 @@
-# The CPU planner: a text Qwen2, 256 wide and 4 layers, from scratch. The README's "SFT, then RFT"
+# The CPU planner: a text Qwen2, 256 wide and 4 layers, from scratch. docs/experiments.md's "SFT, then RFT"
 # recipe (58 min on 2 cores) trains it; the 3-seed miniature-reproduction table, its reward ablations and the
-# filter-waste runs start RFT from that model with this preset (their commands are in the README). `make repro-mini`
+# filter-waste runs start RFT from that model with this preset (their commands are in docs/experiments.md). `make repro-mini`
 # is a smaller model from scratch (configs/repro_mini.yaml).
 # (Text, not VL: the symbolic tasks are solvable from the instruction; the VL path is the same code with kind=qwen2_5_vl.)
 model:

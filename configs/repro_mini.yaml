@@ -3,7 +3,7 @@
 # shipped train trajectories (the warm-up), then SFT on their full prompts (SFT); the other half's first 6
 # trajectories are the extra data for SFT->SFT (as SFT rows) and SFT->RFT (16 per-step prompts, 30 GRPO steps with
 # the accuracy filter). Each model is evaluated interactively (by default the shipped valid_seen subset; the README
-# shows EB-ALFRED's six subsets). The 256-wide planner of the README's longer recipe is configs/cpu_planner.yaml.
+# shows EB-ALFRED's six subsets). The 256-wide planner of docs/experiments.md's longer recipe is configs/cpu_planner.yaml.
 # (Text, not VL: the symbolic tasks are solvable from the instruction; the VL path is the same code with kind=qwen2_5_vl.)
 model:
   path: runs/repro_mini/unused

@@ -13,7 +13,7 @@ from embrl.plan import normalize_name
 
 ASSETS = os.path.join(os.path.dirname(__file__), "assets")
 
-# ALFRED verb -> RFT verb (DESIGN.md "The method", item 1); NoOp is not an action
+# ALFRED verb -> RFT verb (docs/DESIGN.md "The method", item 1); NoOp is not an action
 ALFRED_VERBS = {
     "GotoLocation": "goto",
     "PickupObject": "pickup",

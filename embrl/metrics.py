@@ -11,7 +11,7 @@ def mean(xs: List[float]) -> float:
     return float(sum(xs) / len(xs)) if xs else 0.0
 
 
-# the paper's release logged these tags (DESIGN.md "One RFT step", item 4)
+# the paper's release logged these tags (docs/DESIGN.md "One RFT step", item 4)
 PAPER_TAGS = ("train/reward", "train/accuracy_rewards", "train/accuracy_rewards_original", "train/format_rewards",
               "train/response_length", "train/total_length", "train/policy_loss", "train/kl", "train/actor_lr")
 

@@ -154,7 +154,7 @@ class LearnerConfig:
     lora_target_modules: List[str] = field(default_factory=lambda: ["q_proj", "k_proj", "v_proj", "o_proj", "gate_proj",
                                                                     "up_proj", "down_proj"])
     # adapters on the top N decoder layers only (null: all): the layers below then train nothing and need no backward
-    # pass, which halves a CPU step on SmolLM2 with the top 10 of 30 (README, SmolLM2 on 2 cores)
+    # pass, which halves a CPU step on SmolLM2 with the top 10 of 30 (docs/reference.md, SmolLM2)
     lora_layers: Optional[int] = None
 
 

@@ -38,6 +38,7 @@ def _value(rows, what):
 
 @pytest.mark.ray
 @pytest.mark.slow
+@pytest.mark.long
 def test_every_section_prints_finite_rows(tmp_path):
     res, by = _smoke(tmp_path, *SECTIONS)
     assert not res["skipped"]
@@ -76,6 +77,7 @@ def test_every_section_prints_finite_rows(tmp_path):
 
 @pytest.mark.ray
 @pytest.mark.slow
+@pytest.mark.long
 def test_trl_section(tmp_path):
     pytest.importorskip("trl", reason="trl not installed (the `bench` extra): the TRL side by side cannot run")
     res, by = _smoke(tmp_path, "trl")

@@ -1,5 +1,5 @@
 """The launch path a cluster user takes: a Ray head on 127.0.0.1, `embrl submit` of the dry-run configuration as
-a Ray job, SUCCEEDED, a checkpoint on disk; then the head is stopped."""
+a Ray job, SUCCEEDED, a checkpoint on disk; then that head (and no other cluster) is stopped."""
 
 import os
 import socket
@@ -10,6 +10,7 @@ import tempfile
 import pytest
 
 from tests.conftest import ROOT
+from tests.ray_head import stop_cluster
 
 pytestmark = [pytest.mark.ray, pytest.mark.slow]
 
@@ -24,9 +25,10 @@ def test_submit_dry_run_as_a_ray_job(tmp_path):
     bindir = os.path.dirname(os.path.abspath(sys.executable))  # a relative interpreter path would not resolve in the job
     env = dict(os.environ, RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0", PATH=f"{bindir}:{os.environ.get('PATH', '')}", RAY_USAGE_STATS_ENABLED="0")
     port, dash = _free_port(), _free_port()
+    temp = tempfile.mkdtemp(prefix="ray", dir="/tmp")
     start = subprocess.run([os.path.join(bindir, "ray"), "start", "--head", "--node-ip-address", "127.0.0.1", "--port", str(port),
                             "--dashboard-host", "127.0.0.1", "--dashboard-port", str(dash), "--num-cpus", "4", "--disable-usage-stats",
-                            "--temp-dir", tempfile.mkdtemp(prefix="ray", dir="/tmp")], env=env, capture_output=True, text=True, timeout=180)
+                            "--temp-dir", temp], env=env, capture_output=True, text=True, timeout=180)
     assert start.returncode == 0, start.stderr[-2000:]
     try:
         out = tmp_path / "run"
@@ -40,4 +42,4 @@ def test_submit_dry_run_as_a_ray_job(tmp_path):
         ck = out / "checkpoints" / "step_000001"
         assert (ck / "COMPLETE").exists() and (ck / "model" / "config.json").exists()
     finally:
-        subprocess.run([os.path.join(bindir, "ray"), "stop", "--force"], env=env, capture_output=True, timeout=120)
+        assert stop_cluster(temp, port) > 0  # this head only: `ray stop --force` would also stop the session's cluster

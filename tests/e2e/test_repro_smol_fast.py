@@ -17,7 +17,7 @@ from tests.conftest import ROOT
 from tests.e2e.conftest import HAVE_SMOLLM2, SMOLLM2_SKIP
 from tests.unit.test_env import _picked_right_after_finding_another_thing
 
-pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.skipif(not HAVE_SMOLLM2, reason=SMOLLM2_SKIP)]
+pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.long, pytest.mark.skipif(not HAVE_SMOLLM2, reason=SMOLLM2_SKIP)]
 
 
 def test_repro_smol_fast_variant(smol, tmp_path):

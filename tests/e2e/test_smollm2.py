@@ -10,7 +10,7 @@ import pytest
 
 from tests.e2e.conftest import HAVE_SMOLLM2, SMOLLM2_SKIP
 
-pytestmark = [pytest.mark.slow, pytest.mark.skipif(not HAVE_SMOLLM2, reason=SMOLLM2_SKIP)]
+pytestmark = [pytest.mark.slow, pytest.mark.long, pytest.mark.skipif(not HAVE_SMOLLM2, reason=SMOLLM2_SKIP)]
 
 
 def test_imported_model_has_the_gguf_models_logits(smol):
