@@ -60,7 +60,7 @@ def learner_cfg(dtype: str, backend: str = "torch", zero_stage: int = 0, bf16: b
 def build_vl_model(root: str) -> str:
     from embrl.models.tiny import build_tiny_model
 
-    return build_tiny_model("qwen2_5_vl", os.path.join(root, "tiny-vl"), tiny_size())
+    return build_tiny_model("qwen2_5_vl", os.path.join(root, "tiny-vl"), tiny_size(), replace=True)
 
 
 def observation(root: str) -> str:
@@ -199,6 +199,7 @@ def check_hf_engine_logprobs(ctx: Dict[str, Any]) -> str:
             logits = eng.model(input_ids=ids, attention_mask=torch.ones_like(ids), pixel_values=inputs["pixel_values"],
                                image_grid_thw=inputs["image_grid_thw"]).logits[0]
         logits = logits[len(s.prompt_ids) - 1: ids.shape[1] - 1].cpu()
+        logits[:, eng.banned] = float("-inf")  # the engine never samples the vision placeholders
         want = processed_logprobs(logits, torch.tensor(s.response_ids), T, P, -1)
         got = torch.tensor(s.engine_logprobs, dtype=torch.float64)
         assert torch.isfinite(want).all(), "a sampled token lies outside the nucleus the reference computes"

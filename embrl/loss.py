@@ -95,12 +95,19 @@ def tis_weights(old_logp: torch.Tensor, behaviour_logp: torch.Tensor, cap: float
     return torch.exp(old_logp - behaviour_logp).clamp(max=cap)
 
 
-def token_logprobs(logits: torch.Tensor, tokens: torch.Tensor, temperature: float = 1.0) -> torch.Tensor:
-    """log p(tokens) under logits [B, T, V]; divides by the sampling temperature like the engines do."""
+def token_logprobs(logits: torch.Tensor, tokens: torch.Tensor, temperature: float = 1.0,
+                   banned: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """log p(tokens) under logits [B, T, V]; divides by the sampling temperature like the engines do. `banned` ids
+    (the vision placeholders, which the engines never sample) are taken out of the distribution the way the engines
+    take them out: renormalised over the rest, by subtracting log(1 - p(banned)) instead of copying the logits."""
     if temperature and temperature != 1.0:
         logits = logits / temperature
     logp = torch.log_softmax(logits.float(), dim=-1)
-    return logp.gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
+    out = logp.gather(-1, tokens.unsqueeze(-1)).squeeze(-1)
+    if banned is not None and banned.numel():
+        p_banned = logp.index_select(-1, banned.to(logp.device)).exp().sum(-1).clamp(max=1 - 1e-6)
+        out = out - torch.log1p(-p_banned)
+    return out
 
 
 def entropy_from_logits(logits: torch.Tensor, mask: torch.Tensor, reduce: str = "mean") -> float:

@@ -24,8 +24,12 @@ def drop_right_padding_mask(batch: Dict[str, torch.Tensor]) -> Dict[str, torch.T
     return batch
 
 
-def collate(samples: Sequence[Sample], proc: Any, pad_id: int, keep_mask: bool = False) -> Dict[str, torch.Tensor]:
-    seqs = [list(s.prompt_ids) + list(s.response_ids) for s in samples]
+def collate(samples: Sequence[Sample], proc: Any, pad_id: int, keep_mask: bool = False, banned: Sequence[int] = ()) -> Dict[str, torch.Tensor]:
+    """`banned` (the vision placeholder ids): a response token among them is read as text, never as an image (the
+    model's forward would count it as one and find no features for it): it becomes pad_id and carries no loss."""
+    banned_set = set(banned)
+    seqs = [list(s.prompt_ids) + ([pad_id if t in banned_set else t for t in s.response_ids] if banned_set else list(s.response_ids))
+            for s in samples]
     T = max(len(x) for x in seqs)
     B = len(seqs)
     input_ids = torch.full((B, T), pad_id, dtype=torch.long)
@@ -41,6 +45,10 @@ def collate(samples: Sequence[Sample], proc: Any, pad_id: int, keep_mask: bool =
             if len(s.loss_mask) != r:
                 raise ValueError(f"sample {s.uid}#{s.index}: loss_mask has {len(s.loss_mask)} entries for {r} response tokens")
             mask[i, p - 1: p - 1 + r] = torch.tensor(s.loss_mask, dtype=torch.bool)
+        if banned_set:
+            for j, t in enumerate(s.response_ids):
+                if t in banned_set:
+                    mask[i, p - 1 + j] = False
     batch = {"input_ids": input_ids, "attention_mask": attention, "response_mask": mask}
     if not keep_mask:
         drop_right_padding_mask(batch)

@@ -22,7 +22,7 @@ from embrl.learner.freeze import apply_freezing
 from embrl.learner.prefix import forward_logits
 from embrl.learner.stats import add as add_stats
 from embrl.loss import entropy_from_logits, policy_loss, tis_weights, token_logprobs
-from embrl.models.processor import load_processor, tokenizer_of
+from embrl.models.processor import load_processor, tokenizer_of, vision_token_ids
 from embrl.models.tiny import load_model
 from embrl.samples import Sample, tensor_checksum
 
@@ -43,16 +43,20 @@ class LogProbModel:
             p.requires_grad_(False)
         self.proc = load_processor(model_path, model_cfg)
         self.pad_id = tokenizer_of(self.proc).pad_token_id
+        self.banned = vision_token_ids(self.proc)  # read as text, out of the distribution: the engines never sample them
         self.temperature = temperature if temperature > 0 else 1.0
         self.device = device
+
+    def _banned_t(self) -> Optional[torch.Tensor]:
+        return torch.tensor(self.banned, dtype=torch.long, device=self.device) if self.banned else None
 
     @torch.no_grad()
     def logprobs(self, samples: Sequence[Sample], micro_batch_size: int) -> List[List[float]]:
         out: List[List[float]] = []
         for mb in micro_batches(list(samples), micro_batch_size):
-            batch, start = collate(mb, self.proc, self.pad_id), response_start(mb)
+            batch, start = collate(mb, self.proc, self.pad_id, banned=self.banned), response_start(mb)
             logits = forward_logits(self.model, batch, self.device, start, self.share_prefix)
-            lp = token_logprobs(logits, batch["input_ids"][:, start + 1:].to(self.device), self.temperature)
+            lp = token_logprobs(logits, batch["input_ids"][:, start + 1:].to(self.device), self.temperature, self._banned_t())
             out += response_logps(lp.cpu(), batch, mb, start)
         return out
 
@@ -74,6 +78,7 @@ class PolicyLearner(LogProbModel):
             self._apply_lora(cfg)
         self.proc = load_processor(model_path, cfg.model)
         self.pad_id = tokenizer_of(self.proc).pad_token_id
+        self.banned = vision_token_ids(self.proc)
         self.temperature = cfg.rollout.temperature if cfg.rollout.temperature > 0 else 1.0
         self.device = device
         # gradient checkpointing turns the KV cache off in training, and the shared prefix lives in it
@@ -170,10 +175,10 @@ class PolicyLearner(LogProbModel):
             mbs = micro_batches(list(samples), micro_batch_size)
             for j in range(max(len(mbs), num_micro_global or 0)):
                 mb = mbs[min(j, len(mbs) - 1)]
-                batch, start = collate(mb, self.proc, self.pad_id), response_start(mb)
+                batch, start = collate(mb, self.proc, self.pad_id, banned=self.banned), response_start(mb)
                 logits = forward_logits(self._module(), batch, self.device, start, self.share_prefix)
                 if j < len(mbs):
-                    lp = token_logprobs(logits, batch["input_ids"][:, start + 1:].to(self.device), self.temperature)
+                    lp = token_logprobs(logits, batch["input_ids"][:, start + 1:].to(self.device), self.temperature, self._banned_t())
                     out += response_logps(lp.cpu(), batch, mb, start)
             return out
         finally:
@@ -216,10 +221,10 @@ class PolicyLearner(LogProbModel):
                 pad = weightless or j >= len(mbs)  # a repeat that only joins the collectives: its loss is multiplied by 0
                 mb_idx = mbs[j % len(mbs)]
                 mb = [samples[i] for i in mb_idx]
-                batch, start = collate(mb, self.proc, self.pad_id), response_start(mb)
+                batch, start = collate(mb, self.proc, self.pad_id, banned=self.banned), response_start(mb)
                 T = batch["input_ids"].shape[1]
                 logits = forward_logits(self._module(), batch, self.device, start, self.share_prefix)
-                logp = token_logprobs(logits, batch["input_ids"][:, start + 1:].to(self.device), self.temperature)
+                logp = token_logprobs(logits, batch["input_ids"][:, start + 1:].to(self.device), self.temperature, self._banned_t())
                 if own is None:
                     old = to_padded([old_logps[i] for i in mb_idx], mb, T, start).to(self.device)
                 else:

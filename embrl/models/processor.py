@@ -10,6 +10,16 @@ from typing import Any, List, Optional, Sequence
 
 IMAGE_PAD = "<|image_pad|>"
 PROCESSOR_DIR = "image_processor"
+# the tokens that mark where image features go: a sampled one would make the learner's processor count an image
+# that has no features ("Image features and image tokens do not match"), so engines never emit them
+VISION_TOKENS = ("<|vision_start|>", "<|vision_end|>", "<|vision_pad|>", "<|image_pad|>", "<|video_pad|>")
+
+
+def vision_token_ids(tok: Any) -> List[int]:
+    """The ids of VISION_TOKENS that `tok` (a transformers tokenizer, or a processor holding one) knows."""
+    tok = tokenizer_of(tok)
+    vocab = tok.get_vocab()
+    return sorted(vocab[t] for t in VISION_TOKENS if t in vocab)
 
 
 def save_image_processor(out_dir: str, min_pixels: int = 56 * 56, max_pixels: int = 112 * 112) -> None:

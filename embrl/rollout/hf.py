@@ -8,7 +8,7 @@ from typing import Any, Dict, List
 import torch
 
 from embrl.models.attention import use_cpu_gqa_sdpa
-from embrl.models.processor import VLProcessor, chat_text, load_processor, tokenizer_of
+from embrl.models.processor import VLProcessor, chat_text, load_processor, tokenizer_of, vision_token_ids
 from embrl.models.tiny import load_model
 from embrl.rollout.receiver import SleepState, WeightReceiver
 from embrl.rollout.sampler import sample_requests
@@ -48,6 +48,8 @@ class HFBackend(WeightReceiver, SleepState):
                                                         pad_token_id=gc.pad_token_id if gc.pad_token_id is not None else self.tok.pad_token_id)
         self.eos = [self.model.generation_config.eos_token_id] if isinstance(self.model.generation_config.eos_token_id, int) else list(self.model.generation_config.eos_token_id or [])
         self._guided = None
+        # never sampled: a vision placeholder in a response would be counted as an image by the learner's processor
+        self.banned = vision_token_ids(self.tok)
 
     def _processors(self, params: SamplingParams) -> Dict[str, Any]:
         if params.json_schema is None:
@@ -89,7 +91,7 @@ class HFBackend(WeightReceiver, SleepState):
                 **inputs, do_sample=sample, temperature=params.temperature if sample else None, top_p=params.top_p if sample else None,
                 top_k=(params.top_k if params.top_k > 0 else 0) if sample else None, max_new_tokens=params.max_new_tokens,
                 num_return_sequences=n, return_dict_in_generate=True, output_scores=True,
-                pad_token_id=self.tok.pad_token_id, eos_token_id=self.eos, **self._processors(params),
+                pad_token_id=self.tok.pad_token_id, eos_token_id=self.eos, suppress_tokens=self.banned or None, **self._processors(params),
             )
             plen = inputs["input_ids"].shape[1]
             seqs = out.sequences[:, plen:]
@@ -122,7 +124,7 @@ class HFBackend(WeightReceiver, SleepState):
                    for r in requests]
         drawn = sample_requests(self.model, prompts, [r.n for r in requests], [sampling_seed(r) for r in requests], params.temperature,
                                 params.top_p, params.top_k, params.max_new_tokens, self.eos, self.tok.pad_token_id, self.share_prompt,
-                                self.device)
+                                self.device, banned=self.banned)
         return [Group(r.key, r.uid, [self._sample(r, r.start + i, p, d.ids, d.logprobs, d.finish, engine_id) for i, d in enumerate(ds)])
                 for r, p, ds in zip(requests, prompts, drawn)]
 
@@ -141,7 +143,8 @@ class HFBackend(WeightReceiver, SleepState):
         # compile: every call has its own batch and length, and each would recompile
         out = self.model.generate(input_ids=ids.to(self.device), attention_mask=att.to(self.device), do_sample=False,
                                   max_new_tokens=params.max_new_tokens, pad_token_id=pad, eos_token_id=self.eos,
-                                  cache_implementation="static", disable_compile=True, **self._processors(params))
+                                  cache_implementation="static", disable_compile=True, suppress_tokens=self.banned or None,
+                                  **self._processors(params))
         groups = []
         for i, r in enumerate(requests):
             groups.append(Group(r.key, r.uid, [self._decode(r, enc[i].tolist(), out[i, L:], None, engine_id, r.start + j) for j in range(r.n)]))

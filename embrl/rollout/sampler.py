@@ -60,9 +60,10 @@ def _merge_left_padded(parts, rows: Sequence[int], device: str):
 @torch.no_grad()
 def sample_requests(model, prompts: Sequence[List[int]], ns: Sequence[int], seeds: Sequence[int], temperature: float, top_p: float,
                     top_k: int, max_new_tokens: int, eos: Sequence[int], pad_id: int, share_prompt: bool = True,
-                    device: str = "cpu") -> List[List[Drawn]]:
+                    device: str = "cpu", banned: Sequence[int] = ()) -> List[List[Drawn]]:
     """ns[i] samples of prompts[i] (token ids), each request drawing from torch.Generator(seeds[i]). With
-    share_prompt each prompt is prefilled once and its cache copied to its samples (a group shares its prompt)."""
+    share_prompt each prompt is prefilled once and its cache copied to its samples (a group shares its prompt).
+    `banned` ids get no mass (the vision placeholders: embrl.models.processor.VISION_TOKENS)."""
     P = len(prompts)
     share = share_prompt and min(len(p) for p in prompts) > 1
     # each prompt is prefilled alone: no padding, so the prefill keeps the causal kernel (a padded batch needs an
@@ -97,6 +98,7 @@ def sample_requests(model, prompts: Sequence[List[int]], ns: Sequence[int], seed
     logps = torch.zeros((B, max_new_tokens), dtype=torch.float32, device=device)
     done_at, finish = [max_new_tokens] * B, ["length"] * B
     eos_t = torch.tensor(list(eos) or [-1], device=device)
+    banned_t = torch.tensor(list(banned), dtype=torch.long, device=device)
     for t in range(max_new_tokens):
         if logits is None:
             logits = model(input_ids=cur, attention_mask=mask if padded else None, position_ids=lengths[active].unsqueeze(-1),
@@ -104,7 +106,10 @@ def sample_requests(model, prompts: Sequence[List[int]], ns: Sequence[int], seed
             lengths[active] += 1
         # every request draws n uniforms per step whatever has finished: its stream depends on it alone
         u = torch.cat([torch.rand(n, generator=g) for n, g in zip(ns, gens)]).to(device)[active]
-        lp = processed_log_softmax(logits.float(), temperature, top_p, top_k)
+        logits = logits.float()
+        if len(banned_t):
+            logits[:, banned_t] = float("-inf")
+        lp = processed_log_softmax(logits, temperature, top_p, top_k)
         tok = _draw(lp, u)
         tokens[active, t] = tok
         logps[active, t] = lp.gather(-1, tok.unsqueeze(-1)).squeeze(-1)

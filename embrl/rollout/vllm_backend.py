@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 from typing import Any, Dict, List
 
-from embrl.models.processor import chat_text
+from embrl.models.processor import VISION_TOKENS, chat_text
 from embrl.models.tiny import model_kind
 from embrl.rollout.receiver import SleepState
 from embrl.samples import Group, PromptRequest, Sample, SamplingParams, sampling_seed
@@ -54,6 +54,11 @@ class VLLMBackend(SleepState):
             kwargs["enforce_eager"] = True
         self.llm = vllm.LLM(**kwargs)
         self.tok = self.llm.get_tokenizer()
+        # never sampled (as in the hf engine): a vision placeholder in a response would be counted as an image by
+        # the learner's processor. Bad words act on the logits before the processed log-probs are taken; a
+        # logit_bias would not do (vLLM clamps it to +-100)
+        vocab = self.tok.get_vocab()
+        self.bad_words = [t for t in VISION_TOKENS if t in vocab] or None
         with open(f"{model_path}/config.json") as f:
             conf = json.load(f)
         self.vl = model_kind(model_path) != "qwen2"
@@ -94,7 +99,7 @@ class VLLMBackend(SleepState):
             guided = StructuredOutputsParams(grammar=schema_grammar(params.json_schema))  # the hf engine's grammar, exactly
         sps = [vllm.SamplingParams(n=r.n, temperature=params.temperature, top_p=params.top_p, top_k=params.top_k,
                                    max_tokens=params.max_new_tokens, logprobs=0, seed=sampling_seed(r) if seeded else None,
-                                   structured_outputs=guided) for r in requests]
+                                   structured_outputs=guided, bad_words=self.bad_words) for r in requests]
         outs = self.llm.generate(prompts, sampling_params=sps, use_tqdm=False)
         groups = []
         for req, out in zip(requests, outs):

@@ -109,16 +109,21 @@ def test_vllm_logprobs_are_the_sampling_distributions_like_the_hf_engines(setup)
     from safetensors.torch import load_file
     from transformers import AutoModelForCausalLM
 
+    from embrl.models.processor import vision_token_ids
     from tests.unit.test_engine_logprobs import processed_logprobs
 
     path, _, b = setup
     b.load_weights(load_file(os.path.join(path, "model.safetensors")), b.version)  # the checkpoint's weights (others updated them)
     (g,) = b.generate([_req("Put a clean mug in the coffee machine.", 4, seed=5)], SamplingParams(0.7, 0.9, -1, 16), 0)
     m = AutoModelForCausalLM.from_pretrained(path, dtype=torch.float32)
+    banned = vision_token_ids(b.tok)
+    assert banned and b.bad_words  # the tiny tokenizer has the vision placeholders: vLLM samples around them too
     for s in g.samples:
+        assert not set(banned) & set(s.response_ids)
         ids = torch.tensor([s.prompt_ids + s.response_ids])
         with torch.no_grad():
             logits = m(input_ids=ids).logits[0, len(s.prompt_ids) - 1: ids.shape[1] - 1]
+        logits[:, banned] = float("-inf")  # bad_words act before the processed log-probs are taken
         want = processed_logprobs(logits, torch.tensor(s.response_ids), 0.7, 0.9, -1)
         assert torch.tensor(s.engine_logprobs, dtype=torch.float64) == pytest.approx(want, abs=1e-3)
 

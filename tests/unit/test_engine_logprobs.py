@@ -47,8 +47,10 @@ def test_hf_engine_logprobs_are_the_sampling_distributions(penalised_model, temp
 
     eng = HFBackend(penalised_model, load_config(None, ["model.kind=qwen2"]).model)
     (g,) = eng.generate([_req()], SamplingParams(temperature, top_p, -1, 24), 0)
+    assert eng.banned  # the tiny tokenizer has the vision placeholders: the engine samples around them
     for s in g.samples:
         logits, toks = _logits(eng.model, s)
+        logits[:, eng.banned] = float("-inf")  # the distribution the engine draws from never holds them
         want = processed_logprobs(logits, toks, temperature, top_p, -1)
         assert torch.isfinite(want).all()  # every sampled token lies inside the nucleus it was drawn from
         assert torch.tensor(s.engine_logprobs, dtype=torch.float64) == pytest.approx(want, abs=2e-4)

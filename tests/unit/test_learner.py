@@ -123,12 +123,12 @@ def test_windowed_unmasked_logprobs_equal_the_full_masked_forward(text_model):
     assert response_start(samples) > 3  # the window really skips prompt positions
     lr = PolicyLearner(text_model, _cfg())
     got = lr.logprobs(samples, 8)
-    batch = collate(samples, lr.proc, lr.pad_id, keep_mask=True)
+    batch = collate(samples, lr.proc, lr.pad_id, keep_mask=True, banned=lr.banned)
     assert "attention_mask" in batch and "attention_mask" not in collate(samples, lr.proc, lr.pad_id)
     with torch.no_grad():
         lr.model.eval()
         logits = lr.model(input_ids=batch["input_ids"], attention_mask=batch["attention_mask"]).logits[:, :-1]
-        full = token_logprobs(logits, batch["input_ids"][:, 1:])
+        full = token_logprobs(logits, batch["input_ids"][:, 1:], banned=torch.tensor(lr.banned))  # as the learner reads them
     for i, (s, lp) in enumerate(zip(samples, got)):
         p = len(s.prompt_ids)
         assert lp == pytest.approx(full[i, p - 1: p - 1 + len(s.response_ids)].tolist(), abs=1e-5)
