@@ -12,6 +12,7 @@ import json
 import os
 import random
 import signal
+import tempfile
 import time
 from collections import Counter
 from typing import Any, Dict, List, Optional, Tuple
@@ -33,6 +34,7 @@ from embrl.experimental.prompt_history import PromptHistory
 from embrl.metrics import MetricsLogger
 from embrl.round_result import Fill, RoundResult, add_counts
 from embrl.run_inputs import prepare_inputs
+from embrl.safe_io import OutputLock, warn
 from embrl.samples import Group, PromptRequest
 from embrl.step_metrics import format_summary, step_metrics
 
@@ -85,7 +87,35 @@ class RFTDriver:
         self.stream: Optional[Stream] = None  # experimental.stream: the generation that outlives each fill
 
     # ------------------------------------------------------------------ actors
+    def claim_outputs(self) -> None:
+        """Before any actor starts: the output directory is this run's alone (a lock), it and the checkpoint
+        directory take files (a read-only or full one fails now, not after a step trained), and the checkpoint a
+        resume names is intact."""
+        self._lock = OutputLock(self.out_dir, "logging.output_dir").acquire()
+        try:
+            os.makedirs(self.ckpt_root, exist_ok=True)
+            with tempfile.TemporaryFile(dir=self.ckpt_root):
+                pass
+            self._resume = ckpt.resolve_resume(self.cfg.checkpoint.resume, self.ckpt_root, warn=warn)
+        except BaseException:
+            self.release_outputs()
+            raise
+
+    def release_outputs(self) -> None:
+        lock = getattr(self, "_lock", None)
+        if lock is not None:
+            lock.release()
+            self._lock = None
+
     def start(self) -> None:
+        self.claim_outputs()
+        try:
+            self._start_actors()
+        except BaseException:
+            self.release_outputs()
+            raise
+
+    def _start_actors(self) -> None:
         cfg = self.cfg
         self._owns_ray = init_ray(cfg)
         self.layout = plan_layout(cfg)
@@ -141,6 +171,7 @@ class RFTDriver:
                 pass
         if self._owns_ray and ray.is_initialized():
             ray.shutdown()
+        self.release_outputs()
 
     # ------------------------------------------------------------------ generation
     def generate_round(self, prompts: List[PromptRequest]) -> List[RoundResult]:
@@ -340,7 +371,7 @@ class RFTDriver:
 
         cfg = self.cfg
         os.makedirs(self.out_dir, exist_ok=True)
-        resume = ckpt.resolve_resume(cfg.checkpoint.resume, self.ckpt_root)
+        resume = self._resume if hasattr(self, "_resume") else ckpt.resolve_resume(cfg.checkpoint.resume, self.ckpt_root, warn=warn)
         if resume:
             self.restore(resume)
         logger = MetricsLogger(self.out_dir, cfg.logging.tensorboard, cfg.logging.jsonl, purge_step=self.step + 1 if resume else None)

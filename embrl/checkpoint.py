@@ -1,5 +1,8 @@
 """Checkpoint directories: written under a temporary name, fsynced, and renamed in when complete, so a crash
-mid-save never leaves a broken newest checkpoint; `resume=auto` takes the newest complete one."""
+mid-save never leaves a broken newest checkpoint; `resume=auto` takes the newest complete one. The COMPLETE marker
+records every file's size, so a checkpoint damaged after it was written (a truncated copy, a full disk during a
+sync) is recognised before anything loads it: `resume=auto` then falls back to the previous intact one, with a
+warning naming the damaged path."""
 
 from __future__ import annotations
 
@@ -7,7 +10,11 @@ import json
 import os
 import re
 import shutil
-from typing import Any, Dict, Optional
+import zipfile
+from typing import Any, Callable, Dict, Optional
+
+from embrl.errors import RunError
+from embrl.safe_io import fsync_path
 
 COMPLETE = "COMPLETE"
 _STEP_DIR = re.compile(r"^step_(\d+)$")
@@ -21,25 +28,18 @@ def tmp_dir(root: str, step: int) -> str:
     return path
 
 
-def _fsync_path(path: str) -> None:
-    fd = os.open(path, os.O_RDONLY)
-    try:
-        os.fsync(fd)
-    finally:
-        os.close(fd)
-
-
 def fsync_tree(path: str) -> None:
     """Every file and directory under `path` reaches the disk before the rename that makes it visible."""
     for d, _, files in os.walk(path):
         for name in files:
-            _fsync_path(os.path.join(d, name))
-        _fsync_path(d)
+            fsync_path(os.path.join(d, name))
+        fsync_path(d)
 
 
 def finalize(tmp: str, root: str, step: int, meta: Dict[str, Any]) -> str:
     """An existing checkpoint of the same step is moved aside, not deleted, until the new one is in place: a crash
     between the two renames leaves `.old_step_N`, which `list_complete` puts back."""
+    meta = dict(meta, files=_sizes(tmp))
     with open(os.path.join(tmp, COMPLETE), "w") as f:
         json.dump(meta, f)
     fsync_tree(tmp)
@@ -49,7 +49,7 @@ def finalize(tmp: str, root: str, step: int, meta: Dict[str, Any]) -> str:
     if os.path.exists(final):
         os.replace(final, old)
     os.replace(tmp, final)
-    _fsync_path(root)
+    fsync_path(root)
     shutil.rmtree(old, ignore_errors=True)
     return final
 
@@ -80,18 +80,68 @@ def list_complete(root: str):
     return sorted(out)
 
 
-def latest_checkpoint(root: str) -> Optional[str]:
+def _sizes(path: str) -> Dict[str, int]:
+    out = {}
+    for d, _, files in os.walk(path):
+        for name in files:
+            full = os.path.join(d, name)
+            out[os.path.relpath(full, path)] = os.path.getsize(full)
+    return out
+
+
+def damage(path: str) -> Optional[str]:
+    """Why the checkpoint at `path` cannot be loaded (a file missing, truncated or unreadable), or None. Cheap: sizes
+    against the marker's record, JSON parsed, torch files' zip directories read; no tensor is loaded."""
+    try:
+        with open(os.path.join(path, COMPLETE)) as f:
+            meta = json.load(f)
+        if not isinstance(meta, dict):
+            return f"{COMPLETE} is not a JSON object"
+        for rel, size in (meta.get("files") or {}).items():
+            full = os.path.join(path, rel)
+            if not os.path.isfile(full):
+                return f"{rel} is missing"
+            if os.path.getsize(full) != size:
+                return f"{rel} has {os.path.getsize(full)} bytes, {size} when it was written"
+        for d, _, files in os.walk(path):
+            for name in files:
+                full = os.path.join(d, name)
+                if name.endswith(".json"):
+                    with open(full) as f:
+                        json.load(f)
+                elif name.endswith(".pt") and not zipfile.is_zipfile(full):
+                    return f"{os.path.relpath(full, path)} is not a readable torch file"
+    except (OSError, ValueError) as e:  # json.JSONDecodeError and UnicodeDecodeError are ValueErrors
+        return f"{type(e).__name__}: {e}"
+    return None
+
+
+def latest_checkpoint(root: str, warn: Optional[Callable[[str], None]] = None) -> Optional[str]:
+    """The newest complete, undamaged checkpoint under `root`; each damaged newer one is passed over with a warning."""
     done = list_complete(root)
-    return done[-1][1] if done else None
+    for _, path in reversed(done):
+        why = damage(path)
+        if why is None:
+            return path
+        if warn:
+            warn(f"checkpoint {path} is damaged ({why}); trying the one before it")
+    if done:
+        raise RunError(f"every checkpoint under {root} is damaged ({len(done)} found); resume from none "
+                       f"(checkpoint.resume=null) into another output directory, or repair one")
+    return None
 
 
-def resolve_resume(resume: Optional[str], root: str, key: str = "checkpoint.resume") -> Optional[str]:
+def resolve_resume(resume: Optional[str], root: str, key: str = "checkpoint.resume",
+                   warn: Optional[Callable[[str], None]] = None) -> Optional[str]:
     if not resume:
         return None
     if resume == "auto":
-        return latest_checkpoint(root)
+        return latest_checkpoint(root, warn)
     if not os.path.isfile(os.path.join(resume, COMPLETE)):
         raise FileNotFoundError(f"'{key}' {resume} is not a complete embrl checkpoint (no {COMPLETE} marker)")
+    why = damage(resume)
+    if why:
+        raise RunError(f"'{key}' {resume} is damaged: {why}")
     return resume
 
 

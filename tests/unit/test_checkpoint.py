@@ -99,3 +99,58 @@ def test_broken_json_message_reads_once(tmp_path):
     assert list(read_trajectories(str(f), report)) == []
     assert report.errors[0] == f"{f}:1: broken JSON (Expecting ':' delimiter at column 14)"
     assert report.errors[1] == f"{f}:2: broken JSON (Unterminated string starting at column 15)"
+
+
+# ------------------------------------------------------------------ damaged checkpoints (resume=auto falls back)
+
+def _write_run(root, step):
+    tmp = ckpt.tmp_dir(str(root), step)
+    torch.save({"w": torch.arange(1000.0) * step}, os.path.join(tmp, "learner_rank0.pt"))
+    with open(os.path.join(tmp, "driver_state.json"), "w") as f:
+        json.dump({"step": step, "feeder": list(range(200))}, f)
+    return ckpt.finalize(tmp, str(root), step, {"step": step})
+
+
+def _truncate(path, keep=0.5):
+    data = open(path, "rb").read()
+    with open(path, "wb") as f:
+        f.write(data[: int(len(data) * keep)])
+
+
+@pytest.mark.parametrize("victim", ["learner_rank0.pt", "driver_state.json"])
+def test_resume_auto_passes_over_a_truncated_newest_checkpoint_naming_it(tmp_path, victim):
+    good = _write_run(tmp_path, 2)
+    bad = _write_run(tmp_path, 4)
+    _truncate(os.path.join(bad, victim))
+    warnings = []
+    assert ckpt.resolve_resume("auto", str(tmp_path), warn=warnings.append) == good
+    assert len(warnings) == 1 and bad in warnings[0] and victim in warnings[0]
+    assert torch.load(os.path.join(good, "learner_rank0.pt"), weights_only=True)["w"][1] == 2.0
+
+
+def test_a_checkpoint_without_sizes_is_still_checked_by_reading_it(tmp_path):
+    good = _write_run(tmp_path, 1)
+    bad = _write_run(tmp_path, 2)
+    with open(os.path.join(bad, ckpt.COMPLETE), "w") as f:  # a marker of an older embrl: no file sizes
+        json.dump({"step": 2}, f)
+    _truncate(os.path.join(bad, "learner_rank0.pt"))
+    assert "learner_rank0.pt is not a readable torch file" in ckpt.damage(bad)
+    assert ckpt.latest_checkpoint(str(tmp_path)) == good
+    with open(os.path.join(good, ckpt.COMPLETE), "w") as f:
+        json.dump({"step": 1}, f)
+    with open(os.path.join(good, "driver_state.json"), "w") as f:
+        f.write('{"step": 1, "feed')
+    assert "JSONDecodeError" in ckpt.damage(good)
+
+
+def test_every_checkpoint_damaged_or_a_named_damaged_one_stops_the_run(tmp_path):
+    from embrl.errors import RunError
+
+    a, b = _write_run(tmp_path, 1), _write_run(tmp_path, 2)
+    os.remove(os.path.join(b, "driver_state.json"))
+    with pytest.raises(RunError, match=r"'checkpoint.resume' .*step_000002 is damaged: driver_state.json is missing"):
+        ckpt.resolve_resume(b, str(tmp_path))
+    _truncate(os.path.join(a, "learner_rank0.pt"), 0.9)
+    with pytest.raises(RunError, match=rf"every checkpoint under {tmp_path} is damaged \(2 found\)"):
+        ckpt.resolve_resume("auto", str(tmp_path))
+    assert ckpt.resolve_resume("auto", str(tmp_path / "none")) is None  # no checkpoint at all: a fresh start
