@@ -43,21 +43,25 @@ SEED = Range(0, 2**32 - 1)  # numpy and torch seeds
 LR = Range(0, 1)
 SECONDS = Range(0, lo_open=True)
 PROB = Range(0, 1)
+# token lengths: a model's context (embrl/models/context.py checks that) is far below this; 10**20 must not reach an
+# allocator
+TOKENS = Range(1, 2**20)
+TINY = {"vocab_size": 262_144, "hidden_size": 8192, "num_hidden_layers": 128, "num_attention_heads": 128, "num_key_value_heads": 128,
+        "intermediate_size": 65_536, "max_position_embeddings": 2**20, "vision_depth": 64, "vision_hidden_size": 8192,
+        "vision_num_heads": 128, "vision_intermediate_size": 65_536, "tokenizer_corpus_trajectories": 1_000_000}
 
 # every numeric key of the schema; tests/unit/test_config_ranges.py checks that none is missing. A key typed Optional may
 # also be null.
 RANGES: Dict[str, Range] = {
     "model.image_min_pixels": POS, "model.image_max_pixels": POS,
-    **{f"model.tiny.{k}": POS for k in ("vocab_size", "hidden_size", "num_hidden_layers", "num_attention_heads",
-                                        "num_key_value_heads", "intermediate_size", "max_position_embeddings", "vision_depth",
-                                        "vision_hidden_size", "vision_num_heads", "vision_intermediate_size",
-                                        "tokenizer_corpus_trajectories")},
+    **{f"model.tiny.{k}": Range(1, hi) for k, hi in TINY.items() if k != "tokenizer_corpus_trajectories"},
+    "model.tiny.tokenizer_corpus_trajectories": Range(0, TINY["tokenizer_corpus_trajectories"]),  # 0: the action vocabularies alone
     "model.tiny.seed": SEED,
-    "data.prompt_max_len": POS, "data.max_samples": POS, "data.seed": SEED, "data.sft_replan_rows": NONNEG, "data.sft_step_rows": NONNEG,
+    "data.prompt_max_len": TOKENS, "data.max_samples": POS, "data.seed": SEED, "data.sft_replan_rows": NONNEG, "data.sft_step_rows": NONNEG,
     "rollout.num_engines": POS, "rollout.tensor_parallel_size": POS, "rollout.gpu_memory_utilization": Range(0, 1, lo_open=True),
     "rollout.n_samples_per_prompt": POS, "rollout.micro_rollout_batch_size": POS,
     "rollout.temperature": NONNEG, "rollout.top_p": Range(0, 1, lo_open=True), "rollout.top_k": Range(-1),
-    "rollout.generate_max_len": POS, "rollout.max_model_len": POS, "rollout.seed": SEED, "rollout.start_timeout_s": SECONDS,
+    "rollout.generate_max_len": TOKENS, "rollout.max_model_len": TOKENS, "rollout.seed": SEED, "rollout.start_timeout_s": SECONDS,
     "rollout.mock.accuracy": PROB, "rollout.mock.per_prompt_spread": PROB, "rollout.mock.format_error_rate": PROB,
     "rollout.mock.learn_rate": NONNEG, "rollout.mock.latency_base_s": NONNEG, "rollout.mock.latency_per_token_s": NONNEG,
     "rollout.mock.straggler_prob": PROB, "rollout.mock.straggler_factor": Range(1),
@@ -66,7 +70,7 @@ RANGES: Dict[str, Range] = {
     "learner.weight_decay": NONNEG, "learner.max_norm": Range(0, lo_open=True), "learner.seed": SEED,
     "learner.lora_rank": NONNEG, "learner.lora_alpha": Range(0, lo_open=True), "learner.lora_dropout": RATIO, "learner.lora_layers": POS,
     "reference.num_nodes": POS, "reference.num_gpus_per_node": POS,
-    "resources.num_cpus": POS, "resources.actor_num_cpus": Range(0, lo_open=True), "resources.actor_threads": POS, "resources.placement_timeout_s": SECONDS,
+    "resources.num_cpus": Range(1, 4096), "resources.actor_num_cpus": Range(0, lo_open=True), "resources.actor_threads": POS, "resources.placement_timeout_s": SECONDS,
     "rft.rollout_batch_size": POS, "rft.train_batch_size": POS, "rft.micro_train_batch_size": POS, "rft.max_epochs": POS,
     "rft.num_episodes": POS, "rft.max_steps": POS, "rft.max_generated_tokens": POS, "rft.eps_clip_low": RATIO, "rft.eps_clip_high": NONNEG,
     "rft.init_kl_coef": NONNEG, "rft.max_generation_rounds": POS, "rft.max_staleness": NONNEG,
@@ -79,16 +83,18 @@ RANGES: Dict[str, Range] = {
     "experimental.partial_min_pass": FRACTION, "experimental.history_decay": FRACTION,
     "logging.log_every": POS,
     "checkpoint.save_steps": POS, "checkpoint.max_keep": NONNEG,
-    "sft.cutoff_len": POS, "sft.max_samples": POS, "sft.num_train_epochs": NONNEG, "sft.learning_rate": LR,
+    "sft.cutoff_len": TOKENS, "sft.max_samples": POS, "sft.num_train_epochs": NONNEG, "sft.learning_rate": LR,
     "sft.warmup_ratio": RATIO, "sft.per_device_batch_size": POS, "sft.grad_accum_steps": POS, "sft.zero_stage": Range(0, 3),
     "sft.image_max_pixels": POS, "sft.eval_fraction": RATIO, "sft.seed": SEED, "sft.save_steps": POS, "sft.max_keep": NONNEG,
-    "eval.max_episodes": POS, "eval.max_env_steps": POS, "eval.max_invalid_actions": NONNEG, "eval.max_new_tokens": POS,
+    "eval.max_episodes": POS, "eval.max_env_steps": POS, "eval.max_invalid_actions": NONNEG, "eval.max_new_tokens": TOKENS,
     "eval.temperature": NONNEG, "eval.seed": SEED, "eval.habitat_seed": SEED, "eval.n_shot": NONNEG, "eval.batch_size": POS, "data.n_shot": NONNEG,
 }
 
 CHOICES: Dict[str, Tuple[str, ...]] = {
     "model.kind": ("qwen2", "qwen2_5_vl"),
     "model.dtype": ("float32", "bfloat16"),
+    # transformers resolves any other name through the hub's kernel loader, which this project never reaches for
+    "model.attn_implementation": ("eager", "sdpa", "flash_attention_2"),
     "data.annotation": ("first", "all", "seeded"),
     "data.action_space": ("rft225", "eb_alfred"),
     "data.prompt_template": ("rft", "eb_alfred", "eb_habitat"),

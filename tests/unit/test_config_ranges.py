@@ -32,6 +32,10 @@ BAD = [
     ("data.seed", "-1"), ("rollout.seed", "-5"), ("repro.seeds", "[0,-1]"), ("model.image_min_pixels", "0"),
     ("model.image_min_pixels", "99999999"), ("model.tiny.hidden_size", "0"), ("resources.placement_timeout_s", "0"),
     ("resources.actor_num_cpus", "0"), ("checkpoint.max_keep", "-1"), ("sft.zero_stage", "4"), ("learner.zero_stage", "-1"),
+    # lengths and sizes that would reach an allocator before any check of the model's context
+    ("rollout.generate_max_len", "100000000000000000000"), ("data.prompt_max_len", "2000000"), ("sft.cutoff_len", "1e12"),
+    ("eval.max_new_tokens", "99999999"), ("rollout.max_model_len", "4194304"), ("resources.num_cpus", "1000000000"),
+    ("model.tiny.hidden_size", "1000000"), ("model.tiny.vocab_size", "100000000"), ("model.tiny.num_hidden_layers", "100000"),
 ]
 
 
@@ -81,4 +85,32 @@ def test_train_with_a_bad_value_stops_before_anything_starts(tmp_path):
                         f"model.path={tmp_path}/m", f"logging.output_dir={tmp_path}/run", "learner.learning_rate=nan"],
                        cwd=ROOT, env=env, capture_output=True, text=True, timeout=120)
     assert p.returncode == 2 and "learner.learning_rate" in p.stderr and "Traceback" not in p.stderr
+    assert not os.path.exists(tmp_path / "m") and not os.path.exists(tmp_path / "run")
+
+
+def test_attn_implementation_is_one_of_the_three_kernels_embrl_loads():
+    with pytest.raises(ConfigError, match="'model.attn_implementation'.*eager.*sdpa.*flash_attention_2"):
+        load_config(None, ["model.attn_implementation=kernels-community/flash-attn"])
+    assert load_config(None, ["model.attn_implementation=eager"]).model.attn_implementation == "eager"
+
+
+def test_prompt_and_response_must_fit_the_models_context(tmp_path):
+    import json
+
+    from embrl.models.context import check_inputs
+
+    (tmp_path / "config.json").write_text(json.dumps({"text_config": {"max_position_embeddings": 4096}}))
+    ok = load_config(None, [f"model.path={tmp_path}", "data.prompt_max_len=3000", "rollout.generate_max_len=1096"])
+    check_inputs(ok)
+    with pytest.raises(ConfigError, match=r"'data.prompt_max_len' \(3000\) \+ 'rollout.generate_max_len' \(1097\) = 4097 .* \(4096 positions\)"):
+        check_inputs(load_config(None, [f"model.path={tmp_path}", "data.prompt_max_len=3000", "rollout.generate_max_len=1097"]))
+    with pytest.raises(ConfigError, match="'rollout.max_model_len' \\(8192\\) exceeds"):
+        check_inputs(load_config(None, [f"model.path={tmp_path}", "data.prompt_max_len=10", "rollout.generate_max_len=10",
+                                        "rollout.max_model_len=8192"]))
+
+
+def test_dry_run_past_the_tiny_models_context_exits_2_before_anything_starts(tmp_path, capsys):
+    rc = main(["dry-run", "rollout.generate_max_len=9000", f"logging.output_dir={tmp_path}/run", f"model.path={tmp_path}/m"])
+    err = capsys.readouterr().err
+    assert rc == 2 and "exceed the context of the model" in err and "8192 positions" in err
     assert not os.path.exists(tmp_path / "m") and not os.path.exists(tmp_path / "run")
