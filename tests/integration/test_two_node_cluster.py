@@ -19,7 +19,7 @@ import pytest
 from embrl import checkpoint as ckpt
 from tests.conftest import ROOT
 
-pytestmark = [pytest.mark.ray, pytest.mark.slow]
+pytestmark = [pytest.mark.ray, pytest.mark.slow, pytest.mark.long]  # 3 min: `make test-long` (and CI) runs it
 
 HEAD_IP, WORKER_IP, PREFIX = "10.213.0.1", "10.213.0.2", 24
 DASH = "http://127.0.0.1:8265"  # the head's job API, on loopback inside the head's namespace

@@ -1,8 +1,9 @@
 """`embrl submit` right after `ray start`: the head's job agent may not be up yet; the submission waits for it
-(bounded), and any other error is raised at once."""
+(bounded), and any other error is raised at once, as a RunError."""
 
 import pytest
 
+from embrl.errors import RunError
 from launch import submit as sub
 
 
@@ -28,6 +29,8 @@ def _run(monkeypatch, errors, wait_s=60):
     monkeypatch.setattr(ray.job_submission, "JobSubmissionClient", fake)
     monkeypatch.setattr(sub.time, "sleep", lambda s: None)
     monkeypatch.setattr(sub, "AGENT_WAIT_S", wait_s)
+    monkeypatch.setattr("actors.cluster.unreachable", lambda host, port, timeout_s: None)  # no dashboard to probe
+    monkeypatch.chdir(sub.ROOT)  # the config is named as from the project dir
     return fake, sub.submit("http://127.0.0.1:8265", "configs/test_cpu.yaml", [], wait=False)
 
 
@@ -38,7 +41,7 @@ def test_waits_for_the_job_agent_of_a_just_started_head(monkeypatch):
 
 
 def test_other_errors_and_a_missing_agent_past_the_bound_are_raised(monkeypatch):
-    with pytest.raises(RuntimeError, match="status code 400"):
+    with pytest.raises(RunError, match="status code 400"):
         _run(monkeypatch, [RuntimeError("Request failed with status code 400: bad runtime_env")])
-    with pytest.raises(RuntimeError, match="No available agent"):
+    with pytest.raises(RunError, match="No available agent"):
         _run(monkeypatch, [RuntimeError("No available agent to submit job")] * 3, wait_s=-1)
