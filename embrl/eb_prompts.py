@@ -3,12 +3,12 @@ own system prompt and in-context examples, which the user gives as files (embrl 
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import dataclass
 from typing import List, Optional, Sequence
 
 from embrl.errors import ConfigError
+from embrl.safe_io import read_json
 
 SYSTEM_PROMPT = "eb_alfred_system_prompt.txt"
 EXAMPLES = "eb_alfred_examples.json"
@@ -54,11 +54,7 @@ def load_prompt_files(folder: str, key: str = "eval.prompt_dir") -> PromptFiles:
         raise ConfigError(f"{need(SYSTEM_PROMPT)}: expected three '{{}}' slots (max id, actions, examples), found {system.count('{}')}")
     lists = []
     for name in (EXAMPLES, LONG_HORIZON_EXAMPLES):
-        with open(need(name)) as f:
-            try:
-                data = json.load(f)
-            except ValueError as e:
-                raise ConfigError(f"{need(name)}: not JSON ({e})") from e
+        data = read_json(need(name), ConfigError)
         if not isinstance(data, list) or not all(isinstance(x, str) for x in data):
             raise ConfigError(f"{need(name)}: expected a JSON list of example strings")
         lists.append(data)

@@ -1,19 +1,35 @@
 """Reading ALFRED expert trajectories (original tree or compact JSON lines) and decomposing them
-per step into (instruction, history a_0..a_{n-1}, label a_n..a_k) in the 225-action RFT vocabulary."""
+per step into (instruction, history a_0..a_{n-1}, label a_n..a_k) in the 225-action RFT vocabulary.
+
+A row is read within limits, so that one hostile row cannot exhaust memory (the per-step decomposition holds a
+plan's steps squared): at most MAX_ROW_BYTES bytes (a JSON line, or one traj_data.json), MAX_PLAN_STEPS high-level
+steps, MAX_ANNOTATIONS annotations and MAX_OBJECT_COUNT instances of an object type. ALFRED's own largest are
+about 10 KB, 20 steps, 6 annotations and 7 instances. A row over a limit is reported and skipped like any bad row."""
 
 from __future__ import annotations
 
+import contextlib
 import glob
 import hashlib
 import json
 import os
+import re
+import tempfile
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Iterator, List, Optional, Tuple
 
 from embrl.actions import ALFRED_VERBS, ActionSpace
+from embrl.safe_io import printable, safe_join, warn
 
 INFER_FROM_HELD = ("CleanObject", "HeatObject", "CoolObject")
+TASK_TYPES = ("pick_and_place_simple", "pick_clean_then_place_in_recep", "pick_heat_then_place_in_recep",
+              "pick_cool_then_place_in_recep", "pick_and_place_with_movable_recep", "pick_two_obj_and_place",
+              "look_at_obj_in_light")
+MAX_ROW_BYTES = 8 * 1024 * 1024
+MAX_PLAN_STEPS = 1000
+MAX_ANNOTATIONS = 20
+MAX_OBJECT_COUNT = 100
 
 
 @dataclass
@@ -37,6 +53,7 @@ class Trajectory:
 @dataclass
 class ConversionReport:
     errors: List[str] = field(default_factory=list)  # unreadable rows/files, named by file and line
+    bad_rows: int = 0  # rows that could not be read at all (of the errors above)
     skipped: Counter = field(default_factory=Counter)  # reason -> trajectories skipped
     inferred: int = 0  # empty arguments filled in from the held object
     unmapped: Counter = field(default_factory=Counter)  # action names outside the action space
@@ -44,6 +61,14 @@ class ConversionReport:
 
 _TYPES = {"task_type": str, "task_dir": str, "trial": str, "task_id": str, "split": str, "high_pddl": list, "anns": list,
           "scene": dict, "pddl_params": dict, "plan": dict, "turk_annotations": dict, "images": list}
+
+
+def warn_errors(errors: List[str], listed_in: str, shown: int = 20) -> None:
+    """The first reported rows as warnings on stderr (stdout carries the command's JSON), escaped."""
+    for err in errors[:shown]:
+        warn(err)
+    if len(errors) > shown:
+        warn(f"{len(errors) - shown} more reported rows are listed in {listed_in}")
 
 
 def _check_types(rec: dict, where: str = "") -> None:
@@ -70,8 +95,11 @@ def _check_items(rec: dict) -> None:
     if objects is not None and (not isinstance(objects, dict) or not all(
             isinstance(v, int) and not isinstance(v, bool) for v in objects.values())):
         raise TypeError("field 'scene.objects' must map object types to counts")
-    if not isinstance(scene.get("object_toggles", []) or [], list):
-        raise TypeError("field 'scene.object_toggles' must be a list")
+    if objects and max(objects.values()) > MAX_OBJECT_COUNT:
+        raise ValueError(f"field 'scene.objects' asks for more than {MAX_OBJECT_COUNT} instances of a type")
+    toggles = scene.get("object_toggles", []) or []
+    if not isinstance(toggles, list) or not all(isinstance(t, dict) for t in toggles):
+        raise TypeError("field 'scene.object_toggles' must be a list of JSON objects")
     num = scene.get("scene_num")
     if num is not None and (not isinstance(num, int) or isinstance(num, bool)):
         raise TypeError("field 'scene.scene_num' must be an integer")
@@ -79,10 +107,53 @@ def _check_items(rec: dict) -> None:
         raise TypeError("field 'pddl_params' must map names to strings, numbers or booleans")
 
 
+def _check_anns(anns: list, key: str) -> None:
+    for i, a in enumerate(anns):
+        if not isinstance(a.get("task_desc", ""), str):
+            raise TypeError(f"field '{key}[{i}].task_desc' must be a string, got {_json_type(a['task_desc'])}")
+        descs = a.get("high_descs", [])
+        if not isinstance(descs, list) or not all(isinstance(d, str) for d in descs):
+            raise TypeError(f"field '{key}[{i}].high_descs' must be a list of strings")
+
+
+def _check_size(high: list, anns: list) -> None:
+    if len(high) > MAX_PLAN_STEPS:
+        raise ValueError(f"the plan has {len(high)} high-level steps, more than the {MAX_PLAN_STEPS} a row may hold")
+    if len(anns) > MAX_ANNOTATIONS:
+        raise ValueError(f"the row has {len(anns)} annotations, more than the {MAX_ANNOTATIONS} it may hold")
+
+
+def _check_task_type(task_type: str) -> None:
+    if task_type not in TASK_TYPES:
+        raise ValueError(f"unknown task type '{printable(task_type)}' (ALFRED's are {', '.join(TASK_TYPES)})")
+
+
+def _climbs_out(name: str) -> bool:
+    """safe_join's rule: an absolute path, a `..` part or a NUL would leave the root it is joined to."""
+    return os.path.isabs(name) or ".." in re.split(r"[\\/]", name) or "\x00" in name
+
+
+def _check_images(images: Optional[list], trial: str) -> None:
+    """The original tree's frames are read from <images_root>/<split>/<task_dir>/<trial>/raw_images/<image_name>:
+    a trial or image name that is absolute or holds `..` would read outside images_root."""
+    for i, im in enumerate(images or []):
+        if not isinstance(im, dict) or not isinstance(im.get("image_name"), str) or not isinstance(im.get("high_idx"), int) \
+                or isinstance(im.get("high_idx"), bool):
+            raise TypeError(f"field 'images[{i}]' must be a JSON object with a string 'image_name' and an integer 'high_idx'")
+        if not im["image_name"] or _climbs_out(im["image_name"]):
+            raise ValueError(f"field 'images[{i}].image_name' '{printable(im['image_name'])}' must be a file name under "
+                             "raw_images (not absolute, no '..')")
+    if images and _climbs_out(trial):
+        raise ValueError(f"field 'task_id' '{printable(trial)}' names the trial's directory: it must be a relative name "
+                         "(not absolute, no '..')")
+
+
 def _from_record(rec: dict, source: str) -> Trajectory:
     """Either the compact extract's row or an original traj_data.json."""
     _check_types(rec)
     _check_items(rec)
+    if "task_type" in rec:
+        _check_task_type(rec["task_type"])
     if "plan" in rec:  # original ALFRED layout
         _check_types(rec["plan"], "plan.")
         _check_types(rec.get("turk_annotations", {}), "turk_annotations.")
@@ -92,15 +163,21 @@ def _from_record(rec: dict, source: str) -> Trajectory:
         if not all(isinstance(a, dict) for a in rec.get("turk_annotations", {}).get("anns", [])):
             raise TypeError("field 'turk_annotations.anns' must be a list of JSON objects")
         anns = [{"task_desc": a.get("task_desc", ""), "high_descs": a.get("high_descs", [])} for a in rec.get("turk_annotations", {}).get("anns", [])]
+        _check_anns(anns, "turk_annotations.anns")
+        _check_size(high, anns)
         scene = rec.get("scene", {})
-        parts = os.path.normpath(source).split(os.sep)
+        parts = os.path.abspath(source).split(os.sep)  # absolute: a relative --src cannot make a part '..'
         task_dir = parts[-3] if len(parts) >= 3 else ""
-        return Trajectory(task_dir, rec.get("task_id", parts[-2] if len(parts) >= 2 else ""), rec["task_type"], rec.get("pddl_params", {}),
+        trial = rec.get("task_id", parts[-2] if len(parts) >= 2 else "")
+        _check_images(rec.get("images"), trial)
+        return Trajectory(task_dir, trial, rec["task_type"], rec.get("pddl_params", {}),
                           anns, high, {"floor_plan": scene.get("floor_plan"), "scene_num": scene.get("scene_num"), "objects": {}},
                           split=parts[-4] if len(parts) >= 4 else "", images=rec.get("images"), source=source)
     for key in ("task_type", "high_pddl", "anns"):
         if key not in rec:
             raise KeyError(key)
+    _check_anns(rec["anns"], "anns")
+    _check_size(rec["high_pddl"], rec["anns"])
     return Trajectory(rec.get("task_dir", ""), rec.get("trial", rec.get("task_id", "")), rec["task_type"], rec.get("pddl_params", {}),
                       rec["anns"], rec["high_pddl"], rec.get("scene", {}), split=rec.get("split", ""), source=source)
 
@@ -116,25 +193,50 @@ def read_trajectories(src: str, report: Optional[ConversionReport] = None) -> It
         for p in paths:
             try:
                 with open(p, "rb") as f:
-                    traj = _from_record(_parse_object(f.read().decode("utf-8")), p)
+                    raw = f.read(MAX_ROW_BYTES + 1)
+                if len(raw) > MAX_ROW_BYTES:
+                    raise ValueError(f"the file is longer than {MAX_ROW_BYTES} bytes")
+                traj = _from_record(_parse_object(raw.decode("utf-8")), p)
             except (ValueError, KeyError, TypeError, RecursionError) as e:
                 report.errors.append(f"{p}: {_describe(e)}")
+                report.bad_rows += 1
                 continue
             yield traj
         return
     if not os.path.isfile(src):
         raise FileNotFoundError(f"ALFRED source not found: {src}")
     with open(src, "rb") as f:  # bytes: one line that is not UTF-8 is reported, not fatal
-        for lineno, raw in enumerate(f, 1):
-            if not raw.strip():
+        for lineno, raw in _bounded_lines(f, MAX_ROW_BYTES):
+            if raw is not None and not raw.strip():
                 continue
             where = f"{src}:{lineno}"
             try:
+                if raw is None:
+                    raise ValueError(f"the line is longer than {MAX_ROW_BYTES} bytes")
                 traj = _from_record(_parse_object(raw.decode("utf-8")), where)
             except (ValueError, KeyError, TypeError, RecursionError) as e:
                 report.errors.append(f"{where}: {_describe(e)}")
+                report.bad_rows += 1
                 continue
             yield traj
+
+
+def _bounded_lines(f, limit: int) -> Iterator[Tuple[int, Optional[bytes]]]:
+    """(line number, line) for each line of a binary file; None for a line over `limit` bytes, which is read past in
+    chunks and never held whole."""
+    lineno = 0
+    while True:
+        raw = f.readline(limit + 1)
+        if not raw:
+            return
+        lineno += 1
+        if len(raw) > limit and not raw.endswith(b"\n"):
+            rest = raw
+            while rest and not rest.endswith(b"\n"):
+                rest = f.readline(1 << 20)
+            yield lineno, None
+        else:
+            yield lineno, raw
 
 
 def _parse_object(text: str) -> dict:
@@ -186,7 +288,7 @@ def rft_actions(traj: Trajectory, report: Optional[ConversionReport] = None) -> 
         if verb == "NoOp":
             break
         if verb not in ALFRED_VERBS:
-            raise TrajectoryError("unknown_verb", f"{traj.source}: high_pddl[{i}] has unknown verb '{verb}'")
+            raise TrajectoryError("unknown_verb", f"{traj.source}: high_pddl[{i}] has unknown verb '{printable(verb)}'")
         obj = (args[0] if args else "").strip().lower()
         if not obj and verb in INFER_FROM_HELD and held:
             obj = held
@@ -232,6 +334,25 @@ def step_image(traj: Trajectory, step: int, images_root: Optional[str]) -> Optio
         return None
     for im in traj.images:
         if im.get("high_idx") == step:
-            path = os.path.join(images_root, traj.split, traj.task_dir, traj.trial, "raw_images", im["image_name"].replace(".png", ".jpg"))
-            return path if os.path.exists(path) else os.path.join(images_root, traj.split, traj.task_dir, traj.trial, "raw_images", im["image_name"])
+            # read_trajectories refused rows whose names climb out; safe_join checks again, the split and task dir too
+            parts = [p for p in (traj.split, traj.task_dir, traj.trial) if p] + ["raw_images"]
+            frames = safe_join(images_root, *parts, what=f"{traj.source}: frame directory")
+            name = im["image_name"]
+            path = safe_join(frames, name.replace(".png", ".jpg"), what=f"{traj.source}: field 'images[].image_name'")
+            return path if os.path.exists(path) else safe_join(frames, name, what=f"{traj.source}: field 'images[].image_name'")
     return None
+
+
+def save_image(image, path: str) -> None:
+    """A rendered observation, written to a new file beside `path` and renamed onto it: never through a link planted
+    at `path`, never left half-written. Not fsynced one by one (that doubled a build's time): the builders write
+    into a staged directory that replaces their output whole, and an image is never reused because it exists."""
+    fd, tmp = tempfile.mkstemp(prefix=".image.", suffix=".tmp", dir=os.path.dirname(os.path.abspath(path)))
+    try:
+        with os.fdopen(fd, "wb") as f:
+            image.save(f, format="PNG")
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            os.unlink(tmp)
+        raise

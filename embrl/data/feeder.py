@@ -6,13 +6,21 @@ from __future__ import annotations
 import random
 from typing import Any, Dict, List
 
+from embrl.errors import InputError
 from embrl.samples import PromptRequest, request_seed
+
+ROW_FIELDS = ("id", "message", "label")
 
 
 class PromptFeeder:
     def __init__(self, rows: List[Dict[str, Any]], batch_size: int, episodes: int, n_samples: int, seed: int, rollout_seed: int, shuffle: bool = True):
         if not rows:
-            raise ValueError("the RFT dataset is empty")
+            raise InputError("the RFT dataset is empty (rebuild it with `embrl data alfred`)")
+        for i, row in enumerate(rows):  # a dataset built elsewhere: named here, not as a KeyError mid-run
+            missing = [k for k in ROW_FIELDS if not isinstance(row, dict) or k not in row]
+            if missing:
+                raise InputError(f"RFT dataset row {i} has no field {', '.join(repr(k) for k in missing)} "
+                                 "(rebuild it with `embrl data alfred`)")
         self.rows, self.batch_size, self.episodes = rows, batch_size, episodes
         self.n, self.seed, self.rollout_seed, self.shuffle = n_samples, seed, rollout_seed, shuffle
         self.episode, self.pos = 0, 0

@@ -18,13 +18,16 @@ from embrl.data.alfred import (
     count_unmapped,
     read_trajectories,
     rft_actions,
+    save_image,
     step_image,
+    warn_errors,
 )
 from embrl.eb_prompts import eb_prompt, training_prompt_files
 from embrl.errors import ConfigError, InputError
 from embrl.filenames import safe_filename
 from embrl.prompts import check_length, eval_prompt, prompt_action_ids, rft_prompt, user_message
 from embrl.reward import check_action_map
+from embrl.safe_io import atomic_write, staged_dir
 
 
 def _eb_alfred_steps(traj, protocol: str = "embrl_v0", expert_find: str = "receptacle"):
@@ -70,8 +73,11 @@ def check_inputs(cfg: Any) -> None:
 
 
 def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tokenizer_path: Optional[str] = None,
-                      image_dir: Optional[str] = None, progress: bool = True):
-    """Returns (rows, stats). Deterministic for the same input and config."""
+                      image_dir: Optional[str] = None, progress: bool = True, image_path_dir: Optional[str] = None):
+    """Returns (rows, stats). Deterministic for the same input and config. Rendered observations are written to
+    `image_dir` and recorded in the rows as under `image_path_dir` (default: image_dir; build_rft_dataset writes
+    into a staged directory that is renamed to where the rows point). Each is rendered afresh and named by the
+    trajectory's position in the input and the step, so two trajectories never share a file whatever their trials."""
     d = cfg.data
     space = get_action_space(d.action_space, cfg.reward.action_map if d.action_space == "rft225" else None)
     count_tokens = _token_counter(tokenizer_path)
@@ -92,6 +98,7 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
 
         renderer = render_trajectory
         os.makedirs(image_dir, exist_ok=True)
+        image_path_dir = image_path_dir or image_dir
     trajs = read_trajectories(src, report)
     for traj in tqdm(trajs, desc="trajectories", disable=not progress, unit="traj"):
         n_traj += 1
@@ -129,6 +136,7 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
             continue
         steps_per_traj.append(len(actions))
         task_types[traj.task_type] += 1
+        rendered: Dict[int, str] = {}  # step -> its image, written once for all the annotations
         for ann_idx, ann in anns:
             instruction = str(ann["task_desc"]).strip()
             for n in range(len(actions)):
@@ -150,9 +158,11 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
                 if image is not None:
                     image_source["frames"] += 1
                 elif n < len(views):
-                    image = os.path.join(image_dir, f"{safe_filename(traj.trial)}_{n}.png")
-                    if not os.path.exists(image):
-                        views[n].save(image)
+                    if n not in rendered:
+                        name = f"{n_traj:06d}_{safe_filename(traj.trial)}_{n}.png"
+                        save_image(views[n], os.path.join(image_dir, name))
+                        rendered[n] = os.path.join(image_path_dir, name)
+                    image = rendered[n]
                     image_source["rendered"] += 1
                 else:
                     image_source["none"] += 1
@@ -166,7 +176,11 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
                         only = prompt_action_ids(eb_env, d.prompt_actions) if eb_steps is not None else None
                         text = eval_prompt(d.prompt_template, instruction, eb_space or space, done, only_ids=only,
                                            list_order=d.action_list_order)
-                text, chk = check_length(text, count_tokens, d.prompt_max_len, d.overlong)
+                try:
+                    text, chk = check_length(text, count_tokens, d.prompt_max_len, d.overlong)
+                except ValueError as e:  # data.overlong=error: the row that is too long, not a traceback
+                    raise InputError(f"{traj.source}: step {n}: {e} and 'data.overlong'=error; raise data.prompt_max_len "
+                                     "or set data.overlong=drop or truncate") from None
                 if not chk.kept:
                     length["dropped"] += 1
                     continue
@@ -198,7 +212,7 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
         "trajectories_read": n_traj,
         "trajectories_converted": len(steps_per_traj),
         "trajectories_skipped": dict(report.skipped),
-        "bad_rows": len([e for e in report.errors if "missing field" in e or "broken JSON" in e or "not a JSON object" in e]),
+        "bad_rows": report.bad_rows,
         "samples": len(rows),
         "repeated_steps_skipped": repeated_steps,
         "steps_per_trajectory": _describe(steps_per_traj),
@@ -218,26 +232,28 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
 
 
 def build_rft_dataset(src: str, out: str, cfg: Any, images_root: Optional[str] = None, tokenizer_path: Optional[str] = None, progress: bool = True) -> Dict[str, Any]:
-    """Writes `out/` (datasets.save_to_disk), `out/train.parquet` and `out/stats.json`; returns the stats."""
+    """Writes `out/` (datasets.save_to_disk), `out/train.parquet` and `out/stats.json`; returns the stats.
+    The whole of `out` is built beside it and swapped in when complete: an error or an interrupt leaves the previous
+    dataset as it was, and nothing of the old one (a stale image, a link planted in it) is kept or written through."""
     from datasets import Dataset
 
-    os.makedirs(out, exist_ok=True)
-    rows, stats = build_rft_samples(src, cfg, images_root or cfg.data.images_root, tokenizer_path, image_dir=os.path.join(out, "images"), progress=progress)
-    if not rows:
-        dropped = stats["overlong"]["dropped"]
-        if dropped:  # e.g. SmolLM2's tokenizer makes the paper's RFT prompt ~3,060 tokens, over the default 3000
-            raise InputError(f"{src}: no sample could be built: all {dropped} prompts are longer than 'data.prompt_max_len'={stats['prompt_max_len']} "
-                             f"tokens of this model's tokenizer and 'data.overlong'=drop; raise data.prompt_max_len or set data.overlong=truncate")
-        first = "; ".join(stats["errors"][:3]) or "the file holds no trajectory"
-        raise InputError(f"{src}: no sample could be built from {stats['trajectories_read']} trajectories ({first})")
-    ds = Dataset.from_list(rows)
-    ds.save_to_disk(os.path.join(out, "hf"))
-    ds.to_parquet(os.path.join(out, "train.parquet"))
-    with open(os.path.join(out, "stats.json"), "w") as f:
-        json.dump(stats, f, indent=2)
-    for err in stats["errors"][:20]:
-        print(f"warning: {err}")
-    summary = {k: v for k, v in stats.items() if k != "errors"}
+    with staged_dir(out) as stage:
+        rows, stats = build_rft_samples(src, cfg, images_root or cfg.data.images_root, tokenizer_path, image_dir=os.path.join(stage, "images"),
+                                        progress=progress, image_path_dir=os.path.join(out, "images"))
+        if not rows:
+            dropped = stats["overlong"]["dropped"]
+            if dropped:  # e.g. SmolLM2's tokenizer makes the paper's RFT prompt ~3,060 tokens, over the default 3000
+                raise InputError(f"{src}: no sample could be built: all {dropped} prompts are longer than 'data.prompt_max_len'={stats['prompt_max_len']} "
+                                 f"tokens of this model's tokenizer and 'data.overlong'=drop; raise data.prompt_max_len or set data.overlong=truncate")
+            first = "; ".join(stats["errors"][:3]) or "the file holds no trajectory"
+            raise InputError(f"{src}: no sample could be built from {stats['trajectories_read']} trajectories ({first})")
+        ds = Dataset.from_list(rows)
+        ds.save_to_disk(os.path.join(stage, "hf"))
+        ds.to_parquet(os.path.join(stage, "train.parquet"))
+        atomic_write(os.path.join(stage, "stats.json"), json.dumps(stats, indent=2))
+        # before the swap, the last step: an interrupt after it finds the new output complete
+        warn_errors(stats["errors"], os.path.join(out, "stats.json"))
+        summary = {k: v for k, v in stats.items() if k != "errors"}
     return summary
 
 

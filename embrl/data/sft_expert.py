@@ -8,20 +8,20 @@ import copy
 import json
 import os
 import random
-import sys
 from collections import Counter
 from typing import Any, Dict, List, Optional
 
 from tqdm import tqdm
 
 from embrl.actions import ActionSpace
-from embrl.data.alfred import ConversionReport, read_trajectories
+from embrl.data.alfred import ConversionReport, read_trajectories, save_image, warn_errors
 from embrl.eb_prompts import eb_prompt, training_prompt_files
 from embrl.envs.episode import Episode, ExpertError, build_episode
 from embrl.envs.render import render_world
 from embrl.errors import InputError
 from embrl.filenames import safe_filename
 from embrl.prompts import eval_prompt, prompt_action_ids
+from embrl.safe_io import atomic_open, read_json, staged_dir
 
 
 def _sentence(text: str) -> str:
@@ -107,7 +107,9 @@ def replan_state(ep: Episode, k: int, rng: random.Random, attempts: int = 12):
 
 
 def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str]] = None, progress: bool = True):
-    """One row per trajectory (its first planning step) or, with data.annotation=all, one per annotation."""
+    """One row per trajectory (its first planning step) or, with data.annotation=all, one per annotation.
+    Images go to out_dir/images, each rendered afresh and named by the trajectory's position in the input (two
+    trajectories with one trial, or none, never share a file)."""
     os.makedirs(os.path.join(out_dir, "images"), exist_ok=True)
     rows, errors, counts = [], [], Counter()
     report = ConversionReport()  # unreadable rows, named by file and line
@@ -122,7 +124,9 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
         return eval_prompt("eb_alfred", ep.instruction, space, history, examples=examples or (), only_ids=only,
                            list_order=cfg.data.action_list_order)
 
-    for traj in tqdm(read_trajectories(src, report), desc="trajectories", disable=not progress, unit="traj"):
+    for t_idx, traj in enumerate(tqdm(read_trajectories(src, report), desc="trajectories", disable=not progress, unit="traj")):
+        stem = f"{t_idx:06d}_{safe_filename(traj.trial)}"
+        start_image = None  # the same scene for every annotation: rendered once
         rec = {"task_dir": traj.task_dir, "trial": traj.trial, "task_type": traj.task_type, "pddl_params": traj.pddl_params,
                "scene": traj.scene, "anns": traj.anns, "high_pddl": traj.high_pddl}
         anns = list(enumerate(traj.anns)) if cfg.data.annotation == "all" else list(enumerate(traj.anns))[:1]
@@ -142,10 +146,10 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
             space = env.action_space
             images = []
             if cfg.data.render_observations:  # text-only models take the rows without the image
-                image = os.path.join("images", f"{safe_filename(traj.trial)}_start.png")  # relative to the dataset, as LLaMA-Factory reads it
-                if not os.path.exists(os.path.join(out_dir, image)):
-                    render_world(env.world).save(os.path.join(out_dir, image))
-                images = [image]
+                if start_image is None:
+                    start_image = os.path.join("images", f"{stem}_start.png")  # relative to the dataset, as LLaMA-Factory reads it
+                    save_image(render_world(env.world), os.path.join(out_dir, start_image))
+                images = [start_image]
             only = prompt_action_ids(env, cfg.data.prompt_actions)
             prompt = prompt_for(ep, space, vision=bool(images), only=only)
             rows.append({
@@ -164,8 +168,8 @@ def build_sft_rows(src: str, out_dir: str, cfg: Any, examples: Optional[List[str
                 descs = descs[k:] if len(descs) == n_steps else descs  # aligned with the plan only when one per action
                 m_images = []
                 if images:  # the observation where the planning happens
-                    m_images = [os.path.join("images", f"{safe_filename(traj.trial)}_{ann_idx}_{kind}{k}.png")]
-                    render_world(menv.world).save(os.path.join(out_dir, m_images[0]))
+                    m_images = [os.path.join("images", f"{stem}_{ann_idx}_{kind}{k}.png")]
+                    save_image(render_world(menv.world), os.path.join(out_dir, m_images[0]))
                 prompt = prompt_for(ep, space, history, vision=bool(m_images), only=only)
                 rows.append({
                     "messages": [{"role": "user", "content": "<image>" * len(m_images) + prompt},
@@ -195,19 +199,26 @@ def check_inputs(cfg: Any) -> None:
 
 
 def build_sft_expert(src: str, out: str, cfg: Any, examples_path: Optional[str] = None, progress: bool = True) -> Dict[str, Any]:
+    """Writes out/sft.jsonl, out/images/ and out/stats.json. The whole of `out` is built beside it and swapped in
+    when complete: an error or an interrupt leaves the previous rows as they were, and nothing of the old directory
+    (a stale image, a planted link) is kept or written through."""
     examples = None
     if examples_path:
-        with open(examples_path) as f:
-            examples = json.load(f)[:1]  # one in-context example keeps the prompt within cutoff_len
-    rows, stats = build_sft_rows(src, out, cfg, examples, progress)
-    if not rows:
-        first = "; ".join(stats["errors"][:3]) or "the file holds no trajectory"
-        raise InputError(f"{src}: no SFT row could be built ({first})")
-    with open(os.path.join(out, "sft.jsonl"), "w") as f:
-        for r in rows:
-            f.write(json.dumps(r) + "\n")
-    with open(os.path.join(out, "stats.json"), "w") as f:
-        json.dump(stats, f, indent=2)
-    for err in stats["errors"][:20]:
-        print(f"warning: {err}", file=sys.stderr)
-    return {k: v for k, v in stats.items() if k != "errors"}
+        examples = read_json(examples_path)
+        if not isinstance(examples, list) or not all(isinstance(x, str) for x in examples):
+            raise InputError(f"{examples_path}: --examples must be a JSON list of strings (in-context examples)")
+        examples = examples[:1]  # one in-context example keeps the prompt within cutoff_len
+    with staged_dir(out) as stage:
+        rows, stats = build_sft_rows(src, stage, cfg, examples, progress)
+        if not rows:
+            first = "; ".join(stats["errors"][:3]) or "the file holds no trajectory"
+            raise InputError(f"{src}: no SFT row could be built ({first})")
+        with atomic_open(os.path.join(stage, "sft.jsonl")) as f:
+            for r in rows:
+                f.write(json.dumps(r) + "\n")
+        with atomic_open(os.path.join(stage, "stats.json")) as f:
+            json.dump(stats, f, indent=2)
+        # before the swap, the last step: an interrupt after it finds the new output complete
+        warn_errors(stats["errors"], os.path.join(out, "stats.json"))
+        summary = {k: v for k, v in stats.items() if k != "errors"}
+    return summary
