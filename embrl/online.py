@@ -13,7 +13,7 @@ import time
 from dataclasses import dataclass
 from typing import Any, Callable, Dict, List, Optional, Sequence, Tuple
 
-from embrl.errors import ConfigError
+from embrl.errors import ConfigError, InputError
 from embrl.evaluation.protocol import EpisodeState, step_once
 from embrl.multiturn import DROP, OK, Turn, check_context, feedback_ids, trajectory_sample
 from embrl.prompts import check_length, user_message
@@ -49,12 +49,16 @@ def load_task_records(src: str, max_tasks: Optional[int], protocol: str) -> Tupl
     feeder rows ({id, message, label}), the built episodes by uid for the env workers, and why the others were left
     out."""
     from embrl.envs.episode import ExpertError, build_episode
-    from embrl.evaluation.tasks import _records
+    from embrl.evaluation.tasks import _records, task_problem
 
     rows, episodes, skipped = [], {}, []
     for uid, rec in sorted(_records(src).items()):
         if max_tasks and len(rows) >= max_tasks:
             break
+        problem = task_problem(rec)  # a field of the wrong type would otherwise crash the episode builder
+        if problem:
+            skipped.append(f"{uid}: {problem}")
+            continue
         try:
             ep = build_episode(rec, protocol=protocol)
         except (ExpertError, KeyError, ValueError) as err:
@@ -63,7 +67,7 @@ def load_task_records(src: str, max_tasks: Optional[int], protocol: str) -> Tupl
         rows.append({"id": uid, "message": "", "label": list(ep.expert_actions)})
         episodes[uid] = ep
     if not rows:
-        raise ValueError(f"{src}: no episode could be built from {len(skipped)} trajectories (first: {skipped[:3]})")
+        raise InputError(f"{src}: no episode could be built from {len(skipped)} trajectories (first: {skipped[:3]})")
     return rows, episodes, skipped
 
 

@@ -7,13 +7,15 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import math
 import os
 from dataclasses import dataclass
 from functools import lru_cache
-from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 from embrl.errors import ConfigError
 from embrl.plan import REQUIRED_KEYS, is_int_id, normalize_name, parse_label, parse_response, plan_items
+from embrl.safe_io import warn
 
 PACKAGED_ACTION_MAP = os.path.join(os.path.dirname(__file__), "assets", "alfred_action_map.json")
 
@@ -195,20 +197,65 @@ def load_reward_file(path: str) -> Callable:
     return fn
 
 
-def call_reward_func(fn: Callable, queries: Sequence[str], prompts: Sequence[str], labels: Sequence[Any]) -> Dict[str, List[float]]:
-    """Calls an OpenRLHF-style reward and turns its tensors/lists into plain floats, checking the shape."""
+# a reward past this size is a bug in the reward file, and sums of squares of it would overflow the advantage
+MAX_ABS_REWARD = 1e9
+
+
+def _number(v: Any) -> tuple:
+    """(float, None) for a finite number, else (0.0, why): a NaN, an inf, None or a string from a user's reward
+    must not reach the advantage or a JSON output (NaN is not JSON)."""
+    if isinstance(v, (str, bytes)) or v is None:
+        return 0.0, f"not a number ({type(v).__name__} {v!r:.40})"
+    try:
+        x = float(v)
+    except (TypeError, ValueError):
+        return 0.0, f"not a number ({type(v).__name__})"
+    if not math.isfinite(x) or abs(x) > MAX_ABS_REWARD:
+        return 0.0, f"{x!r} (not a finite number within +-{MAX_ABS_REWARD:g})"
+    return x, None
+
+
+def checked_reward_func(fn: Callable, queries: Sequence[str], prompts: Sequence[str],
+                        labels: Sequence[Any]) -> Tuple[Dict[str, List[float]], Dict[int, str]]:
+    """Calls an OpenRLHF-style reward and turns its tensors/lists into plain floats, checking the shape. A value
+    that is not a finite number becomes 0.0; the second result maps each row whose reward that was to why (a
+    logged value's is a warning). A call that
+    raises or returns the wrong shape raises (a broken reward file must stop a run, not train on zeros)."""
     out = fn(list(queries), list(prompts), list(labels))
     if not isinstance(out, dict) or "rewards" not in out:
         raise ValueError("reward_func must return a dict with 'rewards' (and optionally 'scores', 'extra_logs')")
+    problems: Dict[int, str] = {}
 
     def as_list(x, what):
+        if isinstance(x, (str, bytes)) or not (hasattr(x, "tolist") or hasattr(x, "__iter__")):
+            raise ValueError(f"reward_func returned {type(x).__name__} as {what}; give a list or tensor of numbers")
         vals = x.tolist() if hasattr(x, "tolist") else list(x)
-        if len(vals) != len(queries):
-            raise ValueError(f"reward_func returned {len(vals)} {what} for {len(queries)} queries")
-        return [float(v) for v in vals]
+        if not isinstance(vals, list) or len(vals) != len(queries):
+            n = len(vals) if isinstance(vals, list) else 1
+            raise ValueError(f"reward_func returned {n} {what} for {len(queries)} queries")
+        nums = []
+        for i, v in enumerate(vals):
+            x, why = _number(v)
+            if why and what == "rewards":
+                problems[i] = f"rewards[{i}] is {why}; scored 0"
+            elif why:  # a logged value only: said once here, the caller acts on rewards alone
+                warn(f"'reward.reward_file': {what}[{i}] of {len(queries)} is {why}; logged as 0")
+            nums.append(x)
+        return nums
 
     result = {"rewards": as_list(out["rewards"], "rewards")}
-    result["scores"] = as_list(out.get("scores", out["rewards"]), "scores")
-    for k, v in (out.get("extra_logs") or {}).items():
+    result["scores"] = as_list(out["scores"], "scores") if "scores" in out else list(result["rewards"])
+    extra = out.get("extra_logs") or {}
+    if not isinstance(extra, dict):
+        raise ValueError(f"reward_func returned {type(extra).__name__} as 'extra_logs'; give a dict of name -> values")
+    for k, v in extra.items():
         result[k] = as_list(v, f"extra_logs[{k!r}]")
+    return result, problems
+
+
+def call_reward_func(fn: Callable, queries: Sequence[str], prompts: Sequence[str], labels: Sequence[Any]) -> Dict[str, List[float]]:
+    """`checked_reward_func`'s values; each value it set to 0 is a warning on stderr."""
+    result, problems = checked_reward_func(fn, queries, prompts, labels)
+    for i, why in sorted(problems.items()):
+        warn(f"'reward.reward_file': query {i} of {len(queries)}: {why}")
     return result

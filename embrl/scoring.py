@@ -2,9 +2,10 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
-import tempfile
+import sys
 from collections import Counter, OrderedDict
 from dataclasses import dataclass, field
 from typing import Any, Dict, Iterable, List, Tuple
@@ -12,7 +13,8 @@ from typing import Any, Dict, Iterable, List, Tuple
 from embrl.advantage import group_advantages
 from embrl.errors import InputError
 from embrl.filter import filter_group
-from embrl.reward import RewardRules, call_reward_func, load_action_map, load_reward_file, score_response
+from embrl.reward import RewardRules, checked_reward_func, load_action_map, load_reward_file, score_response
+from embrl.safe_io import atomic_open
 
 
 @dataclass
@@ -20,6 +22,7 @@ class ScoreReport:
     rows: List[dict]
     errors: List[str]  # "<file>:<line>: <what>"
     reasons: Counter = field(default_factory=Counter)
+    reward_errors: int = 0  # of `errors`: rows kept and scored 0 because the reward file gave no finite number
     groups_total: int = 0
     groups_kept: int = 0
 
@@ -28,7 +31,7 @@ class ScoreReport:
         mean = lambda key: (sum(r[key] for r in self.rows) / n) if n else 0.0  # noqa: E731
         out = {
             "samples": n,
-            "bad_rows": len(self.errors),
+            "bad_rows": len(self.errors) - self.reward_errors,
             "reward_mean": mean("reward"),
             "format_reward_mean": mean("format_reward"),
             "accuracy_reward_mean": mean("accuracy_reward"),
@@ -38,6 +41,8 @@ class ScoreReport:
             out["groups"] = self.groups_total
             out["groups_kept"] = self.groups_kept
             out["filter_pass_rate"] = self.groups_kept / self.groups_total
+        if self.reward_errors:
+            out["reward_errors"] = self.reward_errors
         return out
 
 
@@ -55,7 +60,7 @@ def read_rows(path: str) -> Tuple[List[Tuple[int, dict]], List[str]]:
                 errors.append(f"{path}:{lineno}: not UTF-8 (byte 0x{raw[e.start]:02x} at offset {e.start})")
                 continue
             try:
-                row = json.loads(line)
+                row = json.loads(line, parse_constant=_no_constant)
             except ValueError as e:
                 errors.append(f"{path}:{lineno}: not JSON ({getattr(e, 'msg', e)})")
                 continue
@@ -76,6 +81,11 @@ def read_rows(path: str) -> Tuple[List[Tuple[int, dict]], List[str]]:
     return rows, errors
 
 
+def _no_constant(name: str):
+    # Python's json reads NaN/Infinity, which is not JSON: such a row is refused here, not written back out
+    raise ValueError(f"{name} is not valid JSON")
+
+
 def score_rows(numbered: Iterable[Tuple[int, dict]], cfg: Any, source: str = "<input>") -> ScoreReport:
     """Scores rows (with the config's reward.* and filter.* keys), then groups, filters, advantages."""
     rules = RewardRules.from_config(cfg.reward)
@@ -83,6 +93,7 @@ def score_rows(numbered: Iterable[Tuple[int, dict]], cfg: Any, source: str = "<i
     user_fn = _user_reward(cfg.reward.reward_file) if cfg.reward.reward_file else None
     report = ScoreReport(rows=[], errors=[])
     numbered = list(numbered)
+    lines: List[int] = []  # each scored row's line
     for lineno, row in numbered:
         try:
             s = score_response(row["response"], row["label"], amap, rules)
@@ -93,14 +104,20 @@ def score_rows(numbered: Iterable[Tuple[int, dict]], cfg: Any, source: str = "<i
         out.update(format_reward=s.format_reward, accuracy_reward=s.accuracy_reward, reward=s.reward, reason=s.reason)
         report.reasons[s.reason] += 1
         report.rows.append(out)
+        lines.append(lineno)
     if user_fn is not None and report.rows:
         try:
-            res = call_reward_func(user_fn, [r["response"] for r in report.rows], [r.get("prompt", "") for r in report.rows],
-                                   [r["label"] for r in report.rows])
-        except Exception as e:  # the user's code: whatever it raises is reported with the file it came from
+            with contextlib.redirect_stdout(sys.stderr):  # the user's prints must not mix into the summary JSON
+                res, problems = checked_reward_func(user_fn, [r["response"] for r in report.rows], [r.get("prompt", "") for r in report.rows],
+                                                    [r["label"] for r in report.rows])
+        except (Exception, SystemExit) as e:  # the user's code: whatever it raises is reported with the file it came from
             raise InputError(f"'reward.reward_file' {cfg.reward.reward_file}: {type(e).__name__}: {e}") from e
         for i, r in enumerate(report.rows):
             r["reward"] = res["rewards"][i]
+            if i in problems:  # kept, scored 0, and said so in the row and on stderr
+                r["reward_error"] = problems[i]
+                report.errors.append(f"{source}:{lines[i]}: 'reward.reward_file' {cfg.reward.reward_file}: {problems[i]}")
+                report.reward_errors += 1
     groups: "OrderedDict[Any, List[dict]]" = OrderedDict()
     for r in report.rows:
         if "group" in r:
@@ -128,11 +145,12 @@ _LINE_BREAKS = {"\x0b": "\\u000b", "\x0c": "\\u000c", "\x1c": "\\u001c", "\x1d":
 
 
 def _json_line(row: dict) -> str:
-    text = json.dumps(row, ensure_ascii=False)
+    # allow_nan=False: a NaN would make the line invalid JSON (read_rows refuses one, the reward file's is 0)
+    text = json.dumps(row, ensure_ascii=False, allow_nan=False)
     try:
         text.encode("utf-8")
     except UnicodeEncodeError:  # a lone surrogate (e.g. "\ud800") is not UTF-8 text: keep it as a JSON escape
-        text = json.dumps(row, ensure_ascii=True)
+        text = json.dumps(row, ensure_ascii=True, allow_nan=False)
     for ch, esc in _LINE_BREAKS.items():
         text = text.replace(ch, esc)  # only inside JSON strings can they occur, where the escape means the same
     return text + "\n"
@@ -146,14 +164,8 @@ def score_file(path: str, out_path: str, cfg: Any) -> ScoreReport:
     numbered, errors = read_rows(path)
     report = score_rows(numbered, cfg, source=path)
     report.errors = errors + report.errors
-    # written beside the target and renamed in: a failure never leaves a truncated output
-    fd, tmp = tempfile.mkstemp(prefix=".score-", dir=os.path.dirname(os.path.abspath(out_path)))
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8") as f:
-            for r in report.rows:
-                f.write(_json_line(r))
-        os.replace(tmp, out_path)
-    except BaseException:
-        os.unlink(tmp)
-        raise
+    # written beside the target and renamed in: a failure never leaves a truncated output, a planted link is replaced
+    with atomic_open(out_path, "w") as f:
+        for r in report.rows:
+            f.write(_json_line(r))
     return report

@@ -13,9 +13,11 @@ from tqdm import tqdm
 
 from embrl import checkpoint as ckpt
 from embrl.data.sft_rows import encode_row, read_sharegpt
+from embrl.errors import InputError
 from embrl.learner.batching import micro_batches
 from embrl.memory import trim_heap
 from embrl.metrics import MetricsLogger
+from embrl.safe_io import OutputLock, staged_dir, warn
 
 
 def _learner_cfg(cfg: Any) -> Any:
@@ -136,30 +138,53 @@ def split_eval(examples: List[Any], fraction: float, rng: random.Random) -> Tupl
     return eval_set, [ex for g in groups for ex in g]
 
 
+def _warn_rows(errors: List[str], shown: int = 20) -> None:
+    for e in errors[:shown]:
+        warn(f"skipped {e}")
+    if len(errors) > shown:
+        warn(f"skipped {len(errors) - shown} more bad rows")
+
+
 def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
+    lock = OutputLock(cfg.sft.output_dir, "sft.output_dir").acquire()  # before anything loads: a busy or read-only directory fails now
+    try:
+        return _run_sft(cfg, progress)
+    finally:
+        lock.release()
+
+
+def _run_sft(cfg: Any, progress: bool) -> Dict[str, Any]:
     from embrl.learner.policy import PolicyLearner
     from embrl.models.processor import load_processor
     from embrl.models.tiny import ensure_model
 
     s = cfg.sft
+    rows, errors = read_sharegpt(s.dataset)  # before the model loads: a file of bad rows stops at once
+    _warn_rows(errors)
+    if not rows:
+        raise InputError(f"no usable SFT row in {s.dataset}: {len(errors)} bad rows (see the warnings)")
     model_path = ensure_model(cfg)
-    rows, errors = read_sharegpt(s.dataset)
-    for e in errors[:20]:
-        print(f"warning: {e}")
     if s.max_samples:
         rows = rows[: s.max_samples]
     if s.user_from:
         rows = [cut_user_turns(r, s.user_from) for r in rows]
     proc = load_processor(model_path, cfg.model)
-    examples, dropped = [], 0
+    examples, dropped, refused = [], 0, []
     for row in rows:
-        ex = encode_row(row, proc, s.cutoff_len, s.overlong)
+        try:
+            ex = encode_row(row, proc, s.cutoff_len, s.overlong)
+        except InputError as e:  # an image that does not open, a literal special token: this row only
+            refused.append(str(e))
+            continue
         if ex is None:
             dropped += 1
         else:
             examples.append(ex)
+    _warn_rows(refused)
+    errors += refused
     if not examples:
-        raise ValueError(f"no SFT example left from {s.dataset} (dropped {dropped} for 'sft.cutoff_len'={s.cutoff_len})")
+        raise InputError(f"no SFT example left from {s.dataset}: {len(errors)} bad rows (see the warnings), "
+                         f"{dropped} dropped for 'sft.cutoff_len'={s.cutoff_len}")
     rng = random.Random(s.seed)
     eval_set, train_set = split_eval(examples, s.eval_fraction, rng)
     per_step = s.per_device_batch_size * s.grad_accum_steps
@@ -173,7 +198,7 @@ def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
     learner = PolicyLearner(model_path, lcfg, total_steps=total, device=device, freeze_language=s.freeze_language_model)
     first_eval = learner.sft_eval_loss(eval_set, s.per_device_batch_size) if eval_set else None
     ckpt_root = os.path.join(s.output_dir, "checkpoints")
-    resume_from = ckpt.resolve_resume(s.resume, ckpt_root, "sft.resume")
+    resume_from = ckpt.resolve_resume(s.resume, ckpt_root, "sft.resume", warn=warn)
     if resume_from:
         learner.load_state(resume_from)
     done = learner.step
@@ -206,7 +231,8 @@ def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
         logger.log(step, {"sft/eval_loss": final_eval})
     logger.close()
     out = os.path.join(s.output_dir, "model")
-    learner.save_model(out, model_path)
+    with staged_dir(out) as tmp:  # a run stopped while saving leaves the previous model whole, never half of each
+        learner.save_model(tmp, model_path)
     trainable = sum(p.numel() for p in learner.model.parameters() if p.requires_grad)
     frozen = len(learner.frozen)
     del learner

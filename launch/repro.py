@@ -15,6 +15,7 @@ from typing import Any, Dict
 from embrl.config import ConfigError
 from embrl.filenames import under
 from embrl.memory import trim_heap
+from embrl.safe_io import warn
 from launch.inputs import check_inputs
 from launch.repro_config import ReproRunConfig
 
@@ -230,7 +231,7 @@ def _build_base(cfg: ReproRunConfig, out: str, seed: int) -> str:
 
     size = copy.deepcopy(cfg.model.tiny)
     size.seed = seed
-    return build_tiny_model(cfg.model.kind, out, size, corpus_src=cfg.data.src)
+    return build_tiny_model(cfg.model.kind, out, size, corpus_src=cfg.data.src, replace=True)  # the run's own base: rebuilt each run
 
 
 def pretrained_base(cfg: ReproRunConfig):
@@ -263,7 +264,7 @@ def _check_generation_room(cfg: ReproRunConfig, tokenizer_dir: str, data: str) -
         limits["rollout.generate_max_len"] = cfg.rollout.generate_max_len
     for w in check_room(assistant_lengths(rows, tok), limits, f"{data}/{{sft_rows,extra_rows}} ({tokenizer_dir}'s tokenizer)",
                         cfg.repro.max_cut_answers):
-        print(w)
+        warn(w.removeprefix("warning: "))
 
 
 def _base_and_sft(cfg: ReproRunConfig, R: Any, data: str, sd: str, seed: int):

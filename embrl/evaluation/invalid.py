@@ -10,6 +10,7 @@ from functools import lru_cache
 from typing import Any, Dict, Iterable, List
 
 from embrl.actions import eb_alfred_objects
+from embrl.safe_io import printable
 
 _PREFIX = "Last action is invalid. "
 _QUOTED = re.compile(r"'[^']*'")
@@ -44,5 +45,5 @@ def rule_table(rules: Dict[str, int], top: int = 10) -> List[str]:
     total = sum(rules.values())
     lines = ["| invalid actions: rule broken | count | share |", "|---|---|---|"]
     for rule, n in list(rules.items())[:top]:
-        lines.append(f"| {rule} | {n} | {n / total:.2f} |")
+        lines.append(f"| {printable(rule)} | {n} | {n / total:.2f} |")  # feedback quotes the data's object names
     return lines

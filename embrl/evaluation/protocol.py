@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Optional, Sequence, Union
 
 from embrl.actions import ActionSpace
+from embrl.filenames import safe_filename
 from embrl.plan import is_int_id, parse_response, plan_items
 from embrl.prompts import eval_prompt, prompt_action_ids, user_message
 from embrl.reward import RewardRules, score_response
@@ -59,7 +60,8 @@ class EpisodeState:
                                 for h in self.history], self.examples, only_ids=only, list_order=self.list_order)
         image = None
         if self.with_image and self.image_dir:
-            image = os.path.join(self.image_dir, f"{self.key.replace('/', '_')}_{self.planner_steps}.png")
+            # the key holds the subset's name, from the user's splits file: one safe file name under image_dir
+            image = os.path.join(self.image_dir, safe_filename(f"{self.key.replace('/', '_')}_{self.planner_steps}") + ".png")
             self.env.observation()["image"].save(image)
         return json.dumps(user_message(text, image))
 

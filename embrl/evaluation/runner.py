@@ -18,6 +18,7 @@ from embrl.evaluation.policies import ExpertPolicy, ModelPolicy, RandomPolicy
 from embrl.evaluation.protocol import EpisodeState, episode_record, run_protocol, summarize
 from embrl.evaluation.tasks import load_habitat_tasks, load_tasks
 from embrl.filenames import safe_filename
+from embrl.safe_io import OutputLock, atomic_open, printable, warn
 from embrl.samples import SamplingParams
 
 _RECORD = re.compile(r"^\d{3,}__.+\.json$")  # <index>__<task>.json, as _evaluate writes them
@@ -144,6 +145,10 @@ def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tas
     for t in tasks:
         try:
             ep = build_episode(t.record, instruction=t.instruction, protocol=e.protocol)
+        except (TypeError, AttributeError) as err:  # a field of a shape task_problem does not know: this task only
+            warn(f"skipped {t.record.get('task_dir', '')}/{t.record.get('trial', '')} ({t.subset} task {t.index}): "
+                 f"{type(err).__name__}: {err}")
+            continue
         except (ExpertError, KeyError, ValueError) as err:
             records.append({"task": t.uid, "subset": t.subset, "index": t.index, "instruction": t.instruction, "task_type": t.record.get("task_type"),
                             "task_success": 0.0, "task_progress": 0.0, "num_steps": 0, "planner_steps": 0, "planner_output_error": 0,
@@ -169,7 +174,7 @@ def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tas
         d = os.path.join(e.out, "episodes", safe_filename(r["subset"]))
         os.makedirs(d, exist_ok=True)
         # a subset may hold one trajectory twice (two instructions): the position in the subset keeps both records
-        with open(os.path.join(d, f"{r['index']:03d}__{safe_filename(r['task'].replace('/', '__'))}.json"), "w") as f:
+        with atomic_open(os.path.join(d, f"{r['index']:03d}__{safe_filename(r['task'].replace('/', '__'))}.json")) as f:
             json.dump(r, f, indent=1)
     summary = summarize(records)
     failures = Counter(failure_cause(r, e.policy) for r in records if not r["task_success"])
@@ -178,9 +183,9 @@ def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tas
               "max_episodes": e.max_episodes, "episode_pick": e.episode_pick,
               "backend": e.backend if e.policy == "model" else None,
               "seconds": time.time() - started}  # the engine's start included
-    with open(os.path.join(e.out, "summary.json"), "w") as f:
+    with atomic_open(os.path.join(e.out, "summary.json")) as f:
         json.dump(result, f, indent=2)
-    with open(os.path.join(e.out, "summary.md"), "w") as f:
+    with atomic_open(os.path.join(e.out, "summary.md")) as f:
         f.write(summary_table(summary) + "\n")
         if result["invalid_actions"]:
             f.write("\n" + "\n".join(rule_table(result["invalid_actions"])) + "\n")
@@ -200,20 +205,26 @@ def _drop_old_records(folder: str) -> None:
 
 
 def summary_table(summary: Dict[str, Dict[str, float]]) -> str:
+    """The table printed and written to summary.md; subset names come from the user's files, so they are escaped."""
     lines = ["| subset | episodes | success rate | progress rate | env steps | invalid-action ratio | output errors | parseable | format reward |",
              "|---|---|---|---|---|---|---|---|---|"]
     for name, s in summary.items():
-        lines.append(f"| {name} | {s['episodes']} | {s['success_rate']:.3f} | {s['progress_rate']:.3f} | {s['env_steps']:.2f} | "
+        lines.append(f"| {printable(name)} | {s['episodes']} | {s['success_rate']:.3f} | {s['progress_rate']:.3f} | {s['env_steps']:.2f} | "
                      f"{s['invalid_action_ratio']:.3f} | {s['planner_output_errors']} | {s['parseable_fraction']:.3f} | {s['format_reward_mean']:.3f} |")
     return "\n".join(lines)
 
 
 def run_eval(cfg: Any) -> Dict[str, Any]:
-    result = evaluate(cfg)
+    lock = OutputLock(cfg.eval.out, "eval.out").acquire()  # before anything loads: a busy or read-only directory fails now
+    try:
+        result = evaluate(cfg)
+    finally:
+        lock.release()
     print(summary_table(result["summary"]))
     if result["failures"]:
         print("failures by cause:")
-        for cause, n in result["failures"].items():
-            print(f"  {n:4d}  {cause}")
-    print(f"records: {cfg.eval.out}/episodes/, summary: {cfg.eval.out}/summary.json")
+        for cause, n in result["failures"].items():  # a cause quotes the task's own fields and the planner's output
+            print(f"  {n:4d}  {printable(cause)}")
+    out = printable(cfg.eval.out)
+    print(f"records: {out}/episodes/, summary: {out}/summary.json")
     return result

@@ -314,7 +314,8 @@ def test_online_hf_engine_continues_exact_contexts_and_the_learner_scores_what_i
     assert len(ctx) >= 4 and sorted(ctx) == sorted(map(tuple, seen))  # random weights: unreadable plans, replans
     batch = collate(g.samples, None, tok.pad_token_id)
     with torch.no_grad():
-        lp = token_logprobs(model(input_ids=batch["input_ids"]).logits[:, :-1], batch["input_ids"][:, 1:])
+        lp = token_logprobs(model(input_ids=batch["input_ids"]).logits[:, :-1], batch["input_ids"][:, 1:],
+                            banned=torch.tensor(hf.banned) if hf.banned else None)  # as the learner reads them
     for i, s in enumerate(g.samples):
         p, m = len(s.prompt_ids), torch.tensor(s.loss_mask, dtype=torch.bool)
         mine = lp[i, p - 1: p - 1 + len(s.response_ids)]
