@@ -9,7 +9,7 @@ from typing import Any
 
 # a training run builds its RFT dataset when missing and, with reward.mode=online, plays episodes of online.src;
 # the repro trains SFT rows and RFT runs on top of its own inputs
-_TRAIN = ("embrl.reward", "embrl.data.rft_dataset", "embrl.online")
+_TRAIN = ("embrl.reward", "embrl.data.rft_dataset", "embrl.online", "embrl.models.context")
 CHECKS = {
     "train": _TRAIN,
     "score": ("embrl.reward",),

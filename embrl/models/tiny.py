@@ -7,6 +7,9 @@ import json
 import os
 from typing import Any, Iterator, Optional
 
+from embrl.errors import ConfigError, InputError
+from embrl.safe_io import printable, staged_dir
+
 QWEN_SPECIAL_TOKENS = [
     "<|endoftext|>", "<|im_start|>", "<|im_end|>", "<|object_ref_start|>", "<|object_ref_end|>", "<|box_start|>",
     "<|box_end|>", "<|quad_start|>", "<|quad_end|>", "<|vision_start|>", "<|vision_end|>", "<|vision_pad|>",
@@ -43,14 +46,22 @@ def _corpus(src: Optional[str], limit: int) -> Iterator[str]:
         yield json.dumps({"action_id": i, "action_name": a})
     yield json.dumps({"reasoning_and_reflection": "", "visual_state_description": "", "language_plan": "", "executable_plan": []})
     if src and os.path.isfile(src):
-        with open(src) as f:
-            for i, line in enumerate(f):
-                if i >= limit:
+        with open(src, "rb") as f:  # bytes: a text reader decodes ahead, so its error would name the wrong line
+            for i in range(limit):
+                line = f.readline()
+                if not line:
                     break
-                r = json.loads(line)
-                for ann in r.get("anns", []):
-                    yield ann.get("task_desc", "")
-                    yield from ann.get("high_descs", [])
+                try:
+                    r = json.loads(line.decode("utf-8")) if line.strip() else {}
+                except (ValueError, RecursionError) as e:  # not UTF-8 or not JSON: a wrong --corpus, named
+                    raise InputError(f"{src}:{i + 1}: not a JSON trajectory row ({type(e).__name__}); "
+                                     "give ALFRED compact JSON lines as the tokenizer corpus") from None
+                anns = r.get("anns") if isinstance(r, dict) else None
+                for ann in anns if isinstance(anns, list) else []:
+                    if isinstance(ann, dict):  # only text trains the tokenizer; other values are skipped
+                        highs = ann.get("high_descs")
+                        texts = [ann.get("task_desc")] + (highs if isinstance(highs, list) else [])
+                        yield from (t for t in texts if isinstance(t, str))
 
 
 def train_tokenizer(out_dir: str, vocab_size: int, corpus_src: Optional[str], corpus_limit: int = 2000):
@@ -73,17 +84,50 @@ def train_tokenizer(out_dir: str, vocab_size: int, corpus_src: Optional[str], co
     return fast
 
 
-def build_tiny_model(kind: str, out_dir: str, size: Any, corpus_src: Optional[str] = None, dtype: str = "float32") -> str:
-    """Tokenizer + (VL: processor config) + random-weight model in HF format, loadable from `out_dir`."""
+def check_model_out(out_dir: str, replace: bool) -> None:
+    """A model is built into a new or empty directory, or, with `replace`, over a model (a directory holding
+    config.json or embrl_model.json); never over other files, which the swap would delete."""
+    if not out_dir:
+        raise InputError("--out is empty; give the directory to write the model to")
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise InputError(f"{printable(out_dir)} is a file, not a directory; give a directory to write the model to")
+    if not os.path.isdir(out_dir) or not os.listdir(out_dir):
+        return
+    if not any(os.path.isfile(os.path.join(out_dir, n)) for n in ("config.json", "embrl_model.json")):
+        raise InputError(f"{printable(out_dir)} is not empty and holds no model (no config.json); "
+                         "give a new or empty directory (--replace only replaces a model)")
+    if not replace:
+        raise InputError(f"{printable(out_dir)} is not empty (holds a model); pass --replace to replace it")
+
+
+def build_tiny_model(kind: str, out_dir: str, size: Any, corpus_src: Optional[str] = None, dtype: str = "float32",
+                     replace: bool = False) -> str:
+    """Tokenizer + (VL: processor config) + random-weight model in HF format, loadable from `out_dir`. Built beside
+    `out_dir` and swapped in whole: no file of a replaced model survives, and an interrupted build leaves it intact."""
+    if kind not in ("qwen2", "qwen2_5_vl"):
+        raise ConfigError(f"unknown tiny model kind '{kind}' (qwen2 | qwen2_5_vl)")
+    head_dim = size.hidden_size // size.num_attention_heads if size.num_attention_heads > 0 else 0
+    if head_dim < 32 or size.hidden_size % size.num_attention_heads:
+        raise ConfigError(f"model.tiny: hidden_size/num_attention_heads = {size.hidden_size}/{size.num_attention_heads}; "
+                          "vLLM's CPU backend needs a whole head_dim >= 32")
+    # both build without complaint and fail only at the first forward pass (or vLLM's load)
+    if size.num_key_value_heads <= 0 or size.num_attention_heads % size.num_key_value_heads:
+        raise ConfigError(f"model.tiny: num_attention_heads={size.num_attention_heads} must be a multiple of "
+                          f"num_key_value_heads={size.num_key_value_heads}")
+    # the vision rotary embedding splits each head in quarters (height, width; cos, sin)
+    if kind == "qwen2_5_vl" and (size.vision_num_heads <= 0 or size.vision_hidden_size % (4 * size.vision_num_heads)):
+        raise ConfigError(f"model.tiny: vision_hidden_size={size.vision_hidden_size} must be a multiple of "
+                          f"4 * vision_num_heads={size.vision_num_heads} (a vision head_dim divisible by 4)")
+    check_model_out(out_dir, replace)
+    with staged_dir(out_dir) as tmp:
+        _build(kind, tmp, size, corpus_src, dtype, head_dim)
+    return out_dir
+
+
+def _build(kind: str, out_dir: str, size: Any, corpus_src: Optional[str], dtype: str, head_dim: int) -> None:
     import torch
     from transformers import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, Qwen2Config, Qwen2ForCausalLM
 
-    if kind not in ("qwen2", "qwen2_5_vl"):
-        raise ValueError(f"unknown tiny model kind '{kind}' (qwen2 | qwen2_5_vl)")
-    head_dim = size.hidden_size // size.num_attention_heads
-    if head_dim < 32 or size.hidden_size % size.num_attention_heads:
-        raise ValueError(f"model.tiny: hidden_size/num_attention_heads = {head_dim}; vLLM's CPU backend needs head_dim >= 32")
-    os.makedirs(out_dir, exist_ok=True)
     torch.manual_seed(size.seed)
     tok = train_tokenizer(out_dir, size.vocab_size, corpus_src, size.tokenizer_corpus_trajectories)
     vocab = max(size.vocab_size, len(tok))
@@ -117,8 +161,8 @@ def build_tiny_model(kind: str, out_dir: str, size: Any, corpus_src: Optional[st
     model.generation_config.pad_token_id = ids["<|endoftext|>"]
     model.to(getattr(torch, dtype)).save_pretrained(out_dir)
     with open(os.path.join(out_dir, "embrl_model.json"), "w") as f:
-        json.dump({"kind": kind, "built_by": "embrl model tiny", "size": {k: getattr(size, k) for k in vars(size)}}, f, indent=2)
-    return out_dir
+        json.dump({"kind": kind, "built_by": "embrl model tiny", "size": {k: getattr(size, k) for k in vars(size)}}, f, indent=2,
+                  allow_nan=False)
 
 
 def model_kind(path: str) -> str:
