@@ -2,8 +2,6 @@
 or 3 (a run that cannot start), never a traceback or an exception out of `main`; outputs are never truncated.
 Run in-process through launch.cli.main (a subprocess per case would take minutes)."""
 
-import contextlib
-import io
 import json
 import os
 
@@ -12,6 +10,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from launch.cli import main
+from tests.cli_run import assert_clean, run
 from tests.conftest import SUBSET_TRAIN
 
 PERFECT = json.dumps({"reasoning_and_reflection": "", "visual_state_description": "", "language_plan": "",
@@ -19,21 +18,6 @@ PERFECT = json.dumps({"reasoning_and_reflection": "", "visual_state_description"
 GOOD_ROW = json.dumps({"response": PERFECT, "label": ["goto dresser"]})
 DEEP = "[" * 100_000 + "]" * 100_000
 GOOD_TRAJ = open(SUBSET_TRAIN).readline().strip()
-
-
-def run(*argv):
-    err, out = io.StringIO(), io.StringIO()
-    with contextlib.redirect_stderr(err), contextlib.redirect_stdout(out):
-        rc = main(list(argv))
-    return rc, out.getvalue(), err.getvalue()
-
-
-def assert_clean(rc, err, expected):
-    assert rc in expected, (rc, err[-2000:])
-    assert "Traceback" not in err
-    if rc != 0:
-        last = err.strip().splitlines()[-1]
-        assert last.startswith("error: ") and len(last) < 2000, err[-2000:]
 
 
 def _score(tmp_path, content, *extra, out=None):
@@ -315,3 +299,171 @@ def test_use_gpu_without_cuda_names_the_key(tmp_path, argv):
     assert_clean(rc, err, {2})
     assert "resources.use_gpu" in err and "no CUDA device" in err
     assert not os.path.exists(tmp_path / "eval") and not os.path.exists(tmp_path / "sft")
+
+
+# ------------------------------------------------------------------------ interrupts and files outside the output
+# An interrupt lands at a generated point of the run (a KeyboardInterrupt raised at the N-th line executed in embrl/
+# or launch/, which is where SIGINT, or SIGTERM through the CLI's handler, would land): the command exits 130 with one
+# `error:` line, the previous output is byte for byte what it was, nothing is left beside it, and no file outside
+# the output changed.
+
+import hashlib  # noqa: E402
+import sys  # noqa: E402
+
+from tests.conftest import ROOT  # noqa: E402
+
+_OURS = (os.path.join(ROOT, "embrl") + os.sep, os.path.join(ROOT, "launch") + os.sep)
+
+
+class _InterruptAt:
+    def __init__(self, at):
+        self.at, self.lines, self.fired = at, 0, False
+
+    def __call__(self, frame, event, arg):
+        # main's own frame holds the handlers: an interrupt is caught once the frame is inside its `try`
+        if self.fired or not frame.f_code.co_filename.startswith(_OURS) or frame.f_code is main.__code__:
+            return None
+        return self._line
+
+    def _line(self, frame, event, arg):
+        if event == "line" and not self.fired:
+            self.lines += 1
+            if self.lines == self.at:
+                self.fired = True  # once: the cleanup that follows runs uninterrupted, as after one Ctrl-C
+                raise KeyboardInterrupt
+        return self._line
+
+
+def _run_interrupted(at, *argv):
+    tracer = _InterruptAt(at)
+    sys.settrace(tracer)
+    try:
+        rc, out, err = run(*argv)
+    finally:
+        sys.settrace(None)
+    return rc, err, tracer
+
+
+def _tree(path):
+    """Every file under path (or path itself), by relative name: its bytes' digest; links by their target."""
+    out = {}
+    if os.path.isfile(path):
+        return {".": hashlib.sha256(open(path, "rb").read()).hexdigest()}
+    for d, dirs, files in os.walk(path):
+        for name in files + [x for x in dirs if os.path.islink(os.path.join(d, x))]:
+            full = os.path.join(d, name)
+            rel = os.path.relpath(full, path)
+            out[rel] = "link:" + os.readlink(full) if os.path.islink(full) else hashlib.sha256(open(full, "rb").read()).hexdigest()
+    return out
+
+
+def _outside(tmp_path, out):
+    tree = _tree(str(tmp_path))
+    name = os.path.relpath(out, tmp_path)
+    return {k: v for k, v in tree.items() if k != name and not k.startswith(name + os.sep)}
+
+
+def _commands(tmp_path):
+    """command name -> (argv of a first run, argv of a second run into the same output, the output path)"""
+    inp = tmp_path / "in.jsonl"
+    # forty rows: writing them spans a few hundred of the run's last lines, where near_the_end interrupts fall
+    inp.write_text("\n".join([GOOD_ROW, json.dumps({"response": "not a plan", "label": ["goto dresser"]})] * 20) + "\n")
+    src = tmp_path / "src.jsonl"
+    src.write_text("\n".join(open(SUBSET_TRAIN).read().splitlines()[:3]) + "\n")
+    ds, sft, scored = tmp_path / "ds", tmp_path / "sft", tmp_path / "scored.jsonl"
+    alfred = ["data", "alfred", "--src", str(src), "--out", str(ds), "data.render_observations=false"]
+    expert = ["data", "sft-expert", "--src", str(src), "--out", str(sft), "data.render_observations=false"]
+    return {
+        "score": (["score", "--input", str(inp), "--out", str(scored)],
+                  ["score", "--input", str(inp), "--out", str(scored), "reward.format_weights=[0.25,0.125,0.0]"], scored),
+        "data alfred": (alfred + ["data.max_samples=2"], alfred + ["data.max_samples=3"], ds),
+        "data sft-expert": (expert, expert + ["data.sft_step_rows=1"], sft),
+    }
+
+
+@pytest.mark.parametrize("command", ["score", "data alfred", "data sft-expert"])
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(where=st.floats(0.0, 1.0), near_the_end=st.booleans())
+def test_an_interrupt_anywhere_leaves_the_previous_output_or_the_new_one(tmp_path_factory, command, where, near_the_end):
+    tmp_path = tmp_path_factory.mktemp("int")
+    first, second, out = _commands(tmp_path)[command]
+    assert_clean(run(*first)[0], "", {0})
+    rc, err, tracer = _run_interrupted(10**9, *second)  # uninterrupted: the complete output, and its length in lines
+    assert_clean(rc, err, {0}) and not tracer.fired
+    complete, counted = _tree(str(out)), tracer.lines
+    assert counted > 50
+    rc, _, err = run(*first)  # the previous output, back in place
+    assert_clean(rc, err, {0})
+    before, outside = _tree(str(out)), _outside(tmp_path, out)
+    assert before != complete  # the two runs write different outputs: the test tells them apart
+    # half the points fall in the last 300 lines, where outputs are written and swapped in
+    at = counted - int(where * min(counted - 1, 300)) if near_the_end else max(1, int(where * counted))
+    rc, err, tracer = _run_interrupted(at, *second)
+    assert tracer.fired
+    assert_clean(rc, err, {130})
+    assert "interrupted" in err.strip().splitlines()[-1]
+    after = _tree(str(out))
+    assert after in (before, complete), "the interrupted run left a partial output"
+    assert _outside(tmp_path, out) == outside, "the interrupted run changed or left files outside its output"
+
+
+metric_rows = st.fixed_dictionaries({}, optional={
+    "step": st.integers(-5, 10**12) | json_values, "train/reward": st.floats(allow_nan=False) | json_values,
+    "train/format_rewards": st.floats(allow_nan=False), "train/accuracy_rewards_original": json_values,
+    "train/response_length": st.integers(0, 5000)})
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(st.lists(metric_rows.map(json.dumps) | st.binary(max_size=30).map(lambda b: b.decode("latin-1")), max_size=6),
+       st.one_of(st.none(), json_values.map(json.dumps)))
+def test_plot_fuzz(tmp_path_factory, generated, reference):
+    tmp = tmp_path_factory.mktemp("plot")
+    (tmp / "run").mkdir()
+    (tmp / "run" / "metrics.jsonl").write_text("\n".join(generated) + "\n", encoding="utf-8", errors="surrogatepass")
+    argv = ["plot", "--logdir", tmp / "run", "--out", tmp / "curves.png"]
+    if reference is not None:
+        (tmp / "ref.json").write_text(reference)
+        argv += ["--reference", tmp / "ref.json"]
+    rc, _, err = run(*argv)
+    assert_clean(rc, err, {0, 2})
+    assert (rc == 0) == os.path.isfile(tmp / "curves.png")
+    assert sorted(os.listdir(tmp)) == sorted(["run", *(["ref.json"] if reference is not None else []),
+                                              *(["curves.png"] if rc == 0 else [])])  # no temporary left beside it
+
+
+# ------------------------------------------------------------------------ every command, generated overrides
+# Each command with generated values for numeric and choice keys, set up to stop before anything heavy (a model
+# that is not there, a closed port): a config error exits 2 before anything starts, anything else 3; one `error:`
+# line; no file appears or changes anywhere but the command's own output directory.
+
+from embrl.config import CHOICES  # noqa: E402
+
+choice_values = st.one_of(st.sampled_from(sorted({v for vs in CHOICES.values() for v in vs})),
+                          st.text(st.characters(codec="utf-8"), max_size=12).filter(lambda t: "\n" not in t))
+
+
+def _closed_port():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.mark.parametrize("command", ["train", "dry-run", "submit", "eval", "sft"])
+@settings(max_examples=10, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(pairs=st.lists(st.one_of(st.tuples(st.sampled_from(sorted(RANGES)), numbers),
+                                st.tuples(st.sampled_from(sorted(CHOICES)), choice_values)), max_size=3))
+def test_every_command_fuzz_overrides(tmp_path_factory, command, pairs):
+    tmp = tmp_path_factory.mktemp("cmd")
+    out = tmp / "out"
+    fixed = [f"model.path={tmp}/no-model", "model.build_tiny_if_missing=false", "resources.use_gpu=false",
+             f"logging.output_dir={out}", f"eval.out={out}", f"sft.output_dir={out}", f"sft.dataset={tmp}/no-rows",
+             f"data.dataset_dir={tmp}/no-data", "data.build_if_missing=false", f"checkpoint.save_dir={out}/ckpt"]
+    argv = {"train": ["train"], "dry-run": ["dry-run"], "eval": ["eval", "eval.policy=model", f"eval.src={SUBSET_TRAIN}"],
+            "sft": ["sft"], "submit": ["submit", "--address", f"http://127.0.0.1:{_closed_port()}", "--config",
+                                       "configs/dry_run.yaml"]}[command]
+    before = _outside(tmp, out)
+    rc, _, err = run(*argv, *fixed, *[f"{k}={v}" for k, v in pairs])
+    assert_clean(rc, err, {2, 3})
+    assert _outside(tmp, out) == before
