@@ -181,6 +181,7 @@ def check_deepspeed_zero3(ctx: Dict[str, Any]) -> str:
 
 def check_hf_engine_logprobs(ctx: Dict[str, Any]) -> str:
     from embrl.loss import token_logprobs
+    from embrl.models.processor import mm_token_type_ids
     from embrl.rollout.hf import HFBackend, prompt_inputs
     from embrl.rollout.processed import processed_logprobs
     from embrl.samples import PromptRequest, SamplingParams
@@ -197,7 +198,7 @@ def check_hf_engine_logprobs(ctx: Dict[str, Any]) -> str:
         ids = torch.tensor([s.prompt_ids + s.response_ids], device=device)
         with torch.no_grad():
             logits = eng.model(input_ids=ids, attention_mask=torch.ones_like(ids), pixel_values=inputs["pixel_values"],
-                               image_grid_thw=inputs["image_grid_thw"]).logits[0]
+                               image_grid_thw=inputs["image_grid_thw"], mm_token_type_ids=mm_token_type_ids(ids, eng.proc)).logits[0]
         logits = logits[len(s.prompt_ids) - 1: ids.shape[1] - 1].cpu()
         logits[:, eng.banned] = float("-inf")  # the engine never samples the vision placeholders
         want = processed_logprobs(logits, torch.tensor(s.response_ids), T, P, -1)

@@ -56,8 +56,7 @@ def collate(samples: Sequence[Sample], proc: Any, pad_id: int, keep_mask: bool =
     if images:
         if not isinstance(proc, VLProcessor):
             raise ValueError("samples carry images but the learner's model is text-only")
-        pv, grid = proc.images(images)
-        batch["pixel_values"], batch["image_grid_thw"] = pv, grid
+        batch.update(proc.batch_images(batch["input_ids"], images))
     return batch
 
 

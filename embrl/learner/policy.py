@@ -327,7 +327,7 @@ class PolicyLearner(LogProbModel):
             drop_right_padding_mask(batch)
         images = [im for ex in examples for im in ex.images]
         if images:
-            batch["pixel_values"], batch["image_grid_thw"] = self.proc.images(images)
+            batch.update(self.proc.batch_images(ids, images))
         lab = lab[:, 1:]
         # logits from the first position any label needs (position t predicts token t + 1)
         has = lab != IGNORE

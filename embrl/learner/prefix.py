@@ -10,6 +10,7 @@ from typing import Any, Dict
 
 import torch
 
+MODEL_INPUTS = ("input_ids", "attention_mask", "pixel_values", "image_grid_thw", "mm_token_type_ids")
 # below this many shared tokens the second call costs more than it saves
 MIN_SHARED_PREFIX = 32
 
@@ -22,6 +23,16 @@ def shared_prefix_len(input_ids: torch.Tensor) -> int:
     return int(same.to(torch.int8).argmin())
 
 
+def forget_rope_deltas(model: Any) -> None:
+    """Qwen2.5-VL keeps the M-RoPE offsets of its last image forward (`rope_deltas`) and adds them to any later call
+    that continues from a cache: a text batch's shared-prefix pass after an image batch would run at shifted
+    positions. Every learner forward starts from none; an image batch computes its own."""
+    inner = getattr(model, "module", model)  # DeepSpeed's engine wraps the model
+    base = getattr(inner, "model", None)
+    if base is not None and hasattr(base, "rope_deltas"):
+        base.rope_deltas = None
+
+
 def can_share_prefix(batch: Dict[str, torch.Tensor]) -> bool:
     """Text rows without an attention mask (right-padded, so no row's real tokens see a pad): images would need
     their own rope positions per row, and left padding moves each row's positions."""
@@ -32,9 +43,10 @@ def forward_logits(model: Any, batch: Dict[str, torch.Tensor], device: Any, star
     """Logits of positions start .. T-2 (each predicts the next token); the LM head runs on those positions only.
     The shared prefix never reaches `start`, so it needs no logits."""
     T = batch["input_ids"].shape[1]
+    forget_rope_deltas(model)
     P = min(shared_prefix_len(batch["input_ids"]), start) if share_prefix and can_share_prefix(batch) else 0
     if P < MIN_SHARED_PREFIX:
-        kw = {k: v.to(device) for k, v in batch.items() if k in ("input_ids", "attention_mask", "pixel_values", "image_grid_thw")}
+        kw = {k: v.to(device) for k, v in batch.items() if k in MODEL_INPUTS}
         if start > 0:
             kw["logits_to_keep"] = T - start
         return model(**kw).logits[:, :-1]

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 from typing import Any, List, Optional, Sequence
 
 IMAGE_PAD = "<|image_pad|>"
+VIDEO_PAD = "<|video_pad|>"
 PROCESSOR_DIR = "image_processor"
 # the tokens that mark where image features go: a sampled one would make the learner's processor count an image
 # that has no features ("Image features and image tokens do not match"), so engines never emit them
@@ -20,6 +21,21 @@ def vision_token_ids(tok: Any) -> List[int]:
     tok = tokenizer_of(tok)
     vocab = tok.get_vocab()
     return sorted(vocab[t] for t in VISION_TOKENS if t in vocab)
+
+
+def mm_token_type_ids(input_ids, tok: Any):
+    """0 for text, 1 for an image placeholder, 2 for a video one, like HF's own Qwen2.5-VL processor: transformers
+    5.x computes Qwen2.5-VL's 3-D (M-RoPE) positions only when this is passed, and falls back to 1-D positions
+    without a word otherwise, while vLLM always samples with M-RoPE."""
+    import torch
+
+    vocab = tokenizer_of(tok).get_vocab()
+    out = torch.zeros_like(input_ids, dtype=torch.int32)
+    if IMAGE_PAD in vocab:
+        out[input_ids == vocab[IMAGE_PAD]] = 1
+    if VIDEO_PAD in vocab:
+        out[input_ids == vocab[VIDEO_PAD]] = 2
+    return out
 
 
 def save_image_processor(out_dir: str, min_pixels: int = 56 * 56, max_pixels: int = 112 * 112) -> None:
@@ -84,8 +100,13 @@ class VLProcessor:
         ids = self.tokenizer(self.expand(text, grid), add_special_tokens=False, return_tensors="pt")
         out = {"input_ids": ids["input_ids"], "attention_mask": ids["attention_mask"]}
         if images:
-            out.update(pixel_values=pixel_values, image_grid_thw=grid)
+            out.update(pixel_values=pixel_values, image_grid_thw=grid, mm_token_type_ids=mm_token_type_ids(out["input_ids"], self.tokenizer))
         return out
+
+    def batch_images(self, input_ids, images: Sequence[Any]) -> dict:
+        """The vision inputs of a padded batch whose rows already hold their expanded placeholders (learner, SFT)."""
+        pixel_values, grid = self.images(images)
+        return {"pixel_values": pixel_values, "image_grid_thw": grid, "mm_token_type_ids": mm_token_type_ids(input_ids, self.tokenizer)}
 
 
 def load_processor(path: str, cfg_model: Any = None):
