@@ -10,9 +10,10 @@ import json
 import os
 import statistics
 import time
-from typing import Any, Dict
+from typing import Any, Dict, Optional, Tuple
 
 from embrl.config import ConfigError
+from embrl.evaluation.stats import bootstrap_mean_ci, detectable_difference, fmt_ci, paired, wilson
 from embrl.filenames import under
 from embrl.memory import trim_heap
 from embrl.safe_io import warn
@@ -20,6 +21,11 @@ from launch.inputs import check_inputs
 from launch.repro_config import ReproRunConfig
 
 DOMAINS = {"eb_alfred": "EB-ALFRED = in-domain (seen)", "eb_habitat": "EB-Habitat = out-of-domain (unseen)"}
+# the paired comparisons the repro reports, (A, B): each stage against the model it starts from, and the RFT models
+# against SFT->SFT, which trains on the same extra data by SFT (the paper's question); only models both run count
+COMPARISONS = (("sft", "base"), ("sft_sft", "sft"), ("sft_rft", "sft"), ("sft_rft", "sft_sft"),
+               ("sft_rft_online", "sft_rft"), ("sft_rft_online", "sft_sft"))
+Outcomes = Dict[str, Dict[str, Tuple[float, float]]]  # subset -> episode id -> (task_success, task_progress)
 
 
 def _evenly(rows: list, n: int) -> list:
@@ -334,6 +340,8 @@ def run_repro(cfg: ReproRunConfig) -> Dict[str, Any]:
     shared = None
     one_sft = R.shared_sft or R.sft_model is not None  # one base + SFT model for every seed
 
+    episodes: Dict[str, Dict[str, Dict[int, Outcomes]]] = {sub: {} for sub, _, _ in evals}  # per model and seed
+
     def evaluate_models(seed: int, sd: str, models) -> None:
         for name, path in models:
             if path is None or name not in R.models:
@@ -341,6 +349,7 @@ def run_repro(cfg: ReproRunConfig) -> Dict[str, Any]:
             for sub, res, kv in evals:
                 t = time.time()
                 _evaluate_once(cfg, res, name, path, seed, one_sft, os.path.join(sd, sub, name), kv)
+                _keep_outcomes(episodes[sub], res, name, seed, R.seeds[0], os.path.join(sd, sub, name))
                 timings[sub] = timings.get(sub, 0) + time.time() - t
 
     for seed in R.seeds:
@@ -387,8 +396,8 @@ def run_repro(cfg: ReproRunConfig) -> Dict[str, Any]:
                 online[seed] = {"token_budget": budget, "generated_tokens": _generated_tokens(os.path.dirname(rft_online))}
         timings["rft_online"] = timings.get("rft_online", 0) + time.time() - t
         evaluate_models(seed, sd, (("sft_sft", sft_sft), ("sft_rft", rft), ("sft_rft_online", rft_online)))
-    table = aggregate(results)
-    out = {"models": table, "seeds": list(R.seeds), "per_seed": results, "timings_s": timings, "wall_s": time.time() - t0,
+    table = aggregate(results, episodes["eval"])
+    out = {"models": table, "paired": compare(episodes["eval"]), "seeds": list(R.seeds), "per_seed": results, "timings_s": timings, "wall_s": time.time() - t0,
            "rft_action_space": R.rft_action_space, "eval_src": R.eval_src, "eval_splits": R.eval_splits,
            "shared_sft": one_sft, "warmup_epochs": R.warmup_epochs,
            "sft_model": R.sft_model, "base_model": R.base_model, "extra_src": R.extra_src, "sft_more_src": R.sft_more_src,
@@ -398,7 +407,7 @@ def run_repro(cfg: ReproRunConfig) -> Dict[str, Any]:
         out["online"] = {"per_seed": online, "starved": starved_online, "overrides": list(R.online_overrides)}
     if R.habitat_src:
         out["domains"] = dict(DOMAINS)
-        out["habitat"] = {"models": aggregate(habitat), "per_seed": habitat, "src": R.habitat_src, "episodes_per_subset": n_habitat,
+        out["habitat"] = {"models": aggregate(habitat, episodes["eval_habitat"]), "paired": compare(episodes["eval_habitat"]), "per_seed": habitat, "src": R.habitat_src, "episodes_per_subset": n_habitat,
                           "generator_seed": cfg.eval.habitat_seed}
     with open(os.path.join(root, "results.json"), "w") as f:
         json.dump(out, f, indent=2)
@@ -434,7 +443,69 @@ def _evaluate_once(cfg: ReproRunConfig, res: Dict[str, Dict[int, Any]], name: st
     trim_heap()  # the in-process engine's memory, before the next stage starts its actors
 
 
-def aggregate(results: Dict[str, Dict[int, Any]]) -> Dict[str, Dict[str, Dict[str, float]]]:
+def episode_outcomes(folder: str) -> Outcomes:
+    """Per subset, each episode's (success, progress) from the records an evaluation wrote under `folder`/episodes
+    (runner._evaluate keeps only its own there), with the pooled "all" as the evaluation's summary has it. An
+    episode's id is its subset, its position there and its task: the same for every model on the same episodes."""
+    out: Outcomes = {}
+    root = os.path.join(folder, "episodes")
+    for sub in sorted(os.scandir(root), key=lambda e: e.name) if os.path.isdir(root) else []:
+        for f in sorted(os.scandir(sub.path), key=lambda e: e.name) if sub.is_dir() else []:
+            if not f.name.endswith(".json"):
+                continue
+            try:
+                with open(f.path) as fh:
+                    r = json.load(fh)
+                key = f"{r['subset']}/{int(r['index']):03d}/{r['task']}"
+                out.setdefault(r["subset"], {})[key] = (float(r["task_success"]), float(r["task_progress"]))
+            except (OSError, ValueError, KeyError, TypeError):
+                continue  # not a record: the table pairs fewer episodes and says so (only_a / only_b)
+    if len(out) > 1:
+        out["all"] = {k: v for sub in list(out.values()) for k, v in sub.items()}
+    return out
+
+
+def _keep_outcomes(store: Dict[str, Dict[int, Outcomes]], res: Dict[str, Dict[int, Any]], name: str, seed: int, first_seed: int,
+                   folder: str) -> None:
+    """One evaluation's episode outcomes, for the intervals and the paired comparisons. A later seed that reused the
+    first seed's summary (a shared greedy model) adds nothing: its records are the first seed's, and counting
+    them twice would make two copies of one episode look like two pieces of evidence."""
+    if seed != first_seed and res[name][seed] is res[name].get(first_seed):
+        return
+    store.setdefault(name, {})[seed] = episode_outcomes(folder)
+
+
+def _seed_means(by_seed: Dict[int, Outcomes], sub: str) -> Dict[str, Tuple[float, float]]:
+    """Each episode's success and progress averaged over the seeds that evaluated it: the episode, not the
+    (seed, episode) pair, is the unit of sampling, since every seed sees the same episodes."""
+    acc: Dict[str, list] = {}
+    for outcomes in by_seed.values():
+        for key, v in outcomes.get(sub, {}).items():
+            acc.setdefault(key, []).append(v)
+    return {k: (statistics.fmean(s for s, _ in vs), statistics.fmean(p for _, p in vs)) for k, vs in acc.items()}
+
+
+def _row_intervals(vals: list, n: int, per_episode: Dict[str, Tuple[float, float]]) -> Dict[str, Any]:
+    """95% intervals over the episodes, for the seed-mean rates: how far they could move on another draw of as many
+    episodes (the spread over seeds is the ± column). From the per-episode outcomes where the records were found;
+    otherwise success from the counts (Wilson needs only the rate and n) and progress only where one seed's summary
+    carries its own bootstrap interval, since a bootstrap needs the episodes."""
+    if per_episode and len(per_episode) == n:
+        succ = wilson(sum(s for s, _ in per_episode.values()), n)
+        prog = bootstrap_mean_ci([p for _, p in per_episode.values()])
+        source = "episodes"
+    else:
+        succ = wilson(statistics.fmean(v["success_rate"] for v in vals) * n, n)
+        # one evaluation's own interval holds for it alone (later seeds of a shared greedy model are the same object)
+        prog = vals[0].get("progress_ci") if len({id(v) for v in vals}) == 1 else None
+        source = "counts"
+    return {"success_ci": list(succ) if succ else None, "progress_ci": list(prog) if prog else None, "ci_from": source,
+            "detectable_difference": detectable_difference(n)}
+
+
+def aggregate(results: Dict[str, Dict[int, Any]], episodes: Optional[Dict[str, Dict[int, Outcomes]]] = None) -> Dict[str, Dict[str, Dict[str, float]]]:
+    """Per model and subset: means and spreads over seeds, and 95% intervals over episodes (`episodes`: per model and
+    seed, episode_outcomes; without it the intervals come from the counts)."""
     table: Dict[str, Dict[str, Dict[str, float]]] = {}
     for model, by_seed in results.items():
         subsets = sorted({s for summ in by_seed.values() for s in summ})
@@ -448,8 +519,46 @@ def aggregate(results: Dict[str, Dict[int, Any]]) -> Dict[str, Dict[str, Dict[st
                 row[metric] = statistics.fmean(xs)
                 row[metric + "_std"] = statistics.pstdev(xs) if len(xs) > 1 else 0.0
             row["episodes"] = vals[0]["episodes"]
+            row.update(_row_intervals(vals, row["episodes"], _seed_means((episodes or {}).get(model, {}), sub)))
             table.setdefault(model, {})[sub] = row
     return table
+
+
+def compare(episodes: Dict[str, Dict[int, Outcomes]]) -> Dict[str, Dict[str, Any]]:
+    """The paired comparisons (COMPARISONS) per subset, over the episodes both models were evaluated on, matched by
+    episode id: success wins / losses / ties with the exact sign-test p (McNemar's on one seed's 0/1 outcomes; on
+    seed means, the sign test of the per-episode mean), and the mean progress difference. Keyed "A vs B"."""
+    out: Dict[str, Dict[str, Any]] = {}
+    for a, b in COMPARISONS:
+        if a not in episodes or b not in episodes:
+            continue
+        subs = {s for o in episodes[a].values() for s in o} & {s for o in episodes[b].values() for s in o}
+        for sub in sorted(subs, key=lambda s: (s != "all", s)):
+            ea, eb = _seed_means(episodes[a], sub), _seed_means(episodes[b], sub)
+            row = paired({k: s for k, (s, _) in ea.items()}, {k: s for k, (s, _) in eb.items()})
+            row["progress_difference"] = paired({k: p for k, (_, p) in ea.items()}, {k: p for k, (_, p) in eb.items()})["mean_difference"]
+            row["detectable_difference"] = detectable_difference(row["n"])
+            out.setdefault(f"{a} vs {b}", {})[sub] = row
+    return out
+
+
+def paired_lines(comparisons: Dict[str, Dict[str, Any]]) -> list:
+    """The paired table: per comparison and subset, the episodes paired, wins / losses / ties on success, the
+    sign-test p, the mean differences (A - B) and the difference as many episodes could detect."""
+    if not comparisons:
+        return ["paired comparisons: none (no two compared models with episode records under this out_dir)"]
+    lines = ["| A vs B | subset | paired episodes | success wins / losses / ties | sign-test p | Δ success | Δ progress | detectable Δ |",
+             "|---|---|---|---|---|---|---|---|"]
+    for pair, subs in comparisons.items():
+        for sub, r in subs.items():
+            unpaired = f" (unpaired: {r['only_a']} / {r['only_b']})" if r["only_a"] or r["only_b"] else ""
+            lines.append(f"| {pair} | {sub} | {r['n']}{unpaired} | {r['wins']} / {r['losses']} / {r['ties']} | {r['p_value']:.3f} | "
+                         f"{_num(r['mean_difference'], '+.3f')} | {_num(r['progress_difference'], '+.3f')} | {_num(r['detectable_difference'], '.3f')} |")
+    return lines
+
+
+def _num(x, spec: str) -> str:
+    return "-" if x is None else format(x, spec)
 
 
 def _subsets(table) -> list:
@@ -459,7 +568,7 @@ def _subsets(table) -> list:
 
 def side_by_side(tables: Dict[str, Any]) -> list:
     """Table 1's layout: a row per model; per domain the pooled column, then each subset. A cell: success ± spread /
-    progress ± spread over seeds (episodes per seed)."""
+    progress ± spread over seeds (episodes per seed); under it a row of their 95% intervals over episodes."""
     cols = [(d, sub) for d, t in tables.items() for sub in _subsets(t)]
     models = list(dict.fromkeys(m for t in tables.values() for m in t))
     firsts = {d: next(i for i, c in enumerate(cols) if c[0] == d) for d in tables}
@@ -473,17 +582,27 @@ def side_by_side(tables: Dict[str, Any]) -> list:
             cells.append("-" if r is None else f"{r['success_rate']:.3f} ± {r['success_rate_std']:.3f} / "
                                                f"{r['progress_rate']:.3f} ± {r['progress_rate_std']:.3f} ({r['episodes']})")
         lines.append(f"| {m} | " + " | ".join(cells) + " |")
+        # a row of its own, so that the cells stay readable and the model row keeps its shape
+        lines.append(f"| {m}: 95% CI | " + " | ".join(_ci_cell(tables[d].get(m, {}).get(sub)) for d, sub in cols) + " |")
     return lines
 
 
+def _ci_cell(r) -> str:
+    return "-" if r is None else f"{fmt_ci(r.get('success_ci'))} / {fmt_ci(r.get('progress_ci'))}"
+
+
 def _detail(table) -> list:
-    lines = ["| model | subset | episodes/seed | success rate | progress rate | env steps | output errors | invalid-action ratio | format reward |",
-             "|---|---|---|---|---|---|---|---|---|"]
+    """Per model and subset; the intervals (over episodes) and the detectable difference follow the seed statistics
+    in columns of their own, "-" where a row could not have them (aggregate)."""
+    lines = ["| model | subset | episodes/seed | success rate | progress rate | env steps | output errors | invalid-action ratio | format reward | "
+             "success 95% CI | progress 95% CI | detectable Δ success |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for model, subs in table.items():
         for sub, r in subs.items():
             extra = " | ".join(f"{r[k]:.3f}" if k in r else "-" for k in ("invalid_action_ratio", "format_reward_mean"))
             lines.append(f"| {model} | {sub} | {r['episodes']} | {r['success_rate']:.3f} ± {r['success_rate_std']:.3f} | "
-                         f"{r['progress_rate']:.3f} ± {r['progress_rate_std']:.3f} | {r['env_steps']:.1f} | {r['planner_output_errors']:.1f} | {extra} |")
+                         f"{r['progress_rate']:.3f} ± {r['progress_rate_std']:.3f} | {r['env_steps']:.1f} | {r['planner_output_errors']:.1f} | {extra} | "
+                         f"{fmt_ci(r.get('success_ci'))} | {fmt_ci(r.get('progress_ci'))} | {_num(r.get('detectable_difference'), '.3f')} |")
     return lines
 
 
@@ -505,13 +624,28 @@ def markdown(table, out) -> str:
              *(["SFT->RFT starved (FilterStarvation, no model; its row averages the other seeds) in "
                 + ", ".join(f"seed {s} at step {v['step']}" for s, v in out["starved"].items())] if out.get("starved") else []),
              *_online_lines(out.get("online")), ""]
+    lines += [INTERVALS, ""]
     hab = out.get("habitat")
     if not hab:
-        return "\n".join(lines + _detail(table))
+        return "\n".join(lines + _detail(table) + _paired_part(out, ""))
     lines += [f"EB-Habitat: {hab['episodes_per_subset']} episodes per set generated from {hab['src']} (generator seed "
               f"{hab['generator_seed']}); no EB-Habitat data in SFT or RFT. Cells: success ± spread / progress ± spread "
               "over seeds (episodes per seed).", "",
               *side_by_side({"eb_alfred": table, "eb_habitat": hab["models"]}),
               "", f"{DOMAINS['eb_alfred']}, per subset:", "", *_detail(table),
-              "", f"{DOMAINS['eb_habitat']}, per subset:", "", *_detail(hab["models"])]
+              "", f"{DOMAINS['eb_habitat']}, per subset:", "", *_detail(hab["models"]),
+              *_paired_part(out, f" ({DOMAINS['eb_alfred']})"), *_paired_part(hab, f" ({DOMAINS['eb_habitat']})")]
     return "\n".join(lines)
+
+
+INTERVALS = ("95% CI: over the episodes (Wilson score for success, a seeded bootstrap for progress), of the per-episode "
+             "mean over seeds; ± is the spread over seeds. detectable Δ: the smallest success-rate difference a comparison "
+             "on that many episodes detects (alpha 0.05, power 0.8; embrl/evaluation/stats.py detectable_difference).")
+
+
+def _paired_part(out, where: str) -> list:
+    """The paired comparisons of a results dict, when it has them (results from before them do not)."""
+    if "paired" not in out:
+        return []
+    return ["", f"Paired over the same episodes{where}: A wins an episode where its success (mean over seeds) is higher; "
+                "p: exact two-sided sign test on the wins and losses (McNemar's exact test).", "", *paired_lines(out["paired"])]

@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Dict, List, Optional, Sequence, Union
 
 from embrl.actions import ActionSpace
+from embrl.evaluation.stats import bootstrap_mean_ci, wilson
 from embrl.filenames import safe_filename
 from embrl.plan import is_int_id, parse_response, plan_items
 from embrl.prompts import eval_prompt, prompt_action_ids, user_message
@@ -192,6 +193,15 @@ def _invalid_ratio(r: Dict[str, Any]) -> float:
     return r["num_invalid_actions"] / r["num_steps"] if r["num_steps"] else 0.0
 
 
+def _intervals(rs: List[Dict[str, Any]]) -> Dict[str, Optional[List[float]]]:
+    """95% intervals of a subset's rates, so that a table of tens of episodes shows how little its third decimal
+    means: Wilson for success (a count of 0/1 outcomes), a seeded bootstrap over the episodes for progress (a
+    fraction per episode). Lists, as JSON keeps them."""
+    success = wilson(sum(r["task_success"] for r in rs), len(rs))
+    progress = bootstrap_mean_ci([r["task_progress"] for r in rs])
+    return {"success_ci": list(success) if success else None, "progress_ci": list(progress) if progress else None}
+
+
 def summarize(records: List[Dict[str, Any]]) -> Dict[str, Dict[str, float]]:
     by: Dict[str, List[Dict[str, Any]]] = {}
     for r in records:
@@ -205,6 +215,7 @@ def summarize(records: List[Dict[str, Any]]) -> Dict[str, Dict[str, float]]:
             "episodes": n,
             "success_rate": sum(r["task_success"] for r in rs) / n,
             "progress_rate": sum(r["task_progress"] for r in rs) / n,
+            **_intervals(rs),
             "env_steps": steps / n,
             # EmbodiedBench: per episode, then averaged
             "invalid_action_ratio": (sum(_invalid_ratio(r) for r in rs) / n if eb else

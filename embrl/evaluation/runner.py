@@ -16,6 +16,7 @@ from embrl.errors import ConfigError
 from embrl.evaluation.invalid import invalid_action_rules, rule_table
 from embrl.evaluation.policies import ExpertPolicy, ModelPolicy, RandomPolicy
 from embrl.evaluation.protocol import EpisodeState, episode_record, run_protocol, summarize
+from embrl.evaluation.stats import detectable_difference, fmt_ci
 from embrl.evaluation.tasks import load_habitat_tasks, load_tasks
 from embrl.filenames import safe_filename
 from embrl.safe_io import OutputLock, atomic_open, printable, warn
@@ -205,13 +206,30 @@ def _drop_old_records(folder: str) -> None:
 
 
 def summary_table(summary: Dict[str, Dict[str, float]]) -> str:
-    """The table printed and written to summary.md; subset names come from the user's files, so they are escaped."""
-    lines = ["| subset | episodes | success rate | progress rate | env steps | invalid-action ratio | output errors | parseable | format reward |",
+    """The table printed and written to summary.md; subset names come from the user's files, so they are escaped.
+    Each rate carries its 95% interval in the same cell (the column count stays), and a note under the table says
+    what difference a comparison on as many episodes could resolve: a reader comparing two such tables needs both."""
+    lines = ["| subset | episodes | success rate [95% CI] | progress rate [95% CI] | env steps | invalid-action ratio | output errors | "
+             "parseable | format reward |",
              "|---|---|---|---|---|---|---|---|---|"]
     for name, s in summary.items():
-        lines.append(f"| {printable(name)} | {s['episodes']} | {s['success_rate']:.3f} | {s['progress_rate']:.3f} | {s['env_steps']:.2f} | "
+        lines.append(f"| {printable(name)} | {s['episodes']} | {_with_ci(s['success_rate'], s.get('success_ci'))} | "
+                     f"{_with_ci(s['progress_rate'], s.get('progress_ci'))} | {s['env_steps']:.2f} | "
                      f"{s['invalid_action_ratio']:.3f} | {s['planner_output_errors']} | {s['parseable_fraction']:.3f} | {s['format_reward_mean']:.3f} |")
-    return "\n".join(lines)
+    return "\n".join(lines + ["", _interval_note(sorted({s["episodes"] for s in summary.values()}))])
+
+
+def _with_ci(rate: float, ci) -> str:
+    # a summary read back from before the intervals has none: the rate alone, not a made-up interval
+    return f"{rate:.3f} {fmt_ci(ci)}" if ci else f"{rate:.3f}"
+
+
+def _interval_note(counts: List[int]) -> str:
+    """The intervals' methods, and per episode count the smallest success-rate difference a comparison detects
+    (embrl/evaluation/stats.py: detectable_difference, alpha 0.05, power 0.8)."""
+    detect = ", ".join(f"{detectable_difference(n):.3f} at {n} episodes" for n in counts if n > 0)
+    return ("95% intervals: Wilson score (success), bootstrap over episodes (progress). Smallest success-rate difference "
+            f"a comparison on as many episodes detects (alpha 0.05, power 0.8): {detect or '-'}.")
 
 
 def run_eval(cfg: Any) -> Dict[str, Any]:
