@@ -18,7 +18,7 @@ from __future__ import annotations
 import contextlib
 import datetime
 import hashlib
-from typing import Any, Callable, Dict, Iterator, List, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterator, List, Mapping, Sequence, Tuple
 
 import torch
 
@@ -167,7 +167,7 @@ class IpcExport:
             from torch.multiprocessing.reductions import reduce_tensor
 
             self._keep = [t for _, t in named]
-            self.handles: Dict[str, Any] = {"kind": "cuda", "tensors": {n: reduce_tensor(t) for n, t in named}}
+            self.handles: Dict[str, Any] = {"kind": "cuda", "tensors": {n: cuda_handle(reduce_tensor(t)) for n, t in named}}
         else:
             from multiprocessing import shared_memory
 
@@ -192,16 +192,96 @@ class IpcExport:
             self._shm = None
 
 
+# The CUDA IPC handle of one tensor as plain data. vLLM runs its engine in a separate engine-core process and sends
+# every collective_rpc payload through its msgpack encoder (vllm/v1/serial_utils.py), which refuses what
+# `reduce_tensor` returns (a function, two classes, a dtype) unless VLLM_ALLOW_INSECURE_SERIALIZATION=1, a switch
+# that lets pickle run on whatever reaches the engine. Names, ints, bools and bytes cross it as they are.
+_CUDA_FIELDS = ("tensor_cls", "size", "stride", "offset", "storage_cls", "dtype", "device", "handle", "storage_size",
+                "storage_offset", "requires_grad", "ref_counter_handle", "ref_counter_offset", "event_handle",
+                "event_sync_required")
+_TENSOR_CLASSES = {"Tensor": lambda: torch.Tensor, "Parameter": lambda: torch.nn.Parameter}
+_STORAGE_CLASSES = {"TypedStorage": lambda: torch.TypedStorage, "UntypedStorage": lambda: torch.UntypedStorage}
+
+
+def cuda_handle(reduced: Tuple[Callable, tuple]) -> Dict[str, Any]:
+    """`torch.multiprocessing.reductions.reduce_tensor(t)` of a CUDA tensor -> a dict of str/int/bool/bytes/lists."""
+    from torch.multiprocessing.reductions import rebuild_cuda_tensor
+
+    rebuild, args = reduced
+    if rebuild is not rebuild_cuda_tensor or len(args) != len(_CUDA_FIELDS):
+        raise TypeError(f"not a CUDA tensor's reduction: {getattr(rebuild, '__name__', rebuild)} with {len(args)} arguments "
+                        f"(this torch's reduce_tensor differs from the {len(_CUDA_FIELDS)}-field layout embrl encodes)")
+    h = dict(zip(_CUDA_FIELDS, args))
+    for key, table in (("tensor_cls", _TENSOR_CLASSES), ("storage_cls", _STORAGE_CLASSES)):
+        name = h[key].__name__
+        if name not in table:
+            raise TypeError(f"CUDA IPC: unexpected {key} {h[key]!r}")
+        h[key] = name
+    h["dtype"] = str(h["dtype"]).replace("torch.", "")
+    h["size"], h["stride"] = [int(x) for x in h["size"]], [int(x) for x in h["stride"]]
+    for key in ("offset", "device", "storage_size", "storage_offset", "ref_counter_offset"):
+        h[key] = int(h[key])
+    for key in ("handle", "ref_counter_handle", "event_handle"):
+        h[key] = None if h[key] is None else bytes(h[key])
+    h["requires_grad"], h["event_sync_required"] = bool(h["requires_grad"]), bool(h["event_sync_required"])
+    return h
+
+
+def cuda_rebuild_args(h: Mapping[str, Any], device: int) -> tuple:
+    """`cuda_handle`'s inverse: the arguments of `rebuild_cuda_tensor`, opened on `device` (this process's index of
+    the GPU the handle lives on)."""
+    args = dict(h)
+    args["tensor_cls"] = _TENSOR_CLASSES[args["tensor_cls"]]()
+    args["storage_cls"] = _STORAGE_CLASSES[args["storage_cls"]]()
+    args["dtype"] = getattr(torch, args["dtype"])
+    args["size"], args["stride"] = torch.Size(args["size"]), tuple(args["stride"])
+    args["device"] = device
+    return tuple(args[k] for k in _CUDA_FIELDS)
+
+
+# The object-store path's payload as plain data: vLLM's msgpack encoder carries a torch.Tensor, but the engine core
+# decodes `collective_rpc` arguments without a type, so a tensor reaches the worker as a [dtype, shape, buffer-index]
+# list (measured with vllm 0.32's MsgpackEncoder/MsgpackDecoder). Raw bytes cross as bytes, on every vLLM version.
+def plain_state(named: Sequence[Tuple[str, torch.Tensor]]) -> List[list]:
+    out = []
+    for name, t in named:
+        t = t.detach().to("cpu").contiguous()
+        out.append([name, str(t.dtype).replace("torch.", ""), [int(x) for x in t.shape],
+                    t.view(-1).view(torch.uint8).numpy().tobytes()])
+    return out
+
+
+def open_plain_state(entries: Sequence[Sequence[Any]]) -> List[Tuple[str, torch.Tensor]]:
+    """`plain_state`'s inverse; a malformed entry is an error naming it."""
+    named = []
+    for i, e in enumerate(entries):
+        if len(e) != 4 or not isinstance(e[0], str) or not isinstance(e[3], (bytes, bytearray, memoryview)):
+            raise TypeError(f"weight sync: entry {i} is not [name, dtype, shape, bytes]: {type(e).__name__} of {len(e)}")
+        name, dtype, shape, raw = e
+        dt = getattr(torch, str(dtype), None)
+        if not isinstance(dt, torch.dtype):
+            raise TypeError(f"weight sync: entry {i} ('{name}') has unknown dtype {dtype!r}")
+        want = int(torch.Size(shape).numel()) * torch.empty((), dtype=dt).element_size()
+        if len(raw) != want:
+            raise ValueError(f"weight sync: entry {i} ('{name}') has {len(raw)} bytes, shape {list(shape)} of {dtype} needs {want}")
+        if want == 0:
+            named.append((name, torch.empty(tuple(shape), dtype=dt)))
+        else:
+            named.append((name, torch.frombuffer(bytearray(raw), dtype=torch.uint8).view(dt).reshape(tuple(shape))))
+    return named
+
+
 def open_ipc(handles: Dict[str, Any], load: Callable[[List[Tuple[str, torch.Tensor]]], None]) -> str:
     """An engine's side of `IpcExport`: rebuilds the tensors, loads them, returns the fingerprint of what it read."""
     fp = Fingerprint()
     if handles["kind"] == "cuda":
         device = torch.cuda.current_device()
         named = []
-        for name, (rebuild, args) in handles["tensors"].items():
-            args = list(args)
-            args[6] = device  # the same physical GPU, under this process's device numbering
-            named.append((name, rebuild(*args)))
+        from torch.multiprocessing.reductions import rebuild_cuda_tensor
+
+        for name, h in handles["tensors"].items():
+            # the same physical GPU, under this process's device numbering
+            named.append((name, rebuild_cuda_tensor(*cuda_rebuild_args(h, device))))
         for n, t in named:
             fp.update(n, t)
         load(named)

@@ -59,9 +59,13 @@ class _Recorder:
     def __init__(self, log: List[Call], name: str, returns: Dict[str, Any]):
         self._log, self._name, self._returns = log, name, returns
 
+    SUBOBJECTS = ("llm_engine",)  # attributes embrl reads to call methods on (LLM.llm_engine.reset_encoder_cache)
+
     def __getattr__(self, method: str):
         if method.startswith("_"):  # probes such as copy's `__deepcopy__` are not calls embrl makes
             raise AttributeError(method)
+        if method in self.SUBOBJECTS:
+            return _Recorder(self._log, f"{self._name}.{method}", {})
 
         def call(*args, **kwargs):
             self._log.append((f"{self._name}.{method}", args, kwargs))
@@ -80,6 +84,8 @@ def _constructor(log: List[Call], name: str, returns: Optional[Dict[str, Any]] =
 
 def _drive_backend(vllm, model_dir: str, config: str, overrides: List[str]) -> List[Call]:
     """Every vLLM call `VLLMBackend` makes (start, generation with a JSON schema, sleep, each weight path)."""
+    import torch
+
     from embrl.rollout.vllm_backend import VLLMBackend
     from embrl.samples import PromptRequest, SamplingParams
 
@@ -97,7 +103,7 @@ def _drive_backend(vllm, model_dir: str, config: str, overrides: List[str]) -> L
         b.sleep()
         b.wake_up(["weights"])
         b.wake_up(["kv_cache"])
-        b.load_weights({"w": None}, 1)
+        b.load_weights({"w": torch.zeros(1)}, 1)
         b.init_weight_group("127.0.0.1", 29500, 1, 2)
         b.receive_broadcast([("w", "float32", (1,))], 2)
         b.receive_ipc({}, 3)
@@ -218,6 +224,14 @@ def test_engine_calls_bind_to_vllm_signatures(vllm, backend_calls):
             problems.append(_bind_problem("vllm.SamplingParams", vllm.SamplingParams, args, kwargs, takes_self=False))
         elif name == "StructuredOutputsParams":
             problems.append(_bind_problem("vllm.sampling_params.StructuredOutputsParams", StructuredOutputsParams, args, kwargs, takes_self=False))
+        elif name.startswith("LLM.llm_engine."):
+            from vllm.v1.engine.llm_engine import LLMEngine
+
+            method = name.rsplit(".", 1)[1]
+            if not callable(getattr(LLMEngine, method, None)):
+                problems.append(f"vllm.v1.engine.llm_engine.LLMEngine.{method}: no such method")
+                continue
+            problems.append(_bind_problem(f"LLMEngine.{method}", getattr(LLMEngine, method), args, kwargs))
         elif name.startswith("LLM."):
             method = name.split(".", 1)[1]
             if not callable(getattr(vllm.LLM, method, None)):
@@ -228,7 +242,8 @@ def test_engine_calls_bind_to_vllm_signatures(vllm, backend_calls):
                 problems += _rpc_problems(WeightSyncExtension, args, kwargs)
     _report(vllm, [p for p in problems if p])
     called = {c[0] for c in backend_calls}
-    assert {"SamplingParams", "StructuredOutputsParams", "LLM.generate", "LLM.collective_rpc", "LLM.reset_prefix_cache"} <= called
+    assert {"SamplingParams", "StructuredOutputsParams", "LLM.generate", "LLM.collective_rpc", "LLM.reset_prefix_cache",
+            "LLM.reset_mm_cache", "LLM.llm_engine.reset_encoder_cache"} <= called
 
 
 def _rpc_problems(extension: type, args: tuple, kwargs: dict) -> List[str]:
@@ -315,7 +330,9 @@ def test_worker_extension_calls_bind(vllm):
     with pytest.MonkeyPatch.context() as mp:
         for fn in ("initialize_layerwise_reload", "finalize_layerwise_reload"):
             mp.setattr(layerwise, fn, lambda *a, _fn=fn, **k: log.append((_fn, a, k)))
-        _Worker().load_state([("model.embed_tokens.weight", torch.zeros(2))])
+        from embrl.learner.weight_sync import plain_state
+
+        _Worker().load_state(plain_state([("model.embed_tokens.weight", torch.zeros(2))]))
     real = {"initialize_layerwise_reload": layerwise.initialize_layerwise_reload,
             "finalize_layerwise_reload": layerwise.finalize_layerwise_reload, "model.load_weights": Qwen2ForCausalLM.load_weights}
     problems = []
@@ -400,3 +417,32 @@ def test_gpu_and_cpu_constraints_agree():
     gpu, cpu = _pins("constraints-gpu.txt"), _pins("constraints-cpu.txt")
     differ = {n: (gpu[n], cpu[n]) for n in gpu.keys() & cpu.keys() if _release(gpu[n]) != _release(cpu[n])}
     assert not differ, f"constraints-gpu.txt and constraints-cpu.txt pin different versions (gpu, cpu): {differ}"
+
+
+def test_the_unsent_layer_warnings_are_counted_not_printed_and_others_still_pass():
+    """vLLM's layerwise reload warns once per layer that received no weight; embrl sends only what trains (a frozen
+    vision tower never), so those lines name layers left out on purpose. The filter is bound to vLLM's logger by name:
+    a rename in vLLM fails here."""
+    import logging
+
+    from vllm.model_executor.model_loader.reload import layerwise
+
+    from embrl.rollout.vllm_worker import _unsent_layers_quiet
+
+    seen = []
+
+    class Keep(logging.Handler):
+        def emit(self, record):
+            seen.append(record.getMessage())
+
+    h = Keep(level=logging.DEBUG)
+    layerwise.logger.addHandler(h)
+    try:
+        with _unsent_layers_quiet() as f:
+            layerwise.logger.warning("%s: Failed to load weights", "Qwen2_5_VisionBlock")
+            layerwise.logger.warning("%s: Failed to load weights", "Qwen2_5_VisionPatchEmbed")
+            layerwise.logger.warning("something else")
+        layerwise.logger.warning("%s: Failed to load weights", "after")
+    finally:
+        layerwise.logger.removeHandler(h)
+    assert f.kept == 2 and seen == ["something else", "after: Failed to load weights"]
