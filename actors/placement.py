@@ -7,7 +7,7 @@ import time
 from dataclasses import dataclass, field
 from typing import Any, Dict, List, Optional
 
-COLOCATED_SHARE = 0.2  # each colocated role takes this fraction of a GPU (OpenRLHF's convention)
+from embrl.rollout.tp_layout import COLOCATED_SHARE, engine_bundles
 
 
 class PlacementError(RuntimeError):
@@ -21,6 +21,7 @@ class RolePlan:
     per_member: Dict[str, float]  # resources one member asks for
     group: str  # which placement group it lives in
     nodes: int = 1  # actor/reference: members spread over this many nodes
+    span: int = 1  # bundles one member owns: a tensor-parallel engine's workers, one GPU bundle each (tp_layout)
 
 
 @dataclass
@@ -60,16 +61,23 @@ def plan_layout(cfg: Any) -> Layout:
         strict = ln.num_gpus_per_node == 1
         return Layout(roles, {r.group: [dict(r.per_member) for _ in range(r.count)] for r in roles},
                       strategies={"engines": "SPREAD", "actor": "STRICT_SPREAD" if strict else "SPREAD"})
+    tp = int(ro.tensor_parallel_size)
     if cfg.resources.colocate_all:
         bundles = [{"GPU": 1.0, "CPU": 1.0} for _ in range(n_actor)]
-        roles = [RolePlan("engine", ro.num_engines, {"GPU": COLOCATED_SHARE * ro.tensor_parallel_size}, "shared"),
+        # TP > 1: the engine actor holds nothing; vLLM's workers take COLOCATED_SHARE of each of its tp bundles
+        engine = {"GPU": COLOCATED_SHARE} if tp == 1 else {"GPU": 0.0, "CPU": 0.0}
+        roles = [RolePlan("engine", ro.num_engines, engine, "shared", span=tp),
                  RolePlan("actor", n_actor, {"GPU": COLOCATED_SHARE}, "shared", ln.num_nodes)]
         if need_ref:
             roles.append(RolePlan("reference", n_ref, {"GPU": COLOCATED_SHARE}, "shared", ref.num_nodes))
         return Layout(roles, {"shared": bundles})
-    roles = [RolePlan("engine", ro.num_engines, {"GPU": float(ro.tensor_parallel_size), "CPU": 1.0}, "engines"),
+    # one single-GPU bundle per engine worker (vLLM refuses a bundle of more than one GPU); with TP > 1 the actor
+    # takes the first bundle's CPU and its workers the GPUs
+    engine = {"GPU": 1.0, "CPU": 1.0} if tp == 1 else {"GPU": 0.0, "CPU": 1.0}
+    roles = [RolePlan("engine", ro.num_engines, engine, "engines", span=tp),
              RolePlan("actor", n_actor, {"GPU": 1.0, "CPU": 1.0}, "actor", ln.num_nodes)]
-    groups = {"engines": [dict(roles[0].per_member) for _ in range(ro.num_engines)], "actor": [dict(roles[1].per_member) for _ in range(n_actor)]}
+    groups = {"engines": [{"GPU": 1.0, "CPU": 1.0} for _ in range(ro.num_engines * tp)],
+              "actor": [dict(roles[1].per_member) for _ in range(n_actor)]}
     if need_ref:
         if cfg.resources.colocate_actor_ref:
             roles[1].per_member = {"GPU": 0.5, "CPU": 0.5}
@@ -94,6 +102,10 @@ def check_fits(layout: Layout, nodes: List[Dict[str, float]]) -> None:
             raise PlacementError(f"placement group '{g}' puts its {len(bundles)} members on {len(bundles)} different nodes "
                                  f"('learner.num_nodes') but the cluster has {len(nodes)} node(s)")
     max_gpu_node = max((n.get("GPU", 0.0) for n in nodes), default=0.0)
+    eng = layout.role("engine")
+    if eng is not None and eng.span > 1 and nodes and eng.span > max_gpu_node + 1e-9:
+        raise PlacementError(f"an engine with 'rollout.tensor_parallel_size'={eng.span} needs {eng.span} GPUs on one node "
+                             f"(largest node has {max_gpu_node:g})")
     for r in layout.roles:
         if r.role in ("actor", "reference") and r.per_member.get("GPU"):
             per_node = r.count // max(r.nodes, 1)
@@ -142,11 +154,17 @@ def actor_options(layout: Layout, pgs: Dict[str, Any], role: str) -> List[Dict[s
                 break
             offset += r.count
     for i in range(plan.count):
-        bundle = offset + i if plan.group == "cpu" else i % len(layout.groups[plan.group])
+        if plan.span > 1:  # the first of the engine's own bundles; vLLM places its workers in all of them
+            bundle = engine_bundles(plan.span, i)[0]
+        else:
+            bundle = offset + i if plan.group == "cpu" else i % len(layout.groups[plan.group])
         opts.append({
             "num_cpus": plan.per_member.get("CPU", 0.0),
             "num_gpus": plan.per_member.get("GPU", 0.0),
-            "scheduling_strategy": PlacementGroupSchedulingStrategy(pgs[plan.group], placement_group_bundle_index=bundle),
+            # a TP engine's workers are child tasks: vLLM finds the group through get_current_placement_group(),
+            # which is None unless the children are captured
+            "scheduling_strategy": PlacementGroupSchedulingStrategy(pgs[plan.group], placement_group_bundle_index=bundle,
+                                                                    placement_group_capture_child_tasks=plan.span > 1),
         })
     return opts
 

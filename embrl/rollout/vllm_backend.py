@@ -46,6 +46,13 @@ class VLLMBackend(SleepState):
             structured_outputs_config={"backend": "xgrammar"},  # the library of the hf engine's guided decoding
         )
         if cfg.resources.use_gpu:
+            import os
+
+            from embrl.rollout.tp_layout import tp_launch
+
+            launch = tp_launch(r.tensor_parallel_size, engine_id, bool(cfg.resources.colocate_all))
+            os.environ.update(launch["env"])  # read by vLLM's Ray executor when the engine starts
+            kwargs.update(launch["kwargs"])
             # the sleep-mode allocator only pays where the engines sleep: colocated with the learner (actors/driver.py)
             kwargs.update(gpu_memory_utilization=r.gpu_memory_utilization, enable_sleep_mode=r.enable_sleep and cfg.resources.colocate_all)
             if cfg.model.kind == "qwen2_5_vl":

@@ -54,3 +54,50 @@ def test_cpu_layout_over_two_learner_nodes_puts_one_rank_on_each():
         check_fits(lay, [{"CPU": 8.0}])
     single = plan_layout(load_config(os.path.join(CONFIGS, "test_cpu.yaml")))
     assert list(single.groups) == ["cpu"] and single.strategy_of("cpu") == "PACK"
+
+
+def _tp2(config, *extra):
+    return plan_layout(load_config(os.path.join(CONFIGS, config), ["rollout.tensor_parallel_size=2", "rollout.num_engines=4", *extra]))
+
+
+def test_tp2_engines_own_two_single_gpu_bundles_and_capture_their_workers():
+    """vLLM's Ray executor refuses a bundle of more than one GPU and finds its placement group only when the engine
+    actor captures child tasks; before, an engine asked for 2 GPUs itself and its workers could not be placed."""
+    from actors.placement import actor_options
+
+    lay = _tp2("rft_paper.yaml")
+    assert lay.groups["engines"] == [{"GPU": 1.0, "CPU": 1.0}] * 8 and lay.need("GPU") == 16
+    assert lay.role("engine").per_member == {"GPU": 0.0, "CPU": 1.0} and lay.role("engine").span == 2
+    opts = actor_options(lay, {"engines": "pg-engines", "actor": "pg-actor"}, "engine")
+    assert [o["scheduling_strategy"].placement_group_bundle_index for o in opts] == [0, 2, 4, 6]
+    assert all(o["num_gpus"] == 0 and o["scheduling_strategy"].placement_group_capture_child_tasks for o in opts)
+    assert all(o["scheduling_strategy"].placement_group == "pg-engines" for o in opts)
+    learner = actor_options(lay, {"engines": "pg-engines", "actor": "pg-actor"}, "actor")
+    assert not any(o["scheduling_strategy"].placement_group_capture_child_tasks for o in learner)
+    check_fits(lay, [NODE] * 2)
+    with pytest.raises(PlacementError, match="'rollout.tensor_parallel_size'=2 needs 2 GPUs on one node"):
+        check_fits(lay, [{"GPU": 1.0, "CPU": 8.0}] * 16)
+
+
+def test_tp2_colocated_engines_share_the_learners_bundles():
+    from actors.placement import actor_options
+    from embrl.rollout.tp_layout import COLOCATED_SHARE, tp_launch
+
+    lay = _tp2("rft_paper_release.yaml", "rollout.sync_backend=object_store")
+    assert list(lay.groups) == ["shared"] and len(lay.groups["shared"]) == 8 and lay.need("GPU") == 8
+    opts = actor_options(lay, {"shared": "pg"}, "engine")
+    assert [o["scheduling_strategy"].placement_group_bundle_index for o in opts] == [0, 2, 4, 6]
+    assert all(o["num_gpus"] == 0 and o["scheduling_strategy"].placement_group_capture_child_tasks for o in opts)
+    # on every GPU: a learner rank and one engine worker, each COLOCATED_SHARE (the worker's share via vLLM's env)
+    assert float(tp_launch(2, 1, True)["env"]["VLLM_RAY_PER_WORKER_GPUS"]) == COLOCATED_SHARE
+    assert lay.role("actor").per_member["GPU"] + COLOCATED_SHARE <= 1.0
+    check_fits(lay, [NODE])
+
+
+def test_tp1_engines_keep_one_bundle_each():
+    from actors.placement import actor_options
+
+    lay = plan_layout(load_config(os.path.join(CONFIGS, "rft_paper.yaml")))
+    opts = actor_options(lay, {"engines": "pg", "actor": "pa"}, "engine")
+    assert [o["scheduling_strategy"].placement_group_bundle_index for o in opts] == list(range(8))
+    assert all(o["num_gpus"] == 1.0 and not o["scheduling_strategy"].placement_group_capture_child_tasks for o in opts)

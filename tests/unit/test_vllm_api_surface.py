@@ -33,7 +33,11 @@ Call = Tuple[str, tuple, dict]  # (what was called, positional args, keywords)
 DRIVES = {
     "cpu": ("test_cpu.yaml", ["rollout.backend=vllm"], {"model_type": "qwen2"}),
     "gpu-release": ("rft_paper_release.yaml", [], {"model_type": "qwen2_5_vl", "text_config": {"tie_word_embeddings": False}}),
+    # a tensor-parallel engine: vLLM's Ray executor, its workers on the engine's own bundles (embrl/rollout/tp_layout.py)
+    "gpu-tp2": ("rft_paper.yaml", ["rollout.tensor_parallel_size=2", "rollout.num_engines=4"],
+                {"model_type": "qwen2_5_vl", "text_config": {"tie_word_embeddings": False}}),
 }
+RAY_EXECUTOR_ENV = ("VLLM_RAY_BUNDLE_INDICES", "VLLM_RAY_PER_WORKER_GPUS")
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +86,7 @@ def _constructor(log: List[Call], name: str, returns: Optional[Dict[str, Any]] =
     return construct
 
 
-def _drive_backend(vllm, model_dir: str, config: str, overrides: List[str]) -> List[Call]:
+def _drive_backend(vllm, model_dir: str, config: str, overrides: List[str], engine_id: int = 0) -> List[Call]:
     """Every vLLM call `VLLMBackend` makes (start, generation with a JSON schema, sleep, each weight path)."""
     import torch
 
@@ -95,8 +99,11 @@ def _drive_backend(vllm, model_dir: str, config: str, overrides: List[str]) -> L
         mp.setattr(vllm, "LLM", _constructor(log, "LLM", llm_returns))
         mp.setattr(vllm, "SamplingParams", _constructor(log, "SamplingParams"))
         mp.setattr("vllm.sampling_params.StructuredOutputsParams", _constructor(log, "StructuredOutputsParams"))
+        for k in RAY_EXECUTOR_ENV:
+            mp.setenv(k, "")  # restored afterwards: the backend sets them for vLLM's Ray executor
         cfg = load_config(os.path.join(CONFIGS, config), overrides + [f"model.path={model_dir}"])
-        b = VLLMBackend(model_dir, cfg)
+        b = VLLMBackend(model_dir, cfg, engine_id)
+        log.append(("env", (), {k: os.environ[k] for k in RAY_EXECUTOR_ENV}))
         schema = {"type": "object", "properties": {"action": {"type": "string"}}, "required": ["action"]}
         b.generate([PromptRequest((0, 0), "u", "[]", [], 2, 1, prompt_ids=[1, 2, 3])],
                    SamplingParams(0.7, 0.9, 5, 8, json_schema=schema), 0)
@@ -446,3 +453,29 @@ def test_the_unsent_layer_warnings_are_counted_not_printed_and_others_still_pass
     finally:
         layerwise.logger.removeHandler(h)
     assert f.kept == 2 and seen == ["something else", "after: Failed to load weights"]
+
+
+@pytest.mark.vllm
+@pytest.mark.parametrize("engine_id,colocated,bundles,share", [(0, False, "0,1", "1.0"), (3, False, "6,7", "1.0"), (1, True, "2,3", "0.2")])
+def test_a_tp2_engine_starts_vllms_ray_executor_on_its_own_bundles(vllm, tmp_path, engine_id, colocated, bundles, share):
+    """TP > 1 inside a placement group: vLLM must use its Ray executor (the actor holds no GPU; each worker one
+    single-GPU bundle) and be told the engine's bundles; before, the actor asked for 2 GPUs and vLLM's workers could
+    not be placed."""
+    config, overrides, model_config = DRIVES["gpu-tp2"]
+    (tmp_path / "config.json").write_text(json.dumps(model_config))
+    if colocated:
+        # colocated with TP > 1 the config allows object_store only (ipc needs one GPU per engine, nccl two processes per GPU)
+        config, overrides = "rft_paper_release.yaml", ["rollout.tensor_parallel_size=2", "rollout.num_engines=4", "rollout.sync_backend=object_store"]
+    log = _drive_backend(vllm, str(tmp_path), config, overrides, engine_id)
+    (llm,) = _calls(log, "LLM")
+    assert llm[2]["tensor_parallel_size"] == 2 and llm[2]["distributed_executor_backend"] == "ray"
+    assert _calls(log, "env")[0][2] == {"VLLM_RAY_BUNDLE_INDICES": bundles, "VLLM_RAY_PER_WORKER_GPUS": share}
+    assert all(os.environ.get(k, "") == "" for k in RAY_EXECUTOR_ENV)  # the drive restored them
+
+
+@pytest.mark.vllm
+def test_a_tp1_engine_keeps_the_uniprocess_executor(vllm, tmp_path):
+    (tmp_path / "config.json").write_text(json.dumps(DRIVES["gpu-release"][2]))
+    log = _drive_backend(vllm, str(tmp_path), "rft_paper.yaml", [])
+    (llm,) = _calls(log, "LLM")
+    assert "distributed_executor_backend" not in llm[2] and _calls(log, "env")[0][2] == {k: "" for k in RAY_EXECUTOR_ENV}
