@@ -30,7 +30,8 @@ class BarrierRound:
         self.min_pass = cfg.experimental.partial_min_pass
         if self.min_pass is None and history is not None:  # auto: fixed for the round (the history changes at its end)
             self.min_pass = history.min_pass(self.n_full, self.k)
-        self.queue = chunks(prompts, self.mb)  # the next micro-batch goes to the engine idle longest
+        self.queue = chunks(prompts, self.mb)  # the next call's prompts go to the engine idle longest
+        self.share = cfg.rollout.backend == "vllm"  # see _take
         self.calls = 0  # this round's calls in flight
         self.reward_refs: List[Any] = []
         self.pending: List[Any] = []  # partial groups: reward results that may ask for the rest of some groups
@@ -40,10 +41,30 @@ class BarrierRound:
         return len(self.queue)
 
     def dispatch(self, pool: Any) -> None:
-        for i in pool.free():
-            if self.queue:
-                pool.generate(i, self.queue.pop(0), self)
-                self.calls += 1
+        free = pool.free()
+        for n, i in enumerate(free):
+            if not self.queue:
+                break
+            pool.generate(i, self._take(len(free) - n), self)
+            self.calls += 1
+
+    def _take(self, engines: int) -> List[PromptRequest]:
+        """The next call's prompts. vLLM schedules the sequences of one call itself (continuous batching), so a free
+        vLLM engine gets an equal share of what is left among the engines free now (the whole round at its start,
+        split evenly); the hf and mock engines take one micro-batch (`rollout.micro_rollout_batch_size`) per call,
+        which they run padded to its longest. A lost call's prompts go back to the front either way."""
+        if not self.share:
+            return self.queue.pop(0)
+        want = -(-sum(len(c) for c in self.queue) // max(engines, 1))
+        out: List[PromptRequest] = []
+        while self.queue and len(out) < want:
+            head, need = self.queue[0], want - len(out)
+            out += head[:need]
+            if len(head) > need:
+                self.queue[0] = head[need:]
+            else:
+                self.queue.pop(0)
+        return out
 
     def waiting(self) -> List[Any]:
         return self.pending

@@ -13,7 +13,7 @@ import pytest
 
 from tests.conftest import ROOT
 
-SECTIONS = ["scoring", "orchestration", "overhead", "scaling", "filter", "learner", "prefix", "eval_cache", "engine", "sync", "async", "online"]
+SECTIONS = ["scoring", "orchestration", "overhead", "scaling", "filter", "learner", "prefix", "eval_cache", "engine", "batching", "sync", "async", "online"]
 
 
 def _smoke(tmp_path, *only):
@@ -62,6 +62,10 @@ def test_every_section_prints_finite_rows(tmp_path):
     # the engine's three arms on both prompt lengths, each against one request per call
     assert {r["what"] for r in by["engine"]} == {f"{c}: {a}, samples/s" for c in ("short", "long")
                                                  for a in ("per request", "one call, sdpa", "one call, grouped-head")}
+    # vllm-cpu: embrl's two dispatches against vLLM's offline generate, both prompt sets, every round fully counted
+    assert {r["what"] for r in by["batching"]} == {f"{c}: {w}" for c in ("long", "short") for w in (
+        "vLLM offline LLM.generate", "embrl, micro-batches of 2, one call at a time (before)", "embrl, the round's share in one call (now)")}
+    assert all(r["value"] > 0 for r in by["batching"])
     # the async section's step/accuracy rows survive steps that generated nothing
     assert {r["what"] for r in by["async"]} >= {"seconds per step, sync", "seconds per step, async", "seconds per step, async, max_staleness=2"}
     waste = {r["what"].split(", ", 1)[1]: r["value"] for r in by["filter"] if r["what"].startswith("generated/trained samples, ")}
