@@ -215,6 +215,86 @@ def check_hf_engine_logprobs(ctx: Dict[str, Any]) -> str:
     return f"T={T} top-p={P}, {tokens} tokens: max |dlogp| {worst:.2e}"
 
 
+def check_mrope(ctx: Dict[str, Any]) -> str:
+    """Issue 44 item 2 on the device in bf16: the learner scores an image sample with Qwen2.5-VL's 3-D rope positions
+    (mm_token_type_ids), equal to the model called on the processor's inputs, and leaves the offset the tiny model's
+    16 image tokens (an 8x8 patch grid merged 2x2, 4 rows of positions) imply: 4 - 16 = -12."""
+    from embrl.learner.batching import collate, response_start
+    from embrl.learner.policy import LogProbModel
+    from embrl.learner.prefix import forward_logits
+    from embrl.loss import token_logprobs
+    from embrl.models.processor import mm_token_type_ids
+    from embrl.rollout.hf import prompt_inputs
+
+    device = ctx["device"]
+    dtype = "bfloat16" if device == "cuda" or _cpu_bf16() else "float32"
+    ref = LogProbModel(ctx["model"], learner_cfg(dtype).model, temperature=1.0, device=device)
+    s = ctx["samples"][0]
+    got = torch.tensor(ref.logprobs([s], 1)[0], dtype=torch.float64)
+    grid = prompt_inputs(ref.proc, vl_message(ctx["image"]))["image_grid_thw"][0].tolist()
+    image_tokens, rows = grid[0] * grid[1] * grid[2] // 4, max(grid[1], grid[2]) // 2
+    delta = int(ref.model.model.rope_deltas.reshape(-1)[0])
+    assert delta == rows - image_tokens, f"rope offset {delta}, M-RoPE gives {rows - image_tokens} for grid {grid}"
+    inputs = {k: v.to(device) for k, v in prompt_inputs(ref.proc, vl_message(ctx["image"])).items()}
+    ids = torch.tensor([s.prompt_ids + s.response_ids], device=device)
+    assert inputs["input_ids"][0].tolist() == s.prompt_ids, "the sample's prompt is not the processor's"
+    with torch.no_grad():
+        logits = ref.model(input_ids=ids, attention_mask=torch.ones_like(ids), pixel_values=inputs["pixel_values"],
+                           image_grid_thw=inputs["image_grid_thw"], mm_token_type_ids=mm_token_type_ids(ids, ref.proc)).logits
+    want = token_logprobs(logits[:, len(s.prompt_ids) - 1:-1], ids[:, len(s.prompt_ids):], 1.0, ref._banned_t())[0].double().cpu()
+    diff = float((got - want).abs().max())
+    tol = 2e-2 if dtype == "bfloat16" else 1e-4
+    assert diff < tol, f"learner vs model log-probs on an image sample differ by {diff:.3g} ({dtype})"
+    batch = collate([s], ref.proc, ref.pad_id, banned=ref.banned)
+    batch.pop("mm_token_type_ids")  # the 1-D positions the learner ran before: a figure, not asserted in bf16
+    start = response_start([s])
+    with torch.no_grad():
+        one_d = token_logprobs(forward_logits(ref.model, batch, device, start), batch["input_ids"][:, start + 1:].to(device), 1.0,
+                               ref._banned_t())[0, -len(s.response_ids):].double().cpu()
+    del ref
+    return f"{dtype}: rope offset {delta}, max |dlogp| vs model {diff:.2e} (1-D positions: {float((one_d - got).abs().max()):.2e})"
+
+
+def check_image_processors(ctx: Dict[str, Any]) -> str:
+    """Where torchvision is installed (GPU machines) transformers resolves Qwen2.5-VL's image processor to its
+    torchvision backend, as vLLM does and embrl now does too; the PIL backend is what the CPU tests run. How far the
+    two are apart on the same frames: patch grids must be equal (else the image token counts differ), pixel values and
+    the model's log-probs of an image sample are figures."""
+    if importlib.util.find_spec("torchvision") is None:
+        raise Skip("torchvision is not installed: only the PIL backend exists here (the one the CPU tests run)")
+    from PIL import Image
+
+    try:
+        from transformers import Qwen2VLImageProcessor, Qwen2VLImageProcessorPil
+    except ImportError as e:  # transformers < 5 has one backend per class name
+        raise Skip(f"this transformers has no PIL/torchvision backend pair: {e}") from e
+
+    from embrl.models.processor import load_processor, mm_token_type_ids
+    from embrl.models.tiny import load_model
+
+    device = ctx["device"]
+    text_proc = load_processor(ctx["model"], learner_cfg("float32").model)
+    frames = [Image.open(ctx["image"]).convert("RGB"), Image.open(ctx["image"]).convert("RGB").resize((300, 200))]
+    tv, pil = Qwen2VLImageProcessor.from_pretrained(ctx["model"]), Qwen2VLImageProcessorPil.from_pretrained(ctx["model"])
+    worst_px = 0.0
+    for f in frames:
+        a, b = tv(images=[f], return_tensors="pt"), pil(images=[f], return_tensors="pt")
+        assert torch.equal(a["image_grid_thw"], b["image_grid_thw"]), f"patch grids differ: {a['image_grid_thw']} vs {b['image_grid_thw']}"
+        worst_px = max(worst_px, float((a["pixel_values"].float() - b["pixel_values"].float()).abs().max()))
+    s = ctx["samples"][0]
+    model = load_model(ctx["model"], "float32", "sdpa").to(device).eval()
+    ids = torch.tensor([s.prompt_ids + s.response_ids], device=device)
+    lps = []
+    for proc in (tv, pil):
+        px = proc(images=[frames[0]], return_tensors="pt")
+        with torch.no_grad():
+            logits = model(input_ids=ids, pixel_values=px["pixel_values"].to(device), image_grid_thw=px["image_grid_thw"].to(device),
+                           mm_token_type_ids=mm_token_type_ids(ids, text_proc)).logits[0].float()
+        lps.append(torch.log_softmax(logits[len(s.prompt_ids) - 1:-1], -1).gather(1, ids[0, len(s.prompt_ids):, None]).cpu())
+    del model
+    return f"grids equal; max |dpixel| {worst_px:.2e}, max |dlogp| (float32) {float((lps[0] - lps[1]).abs().max()):.2e}"
+
+
 def ipc_child(handles: Dict[str, Any], device: str, queue: Any) -> None:
     """The engine's side, in a process of its own: open the handles, load copies, fingerprint both."""
     try:
@@ -321,6 +401,8 @@ CHECKS: List[Tuple[str, Callable[[Dict[str, Any]], str]]] = [
     ("learner_bf16_torch", check_learner_bf16),
     ("deepspeed_zero3_1rank", check_deepspeed_zero3),
     ("hf_engine_logprobs", check_hf_engine_logprobs),
+    ("mrope_image_positions", check_mrope),
+    ("image_processor_backends", check_image_processors),
     ("ipc_weight_path", check_ipc),
     ("attention_impl", check_attention),
     ("peak_memory_train_round", check_peak_memory),

@@ -45,12 +45,13 @@ def save_image_processor(out_dir: str, min_pixels: int = 56 * 56, max_pixels: in
     ip.save_pretrained(out_dir)
 
 
-def _image_processor_class():
-    try:
-        from transformers import Qwen2VLImageProcessorPil as cls
-    except ImportError:  # older transformers
-        from transformers import Qwen2VLImageProcessor as cls
-    return cls
+def _load_image_processor(path: str, **kwargs: Any) -> Any:
+    """The class vLLM's HF processor resolves for this checkpoint on this machine (transformers' auto class): the
+    torchvision backend where torchvision is installed, as on GPU machines, else the PIL one. Forcing the PIL class
+    would have the learner and the engines resize the same frame with different code on GPUs."""
+    from transformers import AutoImageProcessor
+
+    return AutoImageProcessor.from_pretrained(path, **kwargs)
 
 
 @dataclass
@@ -69,7 +70,7 @@ class VLProcessor:
             kwargs["min_pixels"] = min_pixels
         if max_pixels:
             kwargs["max_pixels"] = max_pixels
-        ip = _image_processor_class().from_pretrained(path, **kwargs)
+        ip = _load_image_processor(path, **kwargs)
         if min_pixels or max_pixels:  # older/newer versions read size or min/max_pixels
             if hasattr(ip, "size") and isinstance(ip.size, dict):
                 ip.size = {"shortest_edge": min_pixels or ip.size.get("shortest_edge"), "longest_edge": max_pixels or ip.size.get("longest_edge")}

@@ -14,8 +14,8 @@ from embrl import config as schema
 from embrl import gpucheck
 from tests.conftest import ROOT
 
-CHECKS = ["learner_bf16_torch", "deepspeed_zero3_1rank", "hf_engine_logprobs", "ipc_weight_path", "attention_impl",
-          "peak_memory_train_round"]
+CHECKS = ["learner_bf16_torch", "deepspeed_zero3_1rank", "hf_engine_logprobs", "mrope_image_positions", "image_processor_backends",
+          "ipc_weight_path", "attention_impl", "peak_memory_train_round"]
 
 
 def _run(tmp_path, *args, timeout=420):
@@ -49,6 +49,11 @@ def test_cpu_run_passes_every_check_and_never_imports_ray_omegaconf_vllm(tmp_pat
     assert dw > 0
     lp = float(re.search(r"max \|dlogp\| (\S+)", rows["hf_engine_logprobs"]["figure"]).group(1))
     assert lp < 2e-3
+    mrope = rows["mrope_image_positions"]["figure"]
+    assert mrope.startswith("bfloat16: rope offset -12,")  # 16 image tokens in 4 rows of positions
+    assert float(re.search(r"max \|dlogp\| vs model (\S+)", mrope).group(1)) < 2e-2
+    if not importlib.util.find_spec("torchvision"):  # the CPU machines: only the PIL backend exists
+        assert rows["image_processor_backends"]["result"] == "SKIP" and "torchvision" in rows["image_processor_backends"]["figure"]
     assert rows["ipc_weight_path"]["figure"].startswith("shm -> cpu")
     assert rows["attention_impl"]["figure"].startswith("sdpa (float32)")
     assert rows["peak_memory_train_round"] == dict(rows["peak_memory_train_round"], result="SKIP",
