@@ -13,13 +13,44 @@ embrl/learner/weight_sync.py; the engine side of each transport in embrl/rollout
 
 from __future__ import annotations
 
-from typing import Any, Dict, List, Optional, Tuple
+import time
+from typing import Any, Callable, Dict, List, Optional, Tuple
 
 import ray
 
+from embrl.errors import RunError
 from embrl.learner.weight_sync import check_synced, fingerprint, ipc_owner
 
 Held = Tuple[int, str]  # (version, fingerprint) an engine reports
+
+
+class WeightSyncTimeout(RunError):
+    pass
+
+
+def bounded_transfer(named_refs: Dict[str, Any], timeout_s: float, path: str,
+                     on_error: Callable[[str], None] = lambda name: None) -> Dict[str, Any]:
+    """Every side of one collective transfer (learner ranks and engines), each answer by name. The first side that
+    fails fails the transfer at once, with its own error: the others may be waiting in a broadcast for a peer that
+    left, which NCCL never times out. No side may take longer than `timeout_s` ('rollout.sync_timeout_s').
+    `on_error(name)` runs before a failure is raised (the learner group turns a dead rank into LearnerLost)."""
+    deadline = time.time() + timeout_s
+    pending = dict(named_refs)
+    names = {ref: name for name, ref in pending.items()}
+    out: Dict[str, Any] = {}
+    while pending:
+        ready, _ = ray.wait(list(pending.values()), num_returns=1, timeout=max(0.0, deadline - time.time()))
+        if not ready:
+            raise WeightSyncTimeout(f"weight sync ({path}) did not finish within {timeout_s:g} s ('rollout.sync_timeout_s'): "
+                                    f"still waiting for {', '.join(sorted(pending))}")
+        name = names[ready[0]]
+        try:
+            out[name] = ray.get(ready[0])
+        except Exception:
+            on_error(name)
+            raise
+        del pending[name]
+    return out
 
 
 class WeightSync:
@@ -83,9 +114,14 @@ class WeightSync:
             self._init_group()
         rank0 = self.learner.ranks[0]
         meta = ray.get(rank0.weight_meta.remote())
-        recv = [e.receive_broadcast.remote(meta, version) for e in self.pool.engines]
-        want = self.learner.collective("broadcast_weights")
-        return want, ray.get(recv)
+        refs = {f"rollout engine {i}": e.receive_broadcast.remote(meta, version) for i, e in enumerate(self.pool.engines)}
+        refs.update({f"learner rank {r}": a.broadcast_weights.remote() for r, a in enumerate(self.learner.ranks)})
+        got = bounded_transfer(refs, self.cfg.rollout.sync_timeout_s, self.path, self._learner_error)
+        return got["learner rank 0"], [got[f"rollout engine {i}"] for i in range(len(self.pool.engines))]
+
+    def _learner_error(self, name: str) -> None:
+        if name.startswith("learner rank"):
+            self.learner.check_alive()  # a rank on a dead node: LearnerLost, naming it
 
     def _init_group(self) -> None:
         """Learner rank 0 + every engine worker (TP ranks included) in one group, rank 0 the learner, which binds the
@@ -104,9 +140,10 @@ class WeightSync:
         ranks = self.learner.ranks
         try:
             exports = ray.get([r.export_ipc.remote() for r in ranks])
-            held = ray.get([e.receive_ipc.remote(exports[ipc_owner(i, len(exports))]["handles"], version)
-                            for i, e in enumerate(self.pool.engines)])
-            return exports[0]["fingerprint"], held
+            refs = {f"rollout engine {i}": e.receive_ipc.remote(exports[ipc_owner(i, len(exports))]["handles"], version)
+                    for i, e in enumerate(self.pool.engines)}
+            got = bounded_transfer(refs, self.cfg.rollout.sync_timeout_s, self.path)
+            return exports[0]["fingerprint"], [got[f"rollout engine {i}"] for i in range(len(self.pool.engines))]
         finally:
             ray.get([r.release_ipc.remote() for r in ranks])
 

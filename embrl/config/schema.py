@@ -127,6 +127,8 @@ class RolloutConfig:
     max_model_len: Optional[int] = None
     seed: int = 1234
     start_timeout_s: float = 600.0
+    # a weight sync's bound: a side that fails fails it at once, and none may take longer (NCCL has no timeout)
+    sync_timeout_s: float = 600.0
     mock: MockEngineConfig = field(default_factory=MockEngineConfig)
 
 

@@ -71,3 +71,45 @@ def test_colocated_engines_sleep_for_the_learner_and_wake_for_the_update(ray_clu
 def test_sleep_is_not_used_without_colocation(ray_cluster, shared_models, tmp_path):
     s = _run(tmp_path, shared_models, "rollout.enable_sleep=true", "rollout.sync_backend=nccl")
     assert all("sleep" not in c and c.count("update") == 2 for c in s["calls"])
+
+
+@ray.remote(num_cpus=0)
+class _Side:
+    """One side of a transfer: answers, raises, or waits in a "broadcast" that never completes (NCCL's, untimed)."""
+
+    def run(self, how: str, seconds: float = 0.0):
+        import time
+
+        if how == "hang":
+            time.sleep(3600)
+        time.sleep(seconds)
+        if how == "fail":
+            raise KeyError("There is no module or parameter named 'nope'")
+        return how
+
+
+def test_a_failing_side_fails_the_transfer_at_once_and_a_hung_one_within_the_bound(ray_cluster):
+    """Before, the driver waited for learner rank 0's broadcast, which waits forever on NCCL for an engine whose
+    load raised; now the engine's own error ends the sync, and a sync that hangs ends at rollout.sync_timeout_s."""
+    import time
+
+    from actors.weight_sync import WeightSyncTimeout, bounded_transfer
+
+    sides, fresh = [_Side.remote() for _ in range(3)], []
+    try:
+        seen = []
+        t = time.time()
+        with pytest.raises(ray.exceptions.RayTaskError, match="named 'nope'"):
+            bounded_transfer({"learner rank 0": sides[0].run.remote("hang"), "rollout engine 0": sides[1].run.remote("ok"),
+                              "rollout engine 1": sides[2].run.remote("fail", 0.2)}, 60, "nccl", seen.append)
+        assert time.time() - t < 20 and seen == ["rollout engine 1"]
+        fresh += [_Side.remote() for _ in range(2)]
+        t = time.time()
+        with pytest.raises(WeightSyncTimeout, match=r"weight sync \(nccl\) did not finish within 1.5 s \('rollout.sync_timeout_s'\): "
+                                                    r"still waiting for learner rank 0$"):
+            bounded_transfer({"learner rank 0": fresh[0].run.remote("hang"), "rollout engine 0": fresh[1].run.remote("ok")}, 1.5, "nccl")
+        assert time.time() - t < 15
+        assert bounded_transfer({"a": fresh[1].run.remote("ok", 0.1)}, 30, "ipc") == {"a": "ok"}
+    finally:
+        for a in sides + fresh:
+            ray.kill(a)
