@@ -104,8 +104,10 @@ def test_a_failed_load_fails_the_sync_and_leaves_the_engine_serving_its_weights(
 
 @pytest.mark.ray
 @pytest.mark.parametrize("sync,learner", [("object_store", ()), ("nccl", ()),
-                                          # LoRA's merged weights broadcast from a DeepSpeed ZeRO-2 learner (repro-smol's GPU shape)
-                                          ("nccl", ("learner.backend=deepspeed", "learner.zero_stage=2", "learner.lora_rank=4")),
+                                          # LoRA's merged weights broadcast from a DeepSpeed ZeRO-2 learner (repro-smol's GPU shape);
+                                          # in `make test-long` (CI runs both) to keep `make test` under 30 minutes
+                                          pytest.param("nccl", ("learner.backend=deepspeed", "learner.zero_stage=2", "learner.lora_rank=4"),
+                                                       marks=pytest.mark.long),
                                           # the release preset's path: colocated, handles into the engine (shared memory here, CUDA IPC on GPUs)
                                           ("ipc", ("resources.colocate_all=true", "rollout.enable_sleep=true"))],
                          ids=["object_store", "nccl", "nccl-zero2-lora", "ipc-colocated"])
