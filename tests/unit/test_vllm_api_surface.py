@@ -375,7 +375,10 @@ def test_worker_extension_fits_the_workers(vllm):
     assert getattr(importlib.import_module(module), cls) is WeightSyncExtension
     problems = []
     for worker in (Worker, CPUWorker):
-        clashes = [a for a in dir(WeightSyncExtension) if not a.startswith("__") and hasattr(worker, a)]
+        # an engine built earlier in this process (the vLLM integration tests, in-process) has already added the
+        # extension to the worker's bases: only what the worker's own classes define can clash
+        own = [c for c in worker.__mro__ if c not in WeightSyncExtension.__mro__]
+        clashes = [a for a in dir(WeightSyncExtension) if not a.startswith("__") and any(a in vars(c) for c in own)]
         problems += [f"{worker.__module__}.{worker.__qualname__} already has '{a}' (worker_extension_cls would clash)" for a in clashes]
         problems += [f"{worker.__module__}.{worker.__qualname__}: no attribute '{a}'"
                      for a in ("model_runner", "vllm_config") if not _sets_attribute(worker, a)]
