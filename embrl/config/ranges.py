@@ -88,7 +88,7 @@ RANGES: Dict[str, Range] = {
     "sft.warmup_ratio": RATIO, "sft.per_device_batch_size": POS, "sft.grad_accum_steps": POS, "sft.zero_stage": Range(0, 3),
     "sft.image_max_pixels": POS, "sft.eval_fraction": RATIO, "sft.seed": SEED, "sft.save_steps": POS, "sft.max_keep": NONNEG,
     "eval.max_episodes": POS, "eval.max_env_steps": POS, "eval.max_invalid_actions": NONNEG, "eval.max_new_tokens": TOKENS,
-    "eval.temperature": NONNEG, "eval.seed": SEED, "eval.habitat_seed": SEED, "eval.n_shot": NONNEG, "eval.batch_size": POS, "data.n_shot": NONNEG,
+    "eval.temperature": NONNEG, "eval.seed": SEED, "eval.habitat_seed": SEED, "eval.n_shot": NONNEG, "eval.batch_size": POS, "eval.record_calls": NONNEG, "data.n_shot": NONNEG,
 }
 
 CHOICES: Dict[str, Tuple[str, ...]] = {

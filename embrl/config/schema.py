@@ -350,6 +350,9 @@ class EvalConfig:
     # episodes planned together: one batched generate per round (the episodes of a batch run in lockstep; a CPU
     # model's per-token cost hardly grows with the batch)
     batch_size: int = 16
+    # planner calls recorded per episode under eval.out/calls/ (the exact message sent and the raw output, one JSON
+    # line each), so an episode can be replayed or diffed against another evaluator: 0 none, N the first N, null all
+    record_calls: Optional[int] = 0
 
 
 @dataclass

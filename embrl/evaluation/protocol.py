@@ -50,6 +50,9 @@ class EpisodeState:
     list_order: str = "id_first"  # data.action_list_order of that list
     empty_plan: int = 0
     recorded_progress: Optional[float] = None  # EmbodiedBench records 0 for episodes its planner ended
+    record_calls: Optional[int] = 0  # eval.record_calls: how many planner calls to keep (None: all)
+    calls: List[Dict[str, Any]] = field(default_factory=list)  # the kept calls: the message sent, the raw output
+    last_message: Optional[str] = None  # what message() returned last: the prompt of the call being answered
 
     def message(self) -> str:
         if self.prompt_fn is not None:
@@ -64,7 +67,8 @@ class EpisodeState:
             # the key holds the subset's name, from the user's splits file: one safe file name under image_dir
             image = os.path.join(self.image_dir, safe_filename(f"{self.key.replace('/', '_')}_{self.planner_steps}") + ".png")
             self.env.observation()["image"].save(image)
-        return json.dumps(user_message(text, image))
+        self.last_message = json.dumps(user_message(text, image))
+        return self.last_message
 
 
 def plan_actions(text: str, space: ActionSpace) -> Optional[List[Any]]:
@@ -153,6 +157,11 @@ def step_once(st: EpisodeState, text: str, max_planner_steps: int = 30) -> None:
     plan executed until an action fails or the episode ends."""
     st.planner_steps += 1
     st.outputs.append(text)
+    if st.record_calls is None or st.planner_steps <= st.record_calls:
+        # exactly what was sent (None for a policy that reads no prompt: expert, random) and what came back
+        st.calls.append({"call": st.planner_steps, "message": None if st.last_message is None else json.loads(st.last_message),
+                         "output": text})
+    st.last_message = None
     st.format_rewards.append(score_response(text, [], st.env.action_space.as_map(), _RULES).format_reward)
     if st.protocol == "embodiedbench":
         _step_embodiedbench(st, text)

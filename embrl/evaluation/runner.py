@@ -158,25 +158,34 @@ def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tas
         env = ep.make_env(e.max_env_steps, e.max_invalid_actions, render=with_image)
         states.append(EpisodeState(f"{t.subset}/{t.index}", t.subset, ep, env, image_dir, examples, with_image, protocol=e.protocol,
                                    prompt_fn=_eb_prompt_fn(files, e.n_shot) if files else None, prompt_actions=cfg.data.prompt_actions,
-                                   list_order=cfg.data.action_list_order))
+                                   list_order=cfg.data.action_list_order, record_calls=e.record_calls))
     if habitat_eps:
         examples[:] = habitat_examples
         for name, i, ep in habitat_eps:
             env = ep.make_env(e.max_env_steps, e.max_invalid_actions, render=with_image)
             states.append(EpisodeState(f"{name}/{i}", name, ep, env, image_dir, examples, with_image, template="eb_habitat",
-                                       protocol=e.protocol))
+                                       protocol=e.protocol, record_calls=e.record_calls))
     batch_size = batch_size or e.batch_size
     for i in range(0, len(states), batch_size):
         run_protocol(states[i: i + batch_size], policy)
     records += [episode_record(s) for s in states]
     records.sort(key=lambda r: (r["subset"], r["index"]))
     _drop_old_records(os.path.join(e.out, "episodes"))
+    _drop_old_records(os.path.join(e.out, "calls"), ".jsonl")
+    calls = {(s.subset, int(s.key.rsplit("/", 1)[1])): s.calls for s in states}
     for r in records:
+        # a subset may hold one trajectory twice (two instructions): the position in the subset keeps both records
+        name = f"{r['index']:03d}__{safe_filename(r['task'].replace('/', '__'))}"
         d = os.path.join(e.out, "episodes", safe_filename(r["subset"]))
         os.makedirs(d, exist_ok=True)
-        # a subset may hold one trajectory twice (two instructions): the position in the subset keeps both records
-        with atomic_open(os.path.join(d, f"{r['index']:03d}__{safe_filename(r['task'].replace('/', '__'))}.json")) as f:
+        with atomic_open(os.path.join(d, name + ".json")) as f:
             json.dump(r, f, indent=1)
+        kept = calls.get((r["subset"], r["index"]))
+        if kept:
+            d = os.path.join(e.out, "calls", safe_filename(r["subset"]))
+            os.makedirs(d, exist_ok=True)
+            with atomic_open(os.path.join(d, name + ".jsonl")) as f:
+                f.writelines(json.dumps(c) + "\n" for c in kept)
     summary = summarize(records)
     failures = Counter(failure_cause(r, e.policy) for r in records if not r["task_success"])
     result = {"policy": e.policy, "domain": e.domain, "protocol": e.protocol, "summary": summary, "failures": dict(failures.most_common()),
@@ -193,15 +202,15 @@ def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tas
     return result
 
 
-def _drop_old_records(folder: str) -> None:
-    """An earlier evaluation's episode records in this eval.out (other episodes or subsets), so that the folder holds
-    what summary.json counts; only files named as records are removed."""
+def _drop_old_records(folder: str, ext: str = ".json") -> None:
+    """An earlier evaluation's episode records (or recorded calls, ext .jsonl) in this eval.out (other episodes or
+    subsets), so that the folder holds what summary.json counts; only files named as records are removed."""
     if not os.path.isdir(folder):
         return
     for sub in os.scandir(folder):
         if sub.is_dir():
             for f in os.scandir(sub.path):
-                if _RECORD.match(f.name) and f.is_file():
+                if f.name.endswith(ext) and _RECORD.match(f.name[: -len(ext)] + ".json") and f.is_file():
                     os.remove(f.path)
 
 
