@@ -58,9 +58,10 @@ def fsync_path(path: str) -> None:
 
 
 @contextlib.contextmanager
-def atomic_open(path: str, mode: str = "w", encoding: Optional[str] = "utf-8") -> Iterator[IO]:
+def atomic_open(path: str, mode: str = "w", encoding: Optional[str] = "utf-8", fsync: bool = True) -> Iterator[IO]:
     """A file object whose content replaces `path` only when the block completes. The temporary file is created
-    with O_EXCL (it never follows a link), and the rename replaces whatever `path` was, a planted link included."""
+    with O_EXCL (it never follows a link), and the rename replaces whatever `path` was, a planted link included.
+    fsync=False for files inside a staged directory that is synced and renamed in whole."""
     target_dir = os.path.dirname(os.path.abspath(path))
     if os.path.isdir(path) and not os.path.islink(path):
         raise IsADirectoryError(errno.EISDIR, "is a directory, not a file", path)
@@ -68,8 +69,9 @@ def atomic_open(path: str, mode: str = "w", encoding: Optional[str] = "utf-8") -
     try:
         with os.fdopen(fd, mode, encoding=None if "b" in mode else encoding) as f:
             yield f
-            f.flush()
-            os.fsync(f.fileno())
+            if fsync:
+                f.flush()
+                os.fsync(f.fileno())
         os.replace(tmp, path)
     except BaseException:
         with contextlib.suppress(FileNotFoundError):

@@ -8,19 +8,17 @@ about 10 KB, 20 steps, 6 annotations and 7 instances. A row over a limit is repo
 
 from __future__ import annotations
 
-import contextlib
 import glob
 import hashlib
 import json
 import os
 import re
-import tempfile
 from collections import Counter
 from dataclasses import dataclass, field
 from typing import Iterator, List, Optional, Tuple
 
 from embrl.actions import ALFRED_VERBS, ActionSpace
-from embrl.safe_io import printable, safe_join, warn
+from embrl.safe_io import atomic_open, printable, safe_join, warn
 
 INFER_FROM_HELD = ("CleanObject", "HeatObject", "CoolObject")
 TASK_TYPES = ("pick_and_place_simple", "pick_clean_then_place_in_recep", "pick_heat_then_place_in_recep",
@@ -347,12 +345,5 @@ def save_image(image, path: str) -> None:
     """A rendered observation, written to a new file beside `path` and renamed onto it: never through a link planted
     at `path`, never left half-written. Not fsynced one by one (that doubled a build's time): the builders write
     into a staged directory that replaces their output whole, and an image is never reused because it exists."""
-    fd, tmp = tempfile.mkstemp(prefix=".image.", suffix=".tmp", dir=os.path.dirname(os.path.abspath(path)))
-    try:
-        with os.fdopen(fd, "wb") as f:
-            image.save(f, format="PNG")
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
-        raise
+    with atomic_open(path, "wb", fsync=False) as f:
+        image.save(f, format="PNG")

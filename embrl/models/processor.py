@@ -29,13 +29,20 @@ def mm_token_type_ids(input_ids, tok: Any):
     without a word otherwise, while vLLM always samples with M-RoPE."""
     import torch
 
-    vocab = tokenizer_of(tok).get_vocab()
+    tok = tokenizer_of(tok)
     out = torch.zeros_like(input_ids, dtype=torch.int32)
-    if IMAGE_PAD in vocab:
-        out[input_ids == vocab[IMAGE_PAD]] = 1
-    if VIDEO_PAD in vocab:
-        out[input_ids == vocab[VIDEO_PAD]] = 2
+    for token, kind in ((IMAGE_PAD, 1), (VIDEO_PAD, 2)):
+        i = _token_id(tok, token)
+        if i is not None:
+            out[input_ids == i] = kind
     return out
+
+
+def _token_id(tok: Any, token: str) -> Optional[int]:
+    """`token`'s id, None when the vocabulary lacks it. Not through get_vocab(), which builds a dict of the whole
+    vocabulary (151k entries for Qwen2.5-VL) and is called for every prompt and micro-batch."""
+    i = tok.convert_tokens_to_ids(token)
+    return i if isinstance(i, int) and tok.convert_ids_to_tokens(i) == token else None
 
 
 def save_image_processor(out_dir: str, min_pixels: int = 56 * 56, max_pixels: int = 112 * 112) -> None:

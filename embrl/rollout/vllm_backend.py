@@ -13,6 +13,7 @@ reused.
 from __future__ import annotations
 
 import json
+import os
 from typing import Any, Dict, List
 
 from embrl.models.processor import VISION_TOKENS, chat_text
@@ -46,8 +47,6 @@ class VLLMBackend(SleepState):
             structured_outputs_config={"backend": "xgrammar"},  # the library of the hf engine's guided decoding
         )
         if cfg.resources.use_gpu:
-            import os
-
             from embrl.rollout.tp_layout import tp_launch
 
             launch = tp_launch(r.tensor_parallel_size, engine_id, bool(cfg.resources.colocate_all))
