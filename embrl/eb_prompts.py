@@ -15,20 +15,30 @@ EXAMPLES = "eb_alfred_examples.json"
 LONG_HORIZON_EXAMPLES = "eb_alfred_long_horizon_examples.json"
 
 
-# EmbodiedBench's planner_config/generation_guide.py for local models, keys in its order
+# EmbodiedBench's planner_config/generation_guide.py, keys in its order: `vlm_generation_guide` for a vision model,
+# `llm_generation_guide` (no visual_state_description) for a language-only one (remote_model.py 95-110 `_call_local`).
+# Its "description" fields are left out: a grammar built from the schema does not depend on them.
+_STEP = {"type": "object", "properties": {"action_id": {"type": "integer"}, "action_name": {"type": "string"}},
+         "required": ["action_id", "action_name"]}
 PLAN_SCHEMA = {
     "type": "object",
     "properties": {
         "visual_state_description": {"type": "string"},
         "reasoning_and_reflection": {"type": "string"},
         "language_plan": {"type": "string"},
-        "executable_plan": {"type": "array", "items": {
-            "type": "object",
-            "properties": {"action_id": {"type": "integer"}, "action_name": {"type": "string"}},
-            "required": ["action_id", "action_name"]}},
+        "executable_plan": {"type": "array", "items": _STEP},
     },
     "required": ["visual_state_description", "reasoning_and_reflection", "language_plan", "executable_plan"],
 }
+TEXT_PLAN_SCHEMA = {
+    "type": "object",
+    "properties": {k: v for k, v in PLAN_SCHEMA["properties"].items() if k != "visual_state_description"},
+    "required": PLAN_SCHEMA["required"][1:],
+}
+
+
+def plan_schema(vision: bool) -> dict:
+    return PLAN_SCHEMA if vision else TEXT_PLAN_SCHEMA
 
 
 @dataclass(frozen=True)
@@ -72,8 +82,11 @@ def action_list(actions: Sequence[str]) -> str:
     return ", ".join(f"\naction id {i}: {a}" for i, a in enumerate(actions))
 
 
-def system_part(system_prompt: str, actions: Sequence[str], examples: Sequence[str], n_shot: int, instruction: str) -> str:
-    shots = "\n\n".join(f"## Task Execution Example {i}: \n {x}" for i, x in enumerate(list(examples)[:n_shot])) if n_shot >= 1 else ""
+def system_part(system_prompt: str, actions: Sequence[str], examples: Sequence[str], n_shot: int, instruction: str,
+                replan: bool = False) -> str:
+    # a replan's example headers have two spaces before the number (vlm_planner.py 76; the first call's, line 51, one)
+    head = "## Task Execution Example  " if replan else "## Task Execution Example "
+    shots = "\n\n".join(f"{head}{i}: \n {x}" for i, x in enumerate(list(examples)[:n_shot])) if n_shot >= 1 else ""
     return system_prompt.format(len(actions) - 1, action_list(actions), shots) + f"\n\n## Now the human instruction is: {instruction}."
 
 
@@ -82,7 +95,7 @@ def eb_prompt(system_prompt: str, actions: Sequence[str], examples: Sequence[str
     """history: the executed steps, each with action_id, action_name, env_feedback (parse failures add none)."""
     instruction = instruction.rstrip(".")
     n = len(actions) - 1
-    prompt = system_part(system_prompt, actions, examples, n_shot, instruction)
+    prompt = system_part(system_prompt, actions, examples, n_shot, instruction, replan=bool(history))
     if not history:
         seen = "describe current visual state from the image, " if vision else ""
         return prompt + (f" You are supposed to output in json. You need to {seen}output your reasoning steps and plan. "

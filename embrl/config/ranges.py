@@ -127,6 +127,7 @@ CHOICES: Dict[str, Tuple[str, ...]] = {
     "eval.domain": ("eb_alfred", "eb_habitat"),
     "eval.protocol": ("embodiedbench", "embrl_v0"),
     "eval.episode_pick": ("first", "spread"),
+    "eval.put_count_scope": ("subset", "episode"),
     "eval.backend": ("hf", "vllm"),
 }
 

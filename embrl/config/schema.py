@@ -342,6 +342,10 @@ class EvalConfig:
     # folder with EmbodiedBench's eb_alfred_system_prompt.txt and in-context examples (not shipped); null: the folder of
     # eval.splits. Only a model policy reads it.
     prompt_dir: Optional[str] = None
+    # EmbodiedBench's put-down counter (a failed put from a receptacle's third attempt drops the object): subset, as
+    # its evaluator (one counter for a subset's episodes, which then run one at a time per subset: a batch holds one
+    # episode of each subset) | episode (a counter per episode, batches of eval.batch_size); embodiedbench protocol only
+    put_count_scope: str = "subset"
     n_shot: int = 10  # in-context examples in the prompt (long_horizon takes its own file's)
     guided_json: bool = False  # decode under EmbodiedBench's plan JSON schema (hf: xgrammar; vllm: its structured outputs)
     # the model policy's engine: hf (transformers) | vllm (vLLM's offline engine in this process, prefix caching always

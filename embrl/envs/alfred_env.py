@@ -79,8 +79,10 @@ class AlfredEnv(LimitedEpisode):
     """One episode of the symbolic EB-ALFRED (the step loop, limits and info dict: envs/stepping.py)."""
 
     def __init__(self, scene: Scene, goal: Goal, instruction: str, max_steps: int = MAX_ENV_STEPS, max_invalid: int = MAX_INVALID_ACTIONS,
-                 render: bool = True, protocol: str = "embrl_v0"):
+                 render: bool = True, protocol: str = "embrl_v0", put_counts: Optional[Dict[str, int]] = None, scene_id: str = ""):
         self._template = scene
+        self.put_counts = put_counts  # shared with the subset's other episodes, never reset (None: a fresh one per reset)
+        self.scene_id = scene_id
         self.goal = goal
         self.instruction = instruction
         self.max_steps = max_steps
@@ -91,7 +93,7 @@ class AlfredEnv(LimitedEpisode):
         self.reset()
 
     def reset(self) -> Dict[str, Any]:
-        self.world = SymbolicWorld(copy.deepcopy(self._template), self.protocol)
+        self.world = SymbolicWorld(copy.deepcopy(self._template), self.protocol, self.put_counts, self.scene_id)
         self._start()
         return self.observation()
 

@@ -49,9 +49,9 @@ def alfred_goal_conditions(world: "SymbolicWorld", goal: "Goal") -> Tuple[int, i
         s += bool(obj_in_m) + bool(m_in_place) + any(o.parent in m_in_place for o in obj_in_m)
     elif t == "pick_two_obj_and_place":
         total += 2
-        if goal.sliced:  # min(slices, 2) of 2: AI2-THOR cuts one object into several slices, so one sliced object fills it
+        if goal.sliced:  # min(slices, 2) of 2 (tasks.py 222-224): a cut object is two slices in the symbolic world
             total += 2
-            s += 2 if objs else 0
+            s += min(len(objs), 2)
         per_recep = [sum(1 for o in objs if o.parent == r) for r in parents]
         s += min(max(per_recep, default=0), 2)
     elif t == "look_at_obj_in_light":

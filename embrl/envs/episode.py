@@ -43,9 +43,13 @@ class Episode:
     step_spans: List[Tuple[int, int]] = field(default_factory=list)  # ALFRED high step -> [start, end) of expert_actions
 
     protocol: str = "embrl_v0"
+    scene_id: str = ""  # ALFRED's floor plan number
 
-    def make_env(self, max_steps: int = MAX_ENV_STEPS, max_invalid: int = MAX_INVALID_ACTIONS, render: bool = True) -> AlfredEnv:
-        return AlfredEnv(self.scene, self.goal, self.instruction, max_steps, max_invalid, render, self.protocol)
+    def make_env(self, max_steps: int = MAX_ENV_STEPS, max_invalid: int = MAX_INVALID_ACTIONS, render: bool = True,
+                 put_counts: Optional[Dict[str, int]] = None) -> AlfredEnv:
+        """put_counts: one dict for episodes that share EmbodiedBench's put-down counter (a subset's); None: this
+        episode's own."""
+        return AlfredEnv(self.scene, self.goal, self.instruction, max_steps, max_invalid, render, self.protocol, put_counts, self.scene_id)
 
 
 class _Builder:
@@ -60,6 +64,7 @@ class _Builder:
         self.find_objects = expert_find == "object"
         self.scene = Scene(numbering=dict(numbering or {}))
         self.world = SymbolicWorld(self.scene, protocol)
+        self.world.cut_pieces = False  # its plan names the instances it acts on; the episode's world has the slices
         self.careful = False  # find every instance before taking it (a retry when the plain plan fails)
         self.allocated: Dict[str, int] = {}  # type -> instances handed to the plan
         self.current: Dict[str, str] = {}  # type -> the instance the plan is working with
@@ -332,6 +337,9 @@ def _goal_typed(t: str, goal: Goal) -> bool:
 
 
 def _reset_states(b: _Builder) -> None:
+    for name in [n for n in b.scene.order if "|slice" in n]:  # the slices the expert's cut made (embodiedbench)
+        b.scene.entities.pop(name)
+        b.scene.order.remove(name)
     for name, e in b.scene.entities.items():
         e.is_open = e.is_on = e.sliced = e.clean = e.hot = e.cold = False
         e.parent = b.initial_parent.get(name) if not e.fixed else None
@@ -426,7 +434,8 @@ def build_episode(rec: dict, instruction: Optional[str] = None, annotation: int 
     if instruction is None:
         anns = rec.get("anns") or [{"task_desc": ""}]
         instruction = anns[min(annotation, len(anns) - 1)].get("task_desc", "")
-    return Episode(uid, rec["task_type"], instruction, b.scene, goal, actions, spans, protocol)
+    return Episode(uid, rec["task_type"], instruction, b.scene, goal, actions, spans, protocol,
+                   str((rec.get("scene") or {}).get("scene_num", "")))
 
 
 def _preplace(b: _Builder, placed: Dict[str, str]) -> None:

@@ -10,7 +10,7 @@ import time
 from collections import Counter
 from typing import Any, Dict, List, Optional
 
-from embrl.eb_prompts import PLAN_SCHEMA, PromptFiles, eb_prompt, load_prompt_files
+from embrl.eb_prompts import PromptFiles, eb_prompt, load_prompt_files, plan_schema
 from embrl.envs.episode import ExpertError, build_episode
 from embrl.errors import ConfigError
 from embrl.evaluation.invalid import invalid_action_rules, rule_table
@@ -43,8 +43,8 @@ def make_policy(cfg: Any):
         from embrl.rollout.hf import HFBackend
 
         backend = HFBackend(cfg.model.path, cfg.model, "cuda" if cfg.resources.use_gpu else "cpu")
-    params = SamplingParams(e.temperature, 1.0, -1, e.max_new_tokens, PLAN_SCHEMA if e.guided_json else None)
     vl = model_kind(cfg.model.path) != "qwen2"
+    params = SamplingParams(e.temperature, 1.0, -1, e.max_new_tokens, plan_schema(vl) if e.guided_json else None)
     policy = ModelPolicy(lambda reqs, p: backend.generate(reqs, p, 0), params, e.seed)
     policy.engine = backend
     return policy, vl
@@ -143,6 +143,7 @@ def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tas
     examples: List[str] = []
     records: List[Dict[str, Any]] = []
     states: List[EpisodeState] = []
+    put_counts: Dict[str, Dict[str, int]] = {}  # subset -> EmbodiedBench's put_count_dict, which one subset shares
     for t in tasks:
         try:
             ep = build_episode(t.record, instruction=t.instruction, protocol=e.protocol)
@@ -155,7 +156,8 @@ def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tas
                             "task_success": 0.0, "task_progress": 0.0, "num_steps": 0, "planner_steps": 0, "planner_output_error": 0,
                             "num_invalid_actions": 0, "trajectory": [], "build_error": str(err), "protocol": e.protocol})
             continue
-        env = ep.make_env(e.max_env_steps, e.max_invalid_actions, render=with_image)
+        shared = put_counts.setdefault(t.subset, {}) if e.put_count_scope == "subset" and e.protocol == "embodiedbench" else None
+        env = ep.make_env(e.max_env_steps, e.max_invalid_actions, render=with_image, put_counts=shared)
         states.append(EpisodeState(f"{t.subset}/{t.index}", t.subset, ep, env, image_dir, examples, with_image, protocol=e.protocol,
                                    prompt_fn=_eb_prompt_fn(files, e.n_shot) if files else None, prompt_actions=cfg.data.prompt_actions,
                                    list_order=cfg.data.action_list_order, record_calls=e.record_calls))
@@ -165,9 +167,8 @@ def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tas
             env = ep.make_env(e.max_env_steps, e.max_invalid_actions, render=with_image)
             states.append(EpisodeState(f"{name}/{i}", name, ep, env, image_dir, examples, with_image, template="eb_habitat",
                                        protocol=e.protocol, record_calls=e.record_calls))
-    batch_size = batch_size or e.batch_size
-    for i in range(0, len(states), batch_size):
-        run_protocol(states[i: i + batch_size], policy)
+    for batch in episode_batches(states, batch_size or e.batch_size, sequential=bool(put_counts)):
+        run_protocol(batch, policy)
     records += [episode_record(s) for s in states]
     records.sort(key=lambda r: (r["subset"], r["index"]))
     _drop_old_records(os.path.join(e.out, "episodes"))
@@ -200,6 +201,25 @@ def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tas
         if result["invalid_actions"]:
             f.write("\n" + "\n".join(rule_table(result["invalid_actions"])) + "\n")
     return result
+
+
+def episode_batches(states: List[EpisodeState], size: int, sequential: bool) -> List[List[EpisodeState]]:
+    """The lockstep batches. sequential: at most one episode of a subset per batch, in the subset's order, so that
+    a counter its episodes share (EmbodiedBench's put_count_dict) sees them one after another, as its evaluator runs
+    them; a batch then holds one episode of each subset still running."""
+    if not sequential:
+        return [states[i: i + size] for i in range(0, len(states), size)]
+    queues: Dict[str, List[EpisodeState]] = {}
+    for s in sorted(states, key=lambda s: int(s.key.rsplit("/", 1)[1])):
+        queues.setdefault(s.subset, []).append(s)
+    batches = []
+    while any(queues.values()):
+        batch = []
+        for q in queues.values():
+            if q and len(batch) < size:
+                batch.append(q.pop(0))
+        batches.append(batch)
+    return batches
 
 
 def _drop_old_records(folder: str, ext: str = ".json") -> None:

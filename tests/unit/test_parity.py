@@ -56,11 +56,12 @@ def test_parity_goal_conditions_substring_types_and_pick_two_in_one_receptacle()
     two = Goal("pick_two_obj_and_place", "Apple", parent_target="Cabinet")
     assert goal_conditions(world, two) == [True, True]  # v0: success with the two apples in two cabinets
     assert alfred_goal_conditions(world, two) == (1, 2)  # the most in ONE receptacle
-    world.ent("Apple").sliced = True
+    world.ent("Cabinet").is_open = True
+    world.act("find a Apple")
+    world.act("slice the Apple")  # AI2-THOR cuts it into slices, two of them in this cabinet
     two_sliced = Goal("pick_two_obj_and_place", "Apple", parent_target="Cabinet", sliced=True)
-    assert goal_conditions(world, two_sliced) == [True, True, False]
-    # one cut apple is several slices in AI2-THOR: min(slices, 2) = 2, and one slice sits in a cabinet
-    assert alfred_goal_conditions(world, two_sliced) == (3, 4)
+    # ALFRED tasks.py 222-231: min(slices, 2) of 2, and the most slices in ONE cabinet: two slices of one apple fill it
+    assert alfred_goal_conditions(world, two_sliced) == (4, 4)
 
 
 def test_parity_goal_conditions_look_at_needs_the_lamp_where_the_robot_is():
@@ -295,12 +296,13 @@ def test_parity_third_failed_put_on_one_receptacle_drops_the_object():
 
 @pytest.mark.parametrize("actions, v0, eb", [
     (["find a Sofa"], "Cannot find Sofa: there is no Sofa", "Cannot find Sofa. This object may not exist in this scene. Try to explore other instances instead."),
-    (["pick up the Knife"], "not near", "Cannot find Knife to pick up. Find the object before picking up it"),
+    # thor_connector.py 303-309 + EBAlfEnv.py 356-364: a Knife exists, out of sight: where it is, not "Cannot find"
+    (["pick up the Knife"], "not near", "Knife is not visible because it is in DiningTable. Go there to pick the object instead."),
     (["find a Apple", "pick up the Apple", "find a Knife", "pick up the Knife"], "already holding", "Robot is currently holding Apple"),
     (["put down the object in hand"], "not holding", "Robot is not holding any object"),
     (["find a Fridge", "open the Fridge", "open the Fridge"], "already open", "Open action failed. The Fridge is already open"),
     (["find a Mug", "pick up the Mug"], "closed receptacle", "Mug is not visible because it is in Cabinet_2. Go there to pick the object instead."),
-    (["find a Apple", "slice the Apple"], "hold a knife", "Slice action failed"),
+    (["find a Fridge", "slice the Apple"], "hold a knife", "Slice action failed"),  # no knife asked; out of reach
     (["find a Apple", "pick up the Apple", "find a Fridge", "put down the object in hand"], "closed",
      "Putting the object on Fridge failed. First check whether the receptacle is open or not. Also try other instances of the receptacle"),
 ])
