@@ -71,6 +71,28 @@ def load_prompt_files(folder: str, key: str = "eval.prompt_dir") -> PromptFiles:
     return PromptFiles(system, lists[0], lists[1])
 
 
+HABITAT_SYSTEM_PROMPT = "eb_habitat_system_prompt.txt"
+HABITAT_EXAMPLES = "habitat_examples.json"
+
+
+def load_habitat_prompt_files(folder: str, key: str = "eval.habitat_src") -> PromptFiles:
+    """EB-Habitat's prompt (eb_habitat_evaluator.py 7-22, 68: the same VLMPlanner with habitat_system_prompt and
+    habitat_examples.json, one examples file for every set)."""
+    path = os.path.join(folder, HABITAT_SYSTEM_PROMPT)
+    if not os.path.isfile(path):
+        raise ConfigError(f"'{key}' ({folder}) has no {HABITAT_SYSTEM_PROMPT}: eval.protocol=embodiedbench prompts a model "
+                          "with EmbodiedBench's EB-Habitat system prompt")
+    with open(path) as f:
+        system = f.read()
+    if system.count("{}") != 3:
+        raise ConfigError(f"{path}: expected three '{{}}' slots (max id, actions, examples), found {system.count('{}')}")
+    epath = os.path.join(folder, HABITAT_EXAMPLES)
+    data = read_json(epath, ConfigError) if os.path.isfile(epath) else []  # none: as load_habitat, no examples
+    if not isinstance(data, list) or not all(isinstance(x, str) for x in data):
+        raise ConfigError(f"{epath}: expected a JSON list of example strings")
+    return PromptFiles(system, data, data)
+
+
 def training_prompt_files(d) -> Optional[PromptFiles]:
     """The prompt files SFT and RFT rows are rendered with (`data.prompt_dir`, under data.protocol=embodiedbench)."""
     if d.protocol != "embodiedbench" or not d.prompt_dir:

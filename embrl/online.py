@@ -170,7 +170,9 @@ class EpisodeRunner:
         group of trajectories (None when the overlong policy dropped it) and timing/size statistics."""
         lim = self.limits
         ep = self.episode(req.uid)
-        states = [EpisodeState(f"{req.uid}#{i}", "train", ep, ep.make_env(lim.max_env_steps, lim.max_invalid, render=False), None,
+        # an EB-ALFRED episode was built under its protocol; an EB-Habitat one takes the protocol's rules and progress here
+        extra = {"protocol": lim.protocol} if self.template == "eb_habitat" else {}
+        states = [EpisodeState(f"{req.uid}#{i}", "train", ep, ep.make_env(lim.max_env_steps, lim.max_invalid, render=False, **extra), None,
                                self.examples, with_image=False, template=self.template, protocol=lim.protocol, prompt_fn=self.prompt_fn,
                                prompt_actions=self.prompt_actions, list_order=self.list_order)
                   for i in range(req.n)]

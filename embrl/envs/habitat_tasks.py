@@ -86,8 +86,10 @@ class HabitatEpisode:
     bindings: Dict[str, str]
     lang_key: str
 
-    def make_env(self, max_steps: int = 30, max_invalid: int = 10, render: bool = True) -> HabitatEnv:
-        return HabitatEnv(self.scene, self.goal, self.instruction, max_steps, max_invalid, render)
+    def make_env(self, max_steps: int = 30, max_invalid: int = 10, render: bool = True, protocol: str = "embrl_v0") -> HabitatEnv:
+        # the relevant entities: the goal's and every sampled one (dataset_validator.py 415-420)
+        return HabitatEnv(self.scene, self.goal, self.instruction, max_steps, max_invalid, render, protocol,
+                          self.expert_actions, set(self.bindings.values()))
 
 
 # ------------------------------------------------------------------------------------------------- reading

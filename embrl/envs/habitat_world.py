@@ -109,10 +109,18 @@ CANNOT_PLACE_CLOSED = "Robot cannot place any object into a closed receptacle. O
 
 
 class HabitatWorld:
-    """Scene + robot state + the dynamics of the five skills. Raises InvalidAction with EB-Habitat's reasons."""
+    """Scene + robot state + the dynamics of the five skills. Raises InvalidAction with EB-Habitat's reasons.
 
-    def __init__(self, scene: HabitatScene):
+    protocol "embodiedbench" follows pddl_domain_replica_cad.yaml: `pick` is refused only for an object in a closed
+    *cabinet* (its NAND over cab_type; the fridge is fridge_type, so picking from a closed fridge is valid), `place`
+    has no closed-container condition, and a navigation's feedback carries no held object (EBHabEnv.py 219-241).
+    "embrl_v0" is embrl's earlier reading (no pick or place through a closed door, navigation reports what is held)."""
+
+    def __init__(self, scene: HabitatScene, protocol: str = "embrl_v0"):
+        if protocol not in ("embodiedbench", "embrl_v0"):
+            raise ValueError(f"unknown evaluation protocol '{protocol}' (embodiedbench | embrl_v0)")
         self.scene = scene
+        self.eb = protocol == "embodiedbench"
         self.location: Optional[str] = None  # the navigation target the robot stands at (action-list name)
         self.holding: Optional[str] = None
 
@@ -139,7 +147,7 @@ class HabitatWorld:
         if target not in names:
             raise InvalidAction(f"There is no {target} in the scene.")
         self.location = names[target]
-        return "Last action executed successfully" + self.held_suffix()
+        return "Last action executed successfully." if self.eb else "Last action executed successfully" + self.held_suffix()
 
     def _pick(self, category: str) -> str:
         if self.holding is not None:
@@ -148,7 +156,7 @@ class HabitatWorld:
         where = self.scene.objects.get(category)
         if where is None or where not in receps:
             raise InvalidAction(CANNOT_PICK_FAR)
-        if self.is_closed_in(where):
+        if self.is_closed_in(where) and not (self.eb and RECEPTACLES[where].articulated == "refrigerator"):
             raise InvalidAction(CANNOT_PICK_CLOSED)
         del self.scene.objects[category]
         self.holding = category
@@ -161,7 +169,7 @@ class HabitatWorld:
         receps, _ = self.near()
         if key is None or key not in receps:
             raise InvalidAction(CANNOT_PLACE_FAR)
-        if self.is_closed_in(key):
+        if self.is_closed_in(key) and not self.eb:
             raise InvalidAction(CANNOT_PLACE_CLOSED)
         self.scene.objects[self.holding] = key
         self.holding = None
@@ -218,3 +226,46 @@ def holds(world: HabitatWorld, c: Condition) -> bool:
     if c.pred in ("opened_fridge", "opened_cab"):
         return world.scene.open_parts[c.args[0]]
     return not world.scene.open_parts[c.args[0]]  # closed_fridge / closed_cab
+
+
+# ------------------------------------------------------------------------------------------------- progress
+
+
+def core_predicates(world: HabitatWorld, relevant: set) -> frozenset:
+    """The predicates EmbodiedBench's dataset validator tracks (dataset_validator.py 190-248 `_get_preds` with its core
+    predicates): holding / not_holding, on_top (relevant objects) and inside (its `in`), robot_at the receptacles in
+    reach and robot_at_obj the relevant objects in reach, and, only when a door or drawer is among the relevant
+    entities, robot_at those and their opened/closed states."""
+    arts_relevant = any(x in ARTICULATED for x in relevant)
+    out = {Condition("holding", (world.holding,)) if world.holding else Condition("not_holding")}
+    for obj, recep in world.scene.objects.items():
+        if RECEPTACLES[recep].articulated:
+            out.add(Condition("inside", (obj, recep)))
+        elif obj in relevant:
+            out.add(Condition("on_top", (obj, recep)))
+    receps, arts = world.near()
+    out |= {Condition("robot_at", (r,)) for r in receps}
+    out |= {Condition("robot_at_obj", (o,)) for o, r in world.scene.objects.items() if o in relevant and r in receps}
+    if arts_relevant:
+        out |= {Condition("robot_at", (a,)) for a in arts}
+        for part, is_open in world.scene.open_parts.items():
+            kind = "fridge" if part == "refrigerator" else "cab"
+            out.add(Condition(f"{'opened' if is_open else 'closed'}_{kind}", (part,)))
+    return frozenset(out)
+
+
+def expert_subgoals(scene: HabitatScene, expert_actions: List[str], relevant: set) -> List[frozenset]:
+    """dataset_validator.py 409-470 `_compute_subgoals_from_sol`: after each expert action, the tracked predicates
+    that hold now and did not at the start; each non-empty set is one subgoal (measures.py 77-100 counts the share of
+    them ever reached)."""
+    import copy
+
+    world = HabitatWorld(copy.deepcopy(scene), "embodiedbench")
+    start = core_predicates(world, relevant)
+    out = []
+    for a in expert_actions:
+        world.act(a)
+        new = core_predicates(world, relevant) - start
+        if new:
+            out.append(new)
+    return out

@@ -10,7 +10,7 @@ import time
 from collections import Counter
 from typing import Any, Dict, List, Optional
 
-from embrl.eb_prompts import PromptFiles, eb_prompt, load_prompt_files, plan_schema
+from embrl.eb_prompts import PromptFiles, eb_prompt, load_habitat_prompt_files, load_prompt_files, plan_schema
 from embrl.envs.episode import ExpertError, build_episode
 from embrl.errors import ConfigError
 from embrl.evaluation.invalid import invalid_action_rules, rule_table
@@ -120,9 +120,11 @@ def evaluate(cfg: Any, policy=None, with_image: bool = False, batch_size: Option
                                   f"EmbodiedBench's: use 'eval.protocol=embrl_v0' or 'data.{key}={default}'")
     tasks = [] if habitat else load_tasks(e.src, e.splits, list(e.subsets), e.max_episodes, e.episode_pick)
     habitat_eps, habitat_examples = load_habitat_tasks(e.habitat_src, list(e.subsets), e.max_episodes, e.habitat_seed) if habitat else ([], [])
-    needs_prompt = not habitat and e.protocol == "embodiedbench" and (
+    needs_prompt = e.protocol == "embodiedbench" and (
         e.policy == "model" if policy is None else getattr(policy, "name", "") == "model")
-    files = prompt_files(cfg) if needs_prompt else None  # before any model loads
+    files = None
+    if needs_prompt:  # before any model loads
+        files = load_habitat_prompt_files(e.habitat_src) if habitat else prompt_files(cfg)
     own = policy is None
     if own:
         policy, with_image = make_policy(cfg)
@@ -164,9 +166,10 @@ def _evaluate(cfg: Any, policy, with_image: bool, batch_size: Optional[int], tas
     if habitat_eps:
         examples[:] = habitat_examples
         for name, i, ep in habitat_eps:
-            env = ep.make_env(e.max_env_steps, e.max_invalid_actions, render=with_image)
+            env = ep.make_env(e.max_env_steps, e.max_invalid_actions, render=with_image, protocol=e.protocol)
             states.append(EpisodeState(f"{name}/{i}", name, ep, env, image_dir, examples, with_image, template="eb_habitat",
-                                       protocol=e.protocol, record_calls=e.record_calls))
+                                       protocol=e.protocol, prompt_fn=_eb_prompt_fn(files, e.n_shot) if files else None,
+                                       record_calls=e.record_calls))
     for batch in episode_batches(states, batch_size or e.batch_size, sequential=bool(put_counts)):
         run_protocol(batch, policy)
     records += [episode_record(s) for s in states]

@@ -316,11 +316,18 @@ def test_habitat_model_policy_asks_with_the_habitat_prompt(tmp_path):
                    check=True, capture_output=True)
     res = evaluate(load_config(None, ["eval.domain=eb_habitat", f"eval.habitat_src={FIXTURE}", f"eval.out={tmp_path / 'o'}",
                                       f"model.path={model}", "eval.subsets=[long_horizon]", "eval.max_episodes=3",
-                                      "eval.max_new_tokens=12", "resources.use_gpu=false"]))
+                                      "eval.max_new_tokens=12", "resources.use_gpu=false", "eval.record_calls=1"]))
     recs = [json.load(open(p)) for p in (tmp_path / "o" / "episodes" / "long_horizon").iterdir()]
     assert res["summary"]["long_horizon"]["episodes"] == len(recs) == 3
     assert all(r["planner_steps"] >= 1 and r["last_output"] for r in recs)
     assert res["summary"]["long_horizon"]["success_rate"] == pytest.approx(sum(r["task_success"] for r in recs) / 3)
+    # eval.protocol=embodiedbench (the default): the habitat src's system prompt, EmbodiedBench's assembly (issue 47 item 1)
+    first = json.loads(next((tmp_path / "o" / "calls" / "long_horizon").iterdir()).read_text().splitlines()[0])
+    text = first["message"][0]["content"][-1]["text"]
+    assert text.startswith("## A stand-in for EmbodiedBench's EB-Habitat system prompt") and "(0 ~ 69)" in text
+    assert "\naction id 0: navigate to the cabinet 7, \naction id 1:" in text
+    assert text.endswith("You need to output your reasoning steps and plan. At the end, output the action id (0 ~ 69) from the "
+                         "available actions to excute.")
 
 
 def test_habitat_generator_same_across_processes():

@@ -35,7 +35,7 @@ class Reader:
             INPUTS[(st.subset, int(st.key.rsplit("/", 1)[1]), st.planner_steps + 1)] = (
                 list(st.env.action_space.actions), st.episode.instruction, [[h["action_id"], h["env_feedback"]] for h in st.history])
             if st.planner_steps == 0:  # a failing first plan, so that later calls carry history
-                pid = st.env.action_space.id_of("put down the object in hand")
+                pid = st.env.action_space.id_of("place at the sofa" if st.template == "eb_habitat" else "put down the object in hand")
                 out.append(json.dumps({"visual_state_description": "", "reasoning_and_reflection": "", "language_plan": "",
                                        "executable_plan": [{"action_id": pid, "action_name": "x"}]}))
             else:
@@ -44,19 +44,27 @@ class Reader:
 
 total = same = 0
 INPUTS = {}
-for vision in (False, True):
-    out = f"runs/replay_diff_{int(vision)}"
-    cfg = load_config(None, [f"eval.src={DATA}/alfred/alfred_valid_seen.jsonl", f"eval.splits={SH}/eb_alfred_splits.json",
-                             f"eval.prompt_dir={SH}", f"eval.out={out}", "eval.max_episodes=2", "eval.episode_pick=spread",
-                             "eval.record_calls=null"])
+HAB = os.path.join(SH, "habitat")
+for domain, vision in ((d, v) for d in ("eb_alfred", "eb_habitat") for v in (False, True)):
+    out = f"runs/replay_diff_{domain}_{int(vision)}"
+    if domain == "eb_alfred":
+        over = [f"eval.src={DATA}/alfred/alfred_valid_seen.jsonl", f"eval.splits={SH}/eb_alfred_splits.json", f"eval.prompt_dir={SH}",
+                "eval.episode_pick=spread"]
+    else:  # EB-Habitat: the same VLMPlanner with its own system prompt and examples (eb_habitat_evaluator.py 7-22, 68)
+        over = ["eval.domain=eb_habitat", f"eval.habitat_src={HAB}"]
+    cfg = load_config(None, over + [f"eval.out={out}", "eval.max_episodes=2", "eval.record_calls=null"])
     res = evaluate(cfg, policy=Reader(), with_image=vision)
     for path in sorted(glob.glob(f"{out}/calls/*/*.jsonl")):
         sub = path.split("/")[-2]
         rec = json.load(open(path.replace("/calls/", "/episodes/").replace(".jsonl", ".json")))
         calls = [json.loads(l) for l in open(path)]
         p = EBPlanner()
-        p.system_prompt, p.n_shot, p.language_only, p.chat_history, p.use_feedback = system, 10, not vision, False, True
-        p.examples = lh if sub == "long_horizon" else ex
+        p.n_shot, p.language_only, p.chat_history, p.use_feedback = 10, not vision, False, True
+        if domain == "eb_habitat":
+            p.system_prompt = open(os.path.join(HAB, "eb_habitat_system_prompt.txt")).read()
+            p.examples = json.load(open(os.path.join(HAB, "habitat_examples.json")))
+        else:
+            p.system_prompt, p.examples = system, (lh if sub == "long_horizon" else ex)
         hist = []
         for c in calls:
             text = [x for x in c["message"][0]["content"] if x["type"] == "text"][0]["text"]
@@ -72,4 +80,4 @@ for vision in (False, True):
                 print(sub, rec["index"], c["call"], "DIFF", list(difflib.unified_diff(want.splitlines(), text.splitlines(), lineterm="", n=0))[:6])
             if vision:
                 assert c["message"][0]["content"][0]["type"] == "image", c["message"][0]["content"][0]["type"]
-print(f"{same}/{total} recorded prompts identical to EmbodiedBench's process_prompt")
+print(f"{same}/{total} recorded prompts (EB-ALFRED and EB-Habitat) identical to EmbodiedBench's process_prompt")
