@@ -59,7 +59,9 @@ def _comparable(record):
     return {k: v for k, v in record.items() if k != "episode_elapsed_seconds"}
 
 
-def test_every_call_is_recorded_with_its_exact_prompt_and_output(tmp_path):
+def test_parity_every_call_is_recorded_with_its_exact_prompt_and_output(tmp_path):
+    """What EmbodiedBench's VLMPlanner.act sends (vlm_planner.py 184-194: one user message, no chat history, the
+    prompt of process_prompt) and returns (its raw output, 232), kept per call (issue 47 item 7)."""
     _, episodes, calls = _eval(tmp_path, "a", Reader())
     assert [f.replace(".jsonl", ".json") for f in calls] == list(episodes)
     for f, rec in episodes.items():
@@ -74,7 +76,7 @@ def test_every_call_is_recorded_with_its_exact_prompt_and_output(tmp_path):
             assert got[2]["message"] != got[1]["message"]
 
 
-def test_a_replay_from_the_recorded_calls_gives_the_same_episodes_and_the_same_prompts(tmp_path):
+def test_parity_a_replay_from_the_recorded_calls_gives_the_same_episodes_and_the_same_prompts(tmp_path):
     out, episodes, calls = _eval(tmp_path, "a", Reader())
     _, again, calls_again = _eval(tmp_path, "b", Replay(str(out / "calls")))
     assert {f: _comparable(r) for f, r in again.items()} == {f: _comparable(r) for f, r in episodes.items()}

@@ -67,7 +67,9 @@ def _record(subset, index, success, progress, task=None):
             "format_rewards": [0.5], "trajectory": []}
 
 
-def test_protocol_summary_carries_the_intervals_and_keeps_its_keys():
+def test_parity_protocol_summary_carries_the_intervals_and_keeps_its_keys():
+    """EmbodiedBench's summary (summarize_result.py 6 `average_json_values`) is the plain mean of each key over the
+    episodes; embrl's keeps those means and adds the 95% intervals (issue 47 item 8)."""
     from embrl.evaluation.protocol import summarize
 
     recs = [_record("base", i, i < 5, i / 10) for i in range(10)] + [_record("long", i, 0, 0.0) for i in range(4)]
@@ -84,7 +86,7 @@ def test_protocol_summary_carries_the_intervals_and_keeps_its_keys():
     assert summarize(recs) == s  # the bootstrap is seeded: the same records, the same summary
 
 
-def test_eval_table_prints_each_rate_with_its_interval():
+def test_parity_eval_table_prints_each_rate_with_its_interval():
     from embrl.evaluation.protocol import summarize
     from embrl.evaluation.runner import summary_table
 
@@ -107,7 +109,7 @@ def _write_eval(folder, outcomes):
                 json.dump(_record(subset, i, s, p), f)
 
 
-def test_repro_tables_carry_intervals_and_pair_models_by_episode(tmp_path):
+def test_parity_repro_tables_carry_intervals_and_pair_models_by_episode(tmp_path):
     from embrl.evaluation.protocol import summarize
     from launch.repro import aggregate, compare, episode_outcomes, markdown, side_by_side
 
