@@ -21,6 +21,7 @@ from embrl.envs.habitat_world import (
 from embrl.evaluation.protocol import EpisodeState
 from embrl.evaluation.runner import evaluate
 from tests.conftest import ROOT
+from tests.unit.test_habitat import REAL
 
 FIXTURE = os.path.join(ROOT, "tests", "fixtures", "habitat")
 PLAN = ["navigate to the refrigerator", "pick up the apple", "navigate to the table 1", "place at the table 1"]
@@ -155,3 +156,13 @@ def test_parity_habitat_prompt_is_embodiedbenchs_assembly(tmp_path):
     evaluate(load_config(None, ["eval.domain=eb_habitat", f"eval.habitat_src={FIXTURE}", f"eval.out={tmp_path / 'o'}",
                                 "eval.subsets=[base]", "eval.max_episodes=1", "eval.max_invalid_actions=2"]), policy=Model())
     assert seen[0] == text and seen[1] == text  # an unreadable answer adds no history: the same prompt again
+
+
+# ------------------------------------------------------------------------------ the expert under the new rules
+
+
+@pytest.mark.skipif(not os.path.isfile(os.path.join(REAL, "instructions.yaml")), reason="needs EmbodiedBench's habitat configs")
+def test_parity_habitat_expert_solves_all_300_on_embodiedbenchs_families(tmp_path):
+    res = evaluate(load_config(None, ["eval.domain=eb_habitat", f"eval.habitat_src={REAL}", f"eval.out={tmp_path / 'o'}",
+                                      "eval.policy=expert"]))
+    assert res["episodes"] == 300 and res["summary"]["all"]["success_rate"] == 1.0 and res["summary"]["all"]["progress_rate"] == 1.0
