@@ -27,7 +27,10 @@ ACTOR_ENV = {
 
 def actor_env(cfg: Any) -> Dict[str, str]:
     env = dict(ACTOR_ENV)
-    env["OMP_NUM_THREADS"] = str(cfg.resources.actor_threads)
+    if cfg.resources.actor_threads:
+        env["OMP_NUM_THREADS"] = str(cfg.resources.actor_threads)
+    elif cfg.resources.use_gpu:
+        del env["OMP_NUM_THREADS"]  # each learner rank sizes itself to its node (actor_threads); Ray's default for others
     if not cfg.resources.use_gpu:
         env["DS_ACCELERATOR"] = "cpu"
         env["CUDA_VISIBLE_DEVICES"] = ""
@@ -35,6 +38,27 @@ def actor_env(cfg: Any) -> Dict[str, str]:
         if k in os.environ:
             env[k] = os.environ[k]
     return env
+
+
+def actor_threads(cfg: Any, cpu_count: Optional[int], gpus_on_node: int) -> int:
+    """Torch threads for a learner rank or the reference: resources.actor_threads when set; else 1 on a CPU run (every
+    actor shares the machine) and, on a GPU run, the node's CPUs over its GPUs, one rank per GPU."""
+    if cfg.resources.actor_threads:
+        return int(cfg.resources.actor_threads)
+    if not cfg.resources.use_gpu:
+        return 1
+    return max(1, (cpu_count or 1) // max(1, gpus_on_node))
+
+
+def set_actor_threads(cfg: Any) -> int:
+    """In the actor, before any model is built: OMP_NUM_THREADS (what DeepSpeed's CPU Adam and later processes read)
+    and torch's own pool."""
+    import torch
+
+    n = actor_threads(cfg, os.cpu_count(), torch.cuda.device_count() if cfg.resources.use_gpu else 0)
+    os.environ["OMP_NUM_THREADS"] = str(n)
+    torch.set_num_threads(n)
+    return n
 
 
 def starts_local_cluster(cfg: Any) -> bool:

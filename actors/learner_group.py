@@ -8,6 +8,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import ray
 
+from actors.cluster import set_actor_threads
 from embrl.learner.batching import trained_tokens
 from embrl.samples import Sample
 
@@ -41,7 +42,7 @@ class LearnerRank:
     def __init__(self, cfg: Any, model_path: str, rank: int, world_size: int, total_steps: int):
         import torch
 
-        torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+        set_actor_threads(cfg)
         torch.manual_seed(cfg.learner.seed + rank)
         self.args = (cfg, model_path, rank, world_size, total_steps)
 
@@ -249,9 +250,7 @@ class LearnerGroup:
 @ray.remote
 class ReferenceModel:
     def __init__(self, cfg: Any, model_path: str):
-        import torch
-
-        torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
+        set_actor_threads(cfg)
         from embrl.learner.policy import LogProbModel
 
         self.model = LogProbModel(model_path, cfg.model, cfg.rollout.temperature, "cuda" if cfg.resources.use_gpu else "cpu",

@@ -138,9 +138,9 @@ def staged_upload(root: str, files: Sequence[str]) -> Iterator[str]:
 
 
 def runtime_env(extra_env: Optional[Dict[str, str]] = None, use_gpu: bool = True, working_dir: str = ROOT) -> Dict:
-    env = {"OMP_NUM_THREADS": "1", "TOKENIZERS_PARALLELISM": "false", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
-    if not use_gpu:
-        env.update(DS_ACCELERATOR="cpu", VLLM_ENABLE_V1_MULTIPROCESSING="0", VLLM_CPU_KVCACHE_SPACE="1")
+    env = {"TOKENIZERS_PARALLELISM": "false", "RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER": "0"}
+    if not use_gpu:  # on GPU nodes the learner ranks size their threads to the node (actors/cluster.py actor_threads)
+        env.update(OMP_NUM_THREADS="1", DS_ACCELERATOR="cpu", VLLM_ENABLE_V1_MULTIPROCESSING="0", VLLM_CPU_KVCACHE_SPACE="1")
     env.update(extra_env or {})
     return {"working_dir": working_dir, "env_vars": env}
 

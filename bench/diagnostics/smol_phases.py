@@ -67,7 +67,7 @@ def one(model: str, over: list, prompts: int, gen: int, out: str) -> dict:
     from embrl.samples import SamplingParams
 
     cfg = step_config(model, prompts, gen, out, over)
-    torch.set_num_threads(cfg.resources.actor_threads)
+    torch.set_num_threads(cfg.resources.actor_threads or 1)
     reqs = first_step_requests(cfg, model, prompts)
     t = time.time()
     if cfg.rollout.backend == "vllm":

@@ -40,7 +40,7 @@ def main() -> None:
     model = os.path.abspath(a.model)
     out = os.path.join(ROOT, "runs", "smol_profile")
     cfg = step_config(model, a.prompts, a.gen, out, LEVERS)
-    torch.set_num_threads(cfg.resources.actor_threads)
+    torch.set_num_threads(cfg.resources.actor_threads or 1)
     reqs = first_step_requests(cfg, model, a.prompts)
     engine = HFBackend(model, cfg.model, "cpu")
     params = SamplingParams(cfg.rollout.temperature, cfg.rollout.top_p, cfg.rollout.top_k, cfg.rollout.generate_max_len)

@@ -175,8 +175,9 @@ class ResourcesConfig:
     num_cpus: Optional[int] = None  # local cluster size
     actor_num_cpus: float = 1.0  # CPU per actor when use_gpu=false
     # torch threads per actor (OMP_NUM_THREADS); 1 keeps processes from fighting over a small machine's cores, but in
-    # synchronous mode the learner and the engines take turns, so each can have them all
-    actor_threads: int = 1
+    # synchronous mode the learner and the engines take turns, so each can have them all. null: 1 on CPU runs; on GPU
+    # runs each learner rank and the reference take their node's CPUs over its GPUs (DeepSpeed's CPU Adam runs on them)
+    actor_threads: Optional[int] = None
     placement_timeout_s: float = 60.0
 
 

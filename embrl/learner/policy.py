@@ -61,6 +61,26 @@ class LogProbModel:
         return out
 
 
+def deepspeed_config(cfg: Any, world_size: int, cuda: bool) -> Dict[str, Any]:
+    """The DeepSpeed config of a learner rank. Under bf16 the gradients accumulate in fp32 (`data_types`): summed in
+    bf16 over the paper's 16 micro-batches a step, each addition keeps 8 bits of mantissa."""
+    ln, r = cfg.learner, cfg.rft
+    bf16 = bool(ln.bf16 and cuda)
+    ds = {
+        "train_micro_batch_size_per_gpu": r.micro_train_batch_size,
+        # nominal only: the round's last micro-batch is marked as the boundary (see _backward)
+        "gradient_accumulation_steps": max(1, r.train_batch_size // (r.micro_train_batch_size * world_size)),
+        "gradient_clipping": ln.max_norm,
+        "zero_optimization": {"stage": ln.zero_stage, "offload_optimizer": {"device": "cpu"} if ln.adam_offload else {"device": "none"}},
+        "bf16": {"enabled": bf16},
+        "steps_per_print": 10**9,
+        "wall_clock_breakdown": False,
+    }
+    if bf16:
+        ds["data_types"] = {"grad_accum_dtype": "fp32"}
+    return ds
+
+
 class PolicyLearner(LogProbModel):
     def __init__(self, model_path: str, cfg: Any, rank: int = 0, world_size: int = 1, total_steps: int = 1000, device: str = "cpu",
                  freeze_language: bool = False):
@@ -116,17 +136,8 @@ class PolicyLearner(LogProbModel):
     def _init_deepspeed(self) -> None:
         import deepspeed
 
-        ln, r = self.cfg.learner, self.cfg.rft
-        ds_config = {
-            "train_micro_batch_size_per_gpu": r.micro_train_batch_size,
-            # nominal only: the round's last micro-batch is marked as the boundary (see _backward)
-            "gradient_accumulation_steps": max(1, r.train_batch_size // (r.micro_train_batch_size * self.world_size)),
-            "gradient_clipping": ln.max_norm,
-            "zero_optimization": {"stage": ln.zero_stage, "offload_optimizer": {"device": "cpu"} if ln.adam_offload else {"device": "none"}},
-            "bf16": {"enabled": bool(ln.bf16 and torch.cuda.is_available())},
-            "steps_per_print": 10**9,
-            "wall_clock_breakdown": False,
-        }
+        ln = self.cfg.learner
+        ds_config = deepspeed_config(self.cfg, self.world_size, torch.cuda.is_available())
         if ln.adam_offload:
             # ZeRO-Offload steps the optimizer on the host: DeepSpeed's CPU Adam (a client torch AdamW is refused)
             from deepspeed.ops.adam import DeepSpeedCPUAdam
