@@ -26,7 +26,7 @@ from actors.learner_group import LearnerGroup, ReferenceModel
 from actors.placement import actor_options, create_groups, plan_layout, wait_ready
 from actors.reward_buffer import BufferActor, RewardWorker
 from actors.rounds import BarrierRound
-from actors.weight_sync import WeightSync
+from actors.weight_sync import WeightSync, engines_sleep
 from embrl import checkpoint as ckpt
 from embrl.config import EmbrlConfig, to_dict
 from embrl.data.feeder import PromptFeeder
@@ -128,11 +128,18 @@ class RFTDriver:
 
             tok = ray.put(tokenizer_json(self.model_path))
         self.pool = EnginePool(cfg, self.model_path, actor_options(self.layout, self._pgs, "engine"), self.counters, tok)
+        refs = {"reward worker": self.reward.ready.remote(), **self.pool.ready_refs()}
+        if cfg.resources.colocate_all:
+            # vLLM sizes its KV cache from what the GPU has free while it profiles: the colocated engines start (and,
+            # with sleep mode, go to sleep) before the learner and the reference load into the same GPUs
+            wait_ready(refs, cfg.rollout.start_timeout_s)
+            refs = {}
+            if engines_sleep(cfg):
+                self.pool.call_all("sleep")
         self.learner = LearnerGroup(cfg, self.model_path, self.total_steps, actor_options(self.layout, self._pgs, "actor"))
         self.pool.check_learner = self.learner.check_alive
         self.sync = WeightSync(cfg, self.pool, self.learner)
         self.reference = None
-        refs = {"reward worker": self.reward.ready.remote(), **self.pool.ready_refs()}
         refs.update({f"learner rank {i}": r for i, r in enumerate(self.learner.ready_refs())})
         if cfg.rft.init_kl_coef > 0:  # beta = 0: no reference is built or run
             opts = actor_options(self.layout, self._pgs, "reference")[0]
@@ -146,6 +153,9 @@ class RFTDriver:
         if cfg.experimental.stream:
             self.stream = Stream(cfg, self.reward)
         wait_ready(refs, cfg.rollout.start_timeout_s)
+        if cfg.resources.colocate_all and engines_sleep(cfg):  # everything loaded: the engines take their memory back
+            self.pool.call_all("wake_up", ["weights"])
+            self.pool.call_all("wake_up", ["kv_cache"])
         where = [f"rollout engine {i} on {ip}" for i, ip in enumerate(self.pool.call_all("node_ip"))]
         where += [f"learner rank {i} on {self.learner.node_of(i)}" for i in range(self.learner.world_size)]
         print("placement: " + ", ".join(where), flush=True)

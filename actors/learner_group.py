@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import socket
+import time
 from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import ray
@@ -46,6 +47,9 @@ class LearnerRank:
         torch.manual_seed(cfg.learner.seed + rank)
         self.args = (cfg, model_path, rank, world_size, total_steps)
 
+    def load_started_at(self) -> float:
+        return self.load_started
+
     def node_address(self) -> Tuple[str, int]:
         """This rank's node IP (as Ray knows it) and a port free there: the rendezvous of the learner group, and of
         the weight-sync group, which learner rank 0 binds."""
@@ -54,6 +58,7 @@ class LearnerRank:
 
     def setup(self, master: Tuple[str, int]) -> Dict[str, str]:
         """Joins the process group at rank 0's `master` (address, port) and builds the learner; returns its node."""
+        self.load_started = time.time()  # colocated: after every engine has sized its KV cache (driver start-up)
         cfg, model_path, rank, world_size, total_steps = self.args
         if world_size > 1 or cfg.learner.backend == "deepspeed":
             from embrl.learner.process_group import init_process_group

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import time
 from collections import deque
 from typing import Any, Deque, Dict, List, Optional, Tuple
 
@@ -39,15 +40,18 @@ class RolloutEngine:
         torch.set_num_threads(int(os.environ.get("OMP_NUM_THREADS", "1")))
         self.engine_id = engine_id
         self.events: Deque[str] = deque(maxlen=4096)
+        self.times: Deque[Tuple[str, float]] = deque(maxlen=4096)  # the same events with their wall-clock times
         self.backend = make_backend(cfg, model_path, engine_id, tokenizer)
         r = cfg.rollout
         self.params = SamplingParams(r.temperature, r.top_p, r.top_k, r.generate_max_len)
+        self.times.append(("loaded", time.time()))  # model and KV cache sized: what a colocated learner must wait for
 
     def ready(self) -> int:
         return self.engine_id
 
     def _log(self, event: str) -> None:
         self.events.append(event)  # the call order (sleep/wake/update/generate), which tests read back
+        self.times.append((event, time.time()))
 
     def node_ip(self) -> str:
         return ray.util.get_node_ip_address()
@@ -91,3 +95,6 @@ class RolloutEngine:
 
     def call_log(self) -> List[str]:
         return list(self.events)
+
+    def timed_log(self) -> List[Tuple[str, float]]:
+        return list(self.times)

@@ -24,6 +24,12 @@ from embrl.learner.weight_sync import check_synced, fingerprint, ipc_owner
 Held = Tuple[int, str]  # (version, fingerprint) an engine reports
 
 
+def engines_sleep(c: Any) -> bool:
+    """Colocated engines with sleep mode give their memory to the learner between generation and the update (not
+    in async mode, where they generate while the learner trains), and while it loads at the start."""
+    return bool(c.rollout.enable_sleep and c.resources.colocate_all and not c.rft.async_rollout)
+
+
 class WeightSyncTimeout(RunError):
     pass
 
@@ -66,10 +72,7 @@ class WeightSync:
 
     @property
     def sleeps(self) -> bool:
-        """Colocated engines with sleep mode give their memory to the learner between generation and the update (not
-        in async mode, where they generate while the learner trains)."""
-        c = self.cfg
-        return c.rollout.enable_sleep and c.resources.colocate_all and not c.rft.async_rollout
+        return engines_sleep(self.cfg)
 
     def sleep(self) -> None:
         if self.sleeps:

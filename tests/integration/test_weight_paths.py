@@ -22,9 +22,11 @@ class RecordingDriver(RFTDriver):
 
 
 def assert_sleep_order(calls, steps):
-    """Per step: sleep, wake the weights, take the update, wake the KV cache; generation only while fully awake (a step
-    served from the buffer, or an engine that got no micro-batch, generates nothing in between)."""
-    assert [c for c in calls if c != "generate"] == ["sleep", "wake:weights", "update", "wake:kv_cache"] * steps, calls
+    """At the start: asleep while the learner loads, then awake. Per step: sleep, wake the weights, take the update,
+    wake the KV cache; generation only while fully awake (a step served from the buffer, or an engine that got no
+    micro-batch, generates nothing in between)."""
+    start = ["sleep", "wake:weights", "wake:kv_cache"]
+    assert [c for c in calls if c != "generate"] == start + ["sleep", "wake:weights", "update", "wake:kv_cache"] * steps, calls
     awake = True
     for c in calls:
         if c == "generate":
@@ -41,7 +43,9 @@ def _run(tmp, shared, *extra):
                 "learner": d.learner.collective("checksum", True),  # collective: ZeRO-3 gathers on every rank
                 "engines": ray.get([e.weights_checksum.remote() for e in d.engines]),
                 "fingerprint": d.learner.collective("trainable_fingerprint"),
-                "calls": ray.get([e.call_log.remote() for e in d.engines])}
+                "calls": ray.get([e.call_log.remote() for e in d.engines]),
+                "timed": ray.get([e.timed_log.remote() for e in d.engines]),
+                "loads": ray.get([r.load_started_at.remote() for r in d.learner.ranks])}
     finally:
         d.shutdown()
 
@@ -66,6 +70,22 @@ def test_colocated_engines_sleep_for_the_learner_and_wake_for_the_update(ray_clu
              "rollout.sync_backend=ipc")
     for calls in s["calls"]:
         assert_sleep_order(calls, steps=2)
+
+
+def test_colocated_learner_loads_after_the_engines_have_sized_their_memory(ray_cluster, shared_models, tmp_path):
+    """Issue 45 item 3: an engine sizes its KV cache from the GPU's free memory while it starts, so the colocated
+    learner ranks may only start loading once every engine is up and asleep; without sleep mode, once every engine is
+    up. The engines' and ranks' own clocks (one machine) order the events."""
+    for extra, last in ((("rollout.enable_sleep=true",), "sleep"), ((), "loaded")):
+        s = _run(tmp_path / last, shared_models, "resources.colocate_all=true", "learner.num_gpus_per_node=2",
+                 "rollout.sync_backend=ipc", *extra)
+        # every engine's `last` event comes before the first rank starts loading
+        assert len(s["loads"]) == 2 and all(any(e == last and t <= min(s["loads"]) for e, t in log) for log in s["timed"]), \
+            (s["timed"], s["loads"])
+        if last == "sleep":
+            for log in s["timed"]:  # awake again, and only then generating
+                names = [e for e, _ in log]
+                assert names[:4] == ["loaded", "sleep", "wake:weights", "wake:kv_cache"] and names[4] == "generate", names
 
 
 def test_sleep_is_not_used_without_colocation(ray_cluster, shared_models, tmp_path):
