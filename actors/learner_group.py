@@ -40,12 +40,14 @@ class LearnerRank:
     """Created first, set up second: every rank must know rank 0's address and port before joining the group, and
     only rank 0's node knows its own address and which of its ports are free."""
 
-    def __init__(self, cfg: Any, model_path: str, rank: int, world_size: int, total_steps: int):
+    def __init__(self, cfg: Any, model_path: str, rank: int, world_size: int, total_steps: int,
+                 learner_kwargs: Optional[Dict[str, Any]] = None):
         import torch
 
         set_actor_threads(cfg)
         torch.manual_seed(cfg.learner.seed + rank)
         self.args = (cfg, model_path, rank, world_size, total_steps)
+        self.learner_kwargs = dict(learner_kwargs or {})  # SFT's freeze_language
 
     def load_started_at(self) -> float:
         return self.load_started
@@ -75,7 +77,8 @@ class LearnerRank:
             init_process_group(backend, addr, port, rank, world_size)
         from embrl.learner.policy import PolicyLearner
 
-        self.learner = PolicyLearner(model_path, cfg, rank, world_size, total_steps, "cuda" if cfg.resources.use_gpu else "cpu")
+        self.learner = PolicyLearner(model_path, cfg, rank, world_size, total_steps, "cuda" if cfg.resources.use_gpu else "cpu",
+                                     **self.learner_kwargs)
         return {"ip": ray.util.get_node_ip_address(), "node_id": ray.get_runtime_context().get_node_id()}
 
     def logprobs(self, samples: Sequence[Sample], micro_batch_size: int, num_micro: Optional[int] = None) -> List[List[float]]:
@@ -144,6 +147,22 @@ class LearnerRank:
     def frozen_names(self) -> List[str]:
         return list(self.learner.frozen)
 
+    # SFT on the group (actors/sft_group.py)
+    def sft_round(self, micro, total: int, num_micro: int, weightless: bool) -> Dict[str, float]:
+        return self.learner.sft_round(micro, total, num_micro, weightless)
+
+    def sft_eval_sums(self, examples, micro_batch_size: int, num_micro: int, weightless: bool) -> Tuple[float, int]:
+        return self.learner.sft_eval_sums(examples, micro_batch_size, num_micro, weightless)
+
+    def save_model(self, out_dir: str, src_path: str) -> None:
+        self.learner.save_model(out_dir, src_path)  # collective under ZeRO-3; rank 0 writes
+
+    def step_count(self) -> int:
+        return self.learner.step
+
+    def parameter_counts(self) -> Tuple[int, int]:
+        return sum(p.numel() for p in self.learner.model.parameters() if p.requires_grad), len(self.learner.frozen)
+
     def save(self, out_dir: str, src_path: str) -> None:
         self.learner.save_model(os.path.join(out_dir, "model"), src_path)  # collective under ZeRO-3; rank 0 writes
         self.learner.save_state(out_dir)
@@ -156,9 +175,11 @@ class LearnerGroup:
     """Starts the ranks (in a placement group when given) and fans work out to them. A rank that dies stops the
     group with LearnerLost naming the rank and its node, instead of leaving the others waiting in a collective."""
 
-    def __init__(self, cfg: Any, model_path: str, total_steps: int, options: List[Dict[str, Any]]):
+    def __init__(self, cfg: Any, model_path: str, total_steps: int, options: List[Dict[str, Any]],
+                 learner_kwargs: Optional[Dict[str, Any]] = None):
         self.world_size = len(options)
-        self.ranks = [LearnerRank.options(**options[r]).remote(cfg, model_path, r, self.world_size, total_steps) for r in range(self.world_size)]
+        self.ranks = [LearnerRank.options(**options[r]).remote(cfg, model_path, r, self.world_size, total_steps, learner_kwargs)
+                      for r in range(self.world_size)]
         master = self.ranks[0].node_address.remote()  # an ObjectRef: Ray hands its value to every setup call
         self._setup = [r.setup.remote(master) for r in self.ranks]
 

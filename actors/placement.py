@@ -88,6 +88,21 @@ def plan_layout(cfg: Any) -> Layout:
     return Layout(roles, groups)
 
 
+def plan_sft_layout(cfg: Any) -> Layout:
+    """`embrl sft`'s: the learner's ranks only, placed as in RFT (a GPU each, spread over learner.num_nodes)."""
+    ln = cfg.learner
+    n = ln.num_nodes * ln.num_gpus_per_node
+    if not cfg.resources.use_gpu:
+        role = RolePlan("actor", n, {"CPU": cfg.resources.actor_num_cpus}, "cpu" if ln.num_nodes == 1 else "actor", ln.num_nodes)
+        if ln.num_nodes == 1:
+            return Layout([role], {"cpu": [dict(role.per_member) for _ in range(n)]})
+        return Layout([role], {"actor": [dict(role.per_member) for _ in range(n)]},
+                      strategies={"actor": "STRICT_SPREAD" if ln.num_gpus_per_node == 1 else "SPREAD"})
+    role = RolePlan("actor", n, {"GPU": 1.0, "CPU": 1.0}, "actor", ln.num_nodes)
+    return Layout([role], {"actor": [dict(role.per_member) for _ in range(n)]},
+                  strategies={"actor": "STRICT_SPREAD" if ln.num_gpus_per_node == 1 else "SPREAD"})
+
+
 def check_fits(layout: Layout, nodes: List[Dict[str, float]]) -> None:
     """Fails fast, naming what is missing: totals, then whether each role's per-node share fits a node."""
     have = {k: sum(n.get(k, 0.0) for n in nodes) for k in ("GPU", "CPU")}

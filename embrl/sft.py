@@ -20,8 +20,14 @@ from embrl.metrics import MetricsLogger
 from embrl.safe_io import OutputLock, staged_dir, warn
 
 
-def _learner_cfg(cfg: Any) -> Any:
-    """The RFT learner's knobs set from the sft.* keys."""
+def learner_ranks(cfg: Any) -> int:
+    """SFT trains on the learner's ranks, as RFT does: learner.num_nodes x learner.num_gpus_per_node."""
+    return cfg.learner.num_nodes * cfg.learner.num_gpus_per_node
+
+
+def _learner_cfg(cfg: Any, world: int = 1) -> Any:
+    """The RFT learner's knobs set from the sft.* keys. An optimizer step takes per_device_batch_size x
+    grad_accum_steps rows on every rank (LLaMA-Factory's and DeepSpeed's effective batch)."""
     s = cfg.sft
     c = copy.deepcopy(cfg)
     c.learner.learning_rate = s.learning_rate
@@ -32,16 +38,85 @@ def _learner_cfg(cfg: Any) -> Any:
     c.model.freeze_visual_encoder = s.freeze_vision_tower
     c.model.freeze_projector = s.freeze_multi_modal_projector
     c.rft.micro_train_batch_size = s.per_device_batch_size
-    c.rft.train_batch_size = s.per_device_batch_size * s.grad_accum_steps
+    c.rft.train_batch_size = s.per_device_batch_size * s.grad_accum_steps * world
     c.model.image_max_pixels = min(c.model.image_max_pixels, s.image_max_pixels)
     return c
 
 
-def _save(learner: Any, model_path: str, root: str, step: int, max_keep: int) -> str:
+class LocalSFT:
+    """The SFT trainer of one rank in this process (`learner.num_gpus_per_node` 1 on one node). The same calls on N
+    ranks: actors/sft_group.py (the CLI picks it for more than one rank)."""
+
+    world_size = 1
+
+    def __init__(self, model_path: str, lcfg: Any, total: int, freeze_language: bool, device: str):
+        from embrl.learner.policy import PolicyLearner
+
+        self.learner = PolicyLearner(model_path, lcfg, total_steps=total, device=device, freeze_language=freeze_language)
+
+    @property
+    def step(self) -> int:
+        return self.learner.step
+
+    def sft_round(self, micros: List[List[List[Any]]], total: int, num_micro: int, lent: List[bool]) -> Dict[str, float]:
+        return self.learner.sft_round(micros[0], total, num_micro, lent[0])
+
+    def eval_loss(self, examples: List[Any], micro_batch_size: int) -> float:
+        return self.learner.sft_eval_loss(examples, micro_batch_size)
+
+    def save_model(self, out_dir: str, model_path: str) -> None:
+        self.learner.save_model(out_dir, model_path)
+
+    def save_checkpoint(self, out_dir: str, model_path: str) -> None:
+        self.learner.save_model(os.path.join(out_dir, "model"), model_path)
+        self.learner.save_state(out_dir)  # its step counts SFT rounds: the resume point
+
+    def load_state(self, ckpt_dir: str) -> None:
+        self.learner.load_state(ckpt_dir)
+
+    def parameter_counts(self) -> Tuple[int, int]:
+        return sum(p.numel() for p in self.learner.model.parameters() if p.requires_grad), len(self.learner.frozen)
+
+    def close(self) -> None:
+        del self.learner
+        trim_heap()  # a caller that trains or serves next in this process gets the activations' memory back
+
+
+def split_window(window: List[Any], world: int) -> List[Tuple[List[Any], bool]]:
+    """An optimizer step's rows over the ranks, contiguous shares (a grouped window's clusters stay on one rank where
+    they can), the first ranks one row more when they do not divide; a rank left without a row is lent the window's
+    first and trains it with weight 0 (ZeRO-3's forwards are collective)."""
+    base, extra = divmod(len(window), world)
+    out, i = [], 0
+    for r in range(world):
+        k = base + (r < extra)
+        share = window[i: i + k]
+        i += k
+        out.append((share, False) if share else ([window[0]], True))
+    return out
+
+
+def label_tokens(examples: List[Any]) -> int:
+    from embrl.data.sft_rows import IGNORE
+
+    return sum(sum(1 for x in ex.labels[1:] if x != IGNORE) for ex in examples)
+
+
+def combine_sft(results: List[Dict[str, float]], total: int) -> Dict[str, float]:
+    """The ranks' sft_round results as one step's: the loss over every rank's tokens; grad norm and lr are the
+    group's (rank 0's); the step took as long as its slowest rank."""
+    out = dict(results[0])
+    out["loss_sum"] = sum(r["loss_sum"] for r in results)
+    out["loss"] = out["loss_sum"] / max(total, 1)
+    out["tokens"] = sum(r["tokens"] for r in results)
+    out["seconds"] = max(r["seconds"] for r in results)
+    return out
+
+
+def _save(trainer: Any, model_path: str, root: str, step: int, max_keep: int) -> str:
     """Model (HF), optimizer, schedule and step under a temporary name, renamed when complete."""
     tmp = ckpt.tmp_dir(root, step)
-    learner.save_model(os.path.join(tmp, "model"), model_path)
-    learner.save_state(tmp)  # its step counts SFT rounds: the resume point
+    trainer.save_checkpoint(tmp, model_path)
     final = ckpt.finalize(tmp, root, step, {"step": step})
     ckpt.prune(root, max_keep)
     return final
@@ -145,16 +220,20 @@ def _warn_rows(errors: List[str], shown: int = 20) -> None:
         warn(f"skipped {len(errors) - shown} more bad rows")
 
 
-def run_sft(cfg: Any, progress: bool = True) -> Dict[str, Any]:
+TrainerFactory = Callable[[str, Any, int, bool], Any]
+
+
+def run_sft(cfg: Any, progress: bool = True, make_trainer: Optional[TrainerFactory] = None) -> Dict[str, Any]:
+    """make_trainer(model_path, learner cfg, total steps, freeze_language) -> a trainer with LocalSFT's calls; None:
+    LocalSFT, which trains one rank (a config of more ranks needs the Ray group: `embrl sft` passes it)."""
     lock = OutputLock(cfg.sft.output_dir, "sft.output_dir").acquire()  # before anything loads: a busy or read-only directory fails now
     try:
-        return _run_sft(cfg, progress)
+        return _run_sft(cfg, progress, make_trainer)
     finally:
         lock.release()
 
 
-def _run_sft(cfg: Any, progress: bool) -> Dict[str, Any]:
-    from embrl.learner.policy import PolicyLearner
+def _run_sft(cfg: Any, progress: bool, make_trainer: Optional[TrainerFactory]) -> Dict[str, Any]:
     from embrl.models.processor import load_processor
     from embrl.models.tiny import ensure_model
 
@@ -187,21 +266,37 @@ def _run_sft(cfg: Any, progress: bool) -> Dict[str, Any]:
                          f"{dropped} dropped for 'sft.cutoff_len'={s.cutoff_len}")
     rng = random.Random(s.seed)
     eval_set, train_set = split_eval(examples, s.eval_fraction, rng)
-    per_step = s.per_device_batch_size * s.grad_accum_steps
+    world = learner_ranks(cfg) if make_trainer is not None else 1
+    if make_trainer is None and learner_ranks(cfg) > 1:
+        raise ValueError(f"{learner_ranks(cfg)} learner ranks ('learner.num_nodes' x 'learner.num_gpus_per_node') need the "
+                         "Ray learner group: run `embrl sft`, or pass make_trainer")
+    per_step = s.per_device_batch_size * s.grad_accum_steps * world
     total = max(1, int(steps_per_epoch(train_set, per_step, s.group_by_prompt) * s.num_train_epochs))
-    lcfg = _learner_cfg(cfg)
+    lcfg = _learner_cfg(cfg, world)
     if lcfg.learner.lora_rank > 0:
         from embrl.config import check_lora_zero
 
         check_lora_zero(lcfg.learner.backend, lcfg.learner.zero_stage, "sft.zero_stage")
     device = "cuda" if cfg.resources.use_gpu else "cpu"
-    learner = PolicyLearner(model_path, lcfg, total_steps=total, device=device, freeze_language=s.freeze_language_model)
-    first_eval = learner.sft_eval_loss(eval_set, s.per_device_batch_size) if eval_set else None
+    if make_trainer is None:
+        trainer = LocalSFT(model_path, lcfg, total, s.freeze_language_model, device)
+    else:
+        trainer = make_trainer(model_path, lcfg, total, s.freeze_language_model)
+    try:
+        return _train(cfg, trainer, model_path, train_set, eval_set, total, per_step, rng, progress, dropped, errors)
+    finally:
+        trainer.close()
+
+
+def _train(cfg: Any, trainer: Any, model_path: str, train_set: List[Any], eval_set: List[Any], total: int, per_step: int,
+           rng: random.Random, progress: bool, dropped: int, errors: List[str]) -> Dict[str, Any]:
+    s = cfg.sft
+    first_eval = trainer.eval_loss(eval_set, s.per_device_batch_size) if eval_set else None
     ckpt_root = os.path.join(s.output_dir, "checkpoints")
     resume_from = ckpt.resolve_resume(s.resume, ckpt_root, "sft.resume", warn=warn)
     if resume_from:
-        learner.load_state(resume_from)
-    done = learner.step
+        trainer.load_state(resume_from)
+    done = trainer.step
     logger = MetricsLogger(s.output_dir, cfg.logging.tensorboard, cfg.logging.jsonl, purge_step=done + 1 if resume_from else None)
     history, t0 = [], time.time()
     bar = tqdm(total=total, initial=done, desc="sft", disable=not (progress and cfg.logging.progress_bar), unit="step")
@@ -214,9 +309,10 @@ def _run_sft(cfg: Any, progress: bool) -> Dict[str, Any]:
                 step += 1
                 continue
             window = [train_set[j] for j in idx]
-            micro = (prefix_micro_batches(window, s.per_device_batch_size) if s.group_by_prompt
-                     else micro_batches(window, s.per_device_batch_size))
-            st = learner.sft_round(micro)
+            shares = split_window(window, trainer.world_size)
+            micros = [prefix_micro_batches(share, s.per_device_batch_size) if s.group_by_prompt
+                      else micro_batches(share, s.per_device_batch_size) for share, _ in shares]
+            st = trainer.sft_round(micros, label_tokens(window), max(len(m) for m in micros), [lent for _, lent in shares])
             step += 1
             st["tokens_per_s"] = st["tokens"] / st["seconds"] if st["seconds"] else 0.0
             logger.log(step, {f"sft/{k}": v for k, v in st.items()})
@@ -224,20 +320,17 @@ def _run_sft(cfg: Any, progress: bool) -> Dict[str, Any]:
             bar.update(1)
             bar.set_postfix(loss=f"{st['loss']:.3f}")
             if s.save_steps and step % s.save_steps == 0 and step < total:
-                _save(learner, model_path, ckpt_root, step, s.max_keep)
+                _save(trainer, model_path, ckpt_root, step, s.max_keep)
     bar.close()
-    final_eval = learner.sft_eval_loss(eval_set, s.per_device_batch_size) if eval_set else None
+    final_eval = trainer.eval_loss(eval_set, s.per_device_batch_size) if eval_set else None
     if final_eval is not None:
         logger.log(step, {"sft/eval_loss": final_eval})
     logger.close()
     out = os.path.join(s.output_dir, "model")
     with staged_dir(out) as tmp:  # a run stopped while saving leaves the previous model whole, never half of each
-        learner.save_model(tmp, model_path)
-    trainable = sum(p.numel() for p in learner.model.parameters() if p.requires_grad)
-    frozen = len(learner.frozen)
-    del learner
-    trim_heap()  # a caller that trains or serves next in this process gets the activations' memory back
-    return {"model": out, "steps": step, "examples": len(train_set), "eval_examples": len(eval_set), "dropped_for_length": dropped,
+        trainer.save_model(tmp, model_path)
+    trainable, frozen = trainer.parameter_counts()
+    return {"ranks": trainer.world_size, "model": out, "steps": step, "examples": len(train_set), "eval_examples": len(eval_set), "dropped_for_length": dropped,
             "bad_rows": len(errors), "resumed_from": resume_from, "losses": [h["loss"] for h in history],
             "first_loss": history[0]["loss"] if history else None, "last_loss": history[-1]["loss"] if history else None,
             "eval_loss_before": first_eval, "eval_loss_after": final_eval, "seconds": time.time() - t0,

@@ -137,11 +137,17 @@ def cmd_dry_run(args) -> int:
 
 
 def cmd_sft(args) -> int:
-    from embrl.sft import run_sft
+    from embrl.sft import learner_ranks, run_sft
 
     cfg = _cfg(args)
     _check_cuda(cfg, "SFT")
-    print(json.dumps(run_sft(cfg), indent=2, default=str))
+    make_trainer = None
+    if learner_ranks(cfg) > 1:  # the preset's ranks, on the Ray learner group RFT uses (one rank: in this process)
+        _before_ray(cfg)
+        from actors.sft_group import group_trainer
+
+        make_trainer = group_trainer(cfg)
+    print(json.dumps(run_sft(cfg, make_trainer=make_trainer), indent=2, default=str))
     return 0
 
 

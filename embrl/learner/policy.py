@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import os
 import time
-from typing import Any, Dict, List, Optional, Sequence
+from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import torch
 
@@ -286,40 +286,58 @@ class PolicyLearner(LogProbModel):
         behaviour = to_padded([s.engine_logprobs for s in mb], mb, T, start).to(self.device)
         return tis_weights(old, behaviour, self.cfg.rft.tis_cap)
 
-    def sft_round(self, micro: Sequence[Sequence[Any]]) -> Dict[str, float]:
+    def sft_round(self, micro: Sequence[Sequence[Any]], total_global: Optional[int] = None, num_micro_global: Optional[int] = None,
+                  weightless: bool = False) -> Dict[str, float]:
         """One optimizer step of SFT over gradient-accumulation micro-batches of SFTExamples: token-mean
-        cross-entropy on assistant tokens over the whole accumulation window."""
+        cross-entropy on assistant tokens over the whole accumulation window, of every rank (`total_global`: the
+        window's label tokens on all ranks; the ranks' gradients are averaged, so each divides by its share of it).
+        As in train_round, a rank with fewer micro-batches than `num_micro_global` runs weightless repeats (ZeRO-3's
+        forwards are collective), and a `weightless` rank (lent a row: fewer rows than ranks) only joins them."""
         from embrl.data.sft_rows import IGNORE
 
-        total = sum(sum(1 for x in ex.labels[1:] if x != IGNORE) for mb in micro for ex in mb)
+        own = sum(sum(1 for x in ex.labels[1:] if x != IGNORE) for mb in micro for ex in mb)
+        total = own if total_global is None else total_global
+        denom = max(total, 1) / self.world_size
         loss_sum, t0 = 0.0, time.time()
         micro = list(micro)
-        for j, mb in enumerate(micro):
-            batch, labels, start = self._sft_batch(mb)
+        n = max(len(micro), num_micro_global or 0)
+        for j in range(n):
+            pad = weightless or j >= len(micro)
+            batch, labels, start = self._sft_batch(micro[j % len(micro)])
             logits = forward_logits(self._module(), batch, self.device, start, self.share_prefix)
             ce = torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]).float(), labels.reshape(-1).to(self.device),
                                                    ignore_index=IGNORE, reduction="sum")
-            self._backward(ce / max(total, 1), last=j == len(micro) - 1)
-            loss_sum += float(ce.detach())
+            self._backward(ce * 0.0 if pad else ce / denom, last=j == n - 1)
+            if not pad:
+                loss_sum += float(ce.detach())
         grad_norm = self._optimizer_step()
         self.step += 1
-        return {"loss": loss_sum / max(total, 1), "grad_norm": grad_norm, "lr": self.scheduler.get_last_lr()[0],
-                "tokens": total, "seconds": time.time() - t0}
+        return {"loss": loss_sum / max(total, 1), "loss_sum": loss_sum, "grad_norm": grad_norm, "lr": self.scheduler.get_last_lr()[0],
+                "tokens": 0 if weightless else own, "seconds": time.time() - t0}
 
     @torch.no_grad()
-    def sft_eval_loss(self, examples: Sequence[Any], micro_batch_size: int) -> float:
+    def sft_eval_sums(self, examples: Sequence[Any], micro_batch_size: int, num_micro_global: Optional[int] = None,
+                      weightless: bool = False) -> Tuple[float, int]:
+        """(summed cross-entropy, label tokens) over examples; pads as sft_round does, counted nowhere."""
         from embrl.data.sft_rows import IGNORE
 
         was = self.model.training
         self.model.eval()
         total, n = 0.0, 0
-        for mb in micro_batches(list(examples), micro_batch_size):
-            batch, labels, start = self._sft_batch(mb)
+        mbs = list(micro_batches(list(examples), micro_batch_size))
+        for j in range(max(len(mbs), num_micro_global or 0)):
+            batch, labels, start = self._sft_batch(mbs[j % len(mbs)])
             logits = forward_logits(self._module(), batch, self.device, start, self.share_prefix)
+            if weightless or j >= len(mbs):
+                continue
             total += float(torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]).float(), labels.reshape(-1).to(self.device),
                                                              ignore_index=IGNORE, reduction="sum"))
             n += int((labels != IGNORE).sum())
         self.model.train(was)
+        return total, n
+
+    def sft_eval_loss(self, examples: Sequence[Any], micro_batch_size: int) -> float:
+        total, n = self.sft_eval_sums(examples, micro_batch_size)
         return total / max(n, 1)
 
     def _sft_batch(self, examples: Sequence[Any], keep_mask: bool = False):

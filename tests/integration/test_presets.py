@@ -100,40 +100,41 @@ def test_preset_trains_syncs_and_sleeps_as_configured(ray_cluster, shared_models
             assert "sleep" not in calls
 
 
-def test_preset_sft_paper_steps_once_per_window_like_the_torch_backend(shared_models, tmp_path):
-    """sft_paper.yaml: DeepSpeed ZeRO-3 with 2 accumulation micro-batches per optimizer step, in one process."""
+def test_preset_sft_paper_trains_on_its_ranks_as_one_rank_with_their_batch(shared_models, tmp_path):
+    """sft_paper.yaml through `embrl sft` (issue 45 item 1): DeepSpeed ZeRO-3, per-device batch 1 x 2 accumulation
+    micro-batches on each of its learner ranks (4, shrunk to 2 gloo ranks on the Ray learner group RFT uses), so an
+    optimizer step takes 4 rows; one rank with 4 accumulation micro-batches (the same rows per step) trains the same
+    weights. Before, the preset ran in one process with 2 rows a step whatever its ranks."""
     import json
     import subprocess
     import sys
+
+    from safetensors.torch import load_file
 
     from embrl.data.sft_expert import build_sft_expert
 
     rows = tmp_path / "sft"
     build_sft_expert(os.path.join(ROOT, "data", "alfred", "alfred_subset_train.jsonl"), str(rows), load_config(None), progress=False)
+    common = [f"model.path={shared_models}/tiny-vl-preset", "model.build_tiny_if_missing=true", "model.dtype=float32",
+              "model.attn_implementation=sdpa", "resources.use_gpu=false", "resources.actor_num_cpus=0.25", f"sft.dataset={rows}",
+              "sft.max_samples=8", "sft.num_train_epochs=1", "sft.eval_fraction=0.25", "sft.bf16=false", "sft.learning_rate=1e-3",
+              "sft.warmup_ratio=0.0", "sft.cutoff_len=4096", "logging.progress_bar=false"]
+    runs = {"ranks": ["learner.num_gpus_per_node=2"], "one": ["learner.num_gpus_per_node=1", "sft.grad_accum_steps=4"]}
+    env = dict(os.environ, PYTHONPATH=ROOT, DS_ACCELERATOR="cpu", CUDA_VISIBLE_DEVICES="", RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0")
+    for k in ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT", "LOCAL_RANK", "RAY_ADDRESS"):
+        env.pop(k, None)
     out = {}
-    for backend in ("deepspeed", "torch"):
-        over = [f"model.path={shared_models}/tiny-vl-preset", "model.build_tiny_if_missing=true", "model.dtype=float32",
-                "model.attn_implementation=sdpa", "resources.use_gpu=false", f"sft.dataset={rows}", f"sft.output_dir={tmp_path}/{backend}",
-                "sft.max_samples=4", "sft.num_train_epochs=1", "sft.eval_fraction=0.0", "sft.bf16=false", "sft.learning_rate=1e-3",
-                "sft.warmup_ratio=0.0", "sft.cutoff_len=4096", f"learner.backend={backend}", "logging.progress_bar=false"]
-        # a process of its own: DeepSpeed leaves a process group behind
-        code = ("import json, sys; from embrl.config import load_config; from embrl.learner.policy import PolicyLearner as P\n"
-                "from embrl.sft import run_sft\nsums = []\norig = P.sft_round\n"
-                "def rec(self, micro):\n    st = orig(self, micro); sums.append(self.trainable_state()); return st\n"
-                "P.sft_round = rec\ncfg = load_config(sys.argv[1], sys.argv[2:])\n"
-                "assert (cfg.sft.zero_stage, cfg.sft.grad_accum_steps, cfg.sft.per_device_batch_size) == (3, 2, 1)\n"
-                "res = run_sft(cfg, progress=False)\nimport torch\n"
-                "torch.save(sums, cfg.sft.output_dir + '/states.pt'); print(json.dumps({'steps': res['steps']}))\n")
-        env = dict(os.environ, PYTHONPATH=ROOT, DS_ACCELERATOR="cpu", CUDA_VISIBLE_DEVICES="")
-        for k in ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT", "LOCAL_RANK"):
-            env.pop(k, None)
-        p = subprocess.run([sys.executable, "-c", code, os.path.join(CONFIGS, "sft_paper.yaml"), *over], capture_output=True, text=True,
-                           env=env, cwd=ROOT, timeout=900)
+    for name, over in runs.items():
+        p = subprocess.run([sys.executable, "-m", "launch.cli", "sft", "--config", os.path.join(CONFIGS, "sft_paper.yaml"), *common, *over,
+                            f"sft.output_dir={tmp_path}/{name}"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=900)
         assert p.returncode == 0, p.stderr[-3000:]
-        assert json.loads(p.stdout.strip().splitlines()[-1])["steps"] == 2  # 4 rows, 2 per optimizer step
-        out[backend] = torch.load(f"{tmp_path}/{backend}/states.pt")
-    ds, ref = out["deepspeed"], out["torch"]
-    names = [k for k in ref[0] if not torch.equal(ref[0][k], ref[1][k])]
-    assert names and all(not torch.equal(ds[0][k], ds[1][k]) for k in names)  # every window stepped the optimizer
-    err = max(float((ds[1][k] - ref[1][k]).norm() / ref[1][k].norm().clamp_min(1e-12)) for k in names)
-    assert err < 1e-4, err
+        res = json.loads(p.stdout[p.stdout.index("{"):])
+        assert (res["ranks"], res["steps"], res["examples"]) == ((2 if name == "ranks" else 1), 2, 6), res  # 6 rows, 4 a step
+        out[name] = (res, load_file(f"{tmp_path}/{name}/model/model.safetensors"))
+    (ranks, w2), (one, w1) = out["ranks"], out["one"]
+    base = load_file(f"{shared_models}/tiny-vl-preset/model.safetensors")
+    moved = [k for k in w1 if not torch.equal(w1[k], base[k])]
+    assert moved and all(not torch.equal(w2[k], base[k]) for k in moved)
+    err = max(float((w2[k] - w1[k]).norm() / (w1[k] - base[k]).norm().clamp_min(1e-12)) for k in moved)
+    assert err < 1e-3, err  # relative to the update itself
+    assert ranks["losses"] == pytest.approx(one["losses"], rel=1e-4) and ranks["eval_loss_after"] == pytest.approx(one["eval_loss_after"], rel=1e-4)
