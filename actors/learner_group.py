@@ -161,7 +161,7 @@ class LearnerRank:
         return self.learner.step
 
     def parameter_counts(self) -> Tuple[int, int]:
-        return sum(p.numel() for p in self.learner.model.parameters() if p.requires_grad), len(self.learner.frozen)
+        return self.learner.parameter_counts()
 
     def save(self, out_dir: str, src_path: str) -> None:
         self.learner.save_model(os.path.join(out_dir, "model"), src_path)  # collective under ZeRO-3; rank 0 writes

@@ -75,7 +75,7 @@ class LocalSFT:
         self.learner.load_state(ckpt_dir)
 
     def parameter_counts(self) -> Tuple[int, int]:
-        return sum(p.numel() for p in self.learner.model.parameters() if p.requires_grad), len(self.learner.frozen)
+        return self.learner.parameter_counts()
 
     def close(self) -> None:
         del self.learner

@@ -18,7 +18,7 @@ from embrl.learner.batching import (
     response_start,
     to_padded,
 )
-from embrl.learner.freeze import apply_freezing
+from embrl.learner.freeze import apply_freezing, find_vision_modules
 from embrl.learner.prefix import forward_logits
 from embrl.learner.stats import add as add_stats
 from embrl.loss import entropy_from_logits, policy_loss, tis_weights, token_logprobs
@@ -112,6 +112,12 @@ class PolicyLearner(LogProbModel):
         self.engine = None
         if ln.backend == "deepspeed":
             self._init_deepspeed()
+        # ZeRO-3 on several ranks: every forward gathers each module's parameters collectively, so all ranks must run
+        # the same modules in the same order. The shared-prefix pass runs the model twice where another rank may run
+        # it once, and only a rank whose micro-batch has images runs the vision tower: see _forward
+        self._zero3_group = self.engine is not None and ln.zero_stage == 3 and world_size > 1
+        if self._zero3_group:
+            self.share_prefix = False
         self.step = 0
 
     def _apply_lora(self, cfg: Any) -> None:
@@ -187,7 +193,7 @@ class PolicyLearner(LogProbModel):
             for j in range(max(len(mbs), num_micro_global or 0)):
                 mb = mbs[min(j, len(mbs) - 1)]
                 batch, start = collate(mb, self.proc, self.pad_id, banned=self.banned), response_start(mb)
-                logits = forward_logits(self._module(), batch, self.device, start, self.share_prefix)
+                logits = self._forward(batch, start)
                 if j < len(mbs):
                     lp = token_logprobs(logits, batch["input_ids"][:, start + 1:].to(self.device), self.temperature, self._banned_t())
                     out += response_logps(lp.cpu(), batch, mb, start)
@@ -234,7 +240,7 @@ class PolicyLearner(LogProbModel):
                 mb = [samples[i] for i in mb_idx]
                 batch, start = collate(mb, self.proc, self.pad_id, banned=self.banned), response_start(mb)
                 T = batch["input_ids"].shape[1]
-                logits = forward_logits(self._module(), batch, self.device, start, self.share_prefix)
+                logits = self._forward(batch, start)
                 logp = token_logprobs(logits, batch["input_ids"][:, start + 1:].to(self.device), self.temperature, self._banned_t())
                 if own is None:
                     old = to_padded([old_logps[i] for i in mb_idx], mb, T, start).to(self.device)
@@ -266,6 +272,44 @@ class PolicyLearner(LogProbModel):
             acc["old_logps"] = own
         self.step += 1
         return acc
+
+    def parameter_counts(self) -> Tuple[int, int]:
+        """(trainable elements, frozen parameter tensors); a ZeRO-3 parameter's numel() is its empty local stand-in."""
+        trainable = sum(getattr(p, "ds_numel", p.numel()) for p in self.model.parameters() if p.requires_grad)
+        return trainable, len(self.frozen)
+
+    def _forward(self, batch: Dict[str, torch.Tensor], start: int) -> torch.Tensor:
+        """forward_logits, with ZeRO-3's collectives kept in step across ranks: when any rank's micro-batch has images
+        (one all-reduce of a flag), a rank without runs the vision tower on a one-patch-group dummy where the image
+        ranks run theirs (right after the token embedding: Qwen2.5-VL embeds the tokens, then the images), and adds
+        it to the logits times 0, so that a trainable tower's backward joins too."""
+        if not self._zero3_group:
+            return forward_logits(self._module(), batch, self.device, start, self.share_prefix)
+        import torch.distributed as dist
+
+        has = torch.tensor([1 if "pixel_values" in batch else 0], device=self.device)
+        dist.all_reduce(has, op=dist.ReduceOp.MAX)
+        if not int(has) or "pixel_values" in batch:
+            return forward_logits(self._module(), batch, self.device, start, self.share_prefix)
+        extra: List[torch.Tensor] = []
+        embed = self._module().get_input_embeddings()
+        handle = embed.register_forward_hook(lambda *_: extra.append(self._dummy_vision()) if not extra else None)
+        try:
+            logits = forward_logits(self._module(), batch, self.device, start, self.share_prefix)
+        finally:
+            handle.remove()
+        return logits + 0.0 * extra[0] if extra and extra[0] is not None else logits
+
+    def _dummy_vision(self) -> Optional[torch.Tensor]:
+        tower, _ = find_vision_modules(self._module())
+        if tower is None:
+            return None
+        c, m = tower.config, tower.spatial_merge_size
+        dim = c.in_channels * c.temporal_patch_size * c.patch_size ** 2
+        pixels = torch.zeros(m * m, dim, dtype=next(tower.parameters()).dtype, device=self.device)
+        out = tower(pixels, grid_thw=torch.tensor([[1, m, m]], device=self.device))
+        feats = getattr(out, "pooler_output", None)
+        return (feats if feats is not None else getattr(out, "last_hidden_state", out)).float().sum()
 
     def _backward(self, loss: torch.Tensor, last: bool) -> None:
         """One micro-batch's gradient. DeepSpeed counts accumulation itself and would step the optimizer only every
@@ -304,7 +348,7 @@ class PolicyLearner(LogProbModel):
         for j in range(n):
             pad = weightless or j >= len(micro)
             batch, labels, start = self._sft_batch(micro[j % len(micro)])
-            logits = forward_logits(self._module(), batch, self.device, start, self.share_prefix)
+            logits = self._forward(batch, start)
             ce = torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]).float(), labels.reshape(-1).to(self.device),
                                                    ignore_index=IGNORE, reduction="sum")
             self._backward(ce * 0.0 if pad else ce / denom, last=j == n - 1)
@@ -327,7 +371,7 @@ class PolicyLearner(LogProbModel):
         mbs = list(micro_batches(list(examples), micro_batch_size))
         for j in range(max(len(mbs), num_micro_global or 0)):
             batch, labels, start = self._sft_batch(mbs[j % len(mbs)])
-            logits = forward_logits(self._module(), batch, self.device, start, self.share_prefix)
+            logits = self._forward(batch, start)
             if weightless or j >= len(mbs):
                 continue
             total += float(torch.nn.functional.cross_entropy(logits.reshape(-1, logits.shape[-1]).float(), labels.reshape(-1).to(self.device),

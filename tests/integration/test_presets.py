@@ -100,14 +100,30 @@ def test_preset_trains_syncs_and_sleeps_as_configured(ray_cluster, shared_models
             assert "sleep" not in calls
 
 
+def _sft_cli(args, env, timeout):
+    """`embrl sft --config sft_paper.yaml ARGS` in a session of its own: on a timeout (a hung collective) the whole
+    session goes, the local Ray cluster it started included."""
+    import signal
+    import subprocess
+    import sys
+
+    p = subprocess.Popen([sys.executable, "-m", "launch.cli", "sft", "--config", os.path.join(CONFIGS, "sft_paper.yaml"), *args],
+                         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env, cwd=ROOT, start_new_session=True)
+    try:
+        out, err = p.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(p.pid, signal.SIGKILL)
+        out, err = p.communicate()
+        return -9, out, f"timed out after {timeout} s (a hung collective?)\n" + err
+    return p.returncode, out, err
+
+
 def test_preset_sft_paper_trains_on_its_ranks_as_one_rank_with_their_batch(shared_models, tmp_path):
     """sft_paper.yaml through `embrl sft` (issue 45 item 1): DeepSpeed ZeRO-3, per-device batch 1 x 2 accumulation
     micro-batches on each of its learner ranks (4, shrunk to 2 gloo ranks on the Ray learner group RFT uses), so an
     optimizer step takes 4 rows; one rank with 4 accumulation micro-batches (the same rows per step) trains the same
     weights. Before, the preset ran in one process with 2 rows a step whatever its ranks."""
     import json
-    import subprocess
-    import sys
 
     from safetensors.torch import load_file
 
@@ -125,10 +141,9 @@ def test_preset_sft_paper_trains_on_its_ranks_as_one_rank_with_their_batch(share
         env.pop(k, None)
     out = {}
     for name, over in runs.items():
-        p = subprocess.run([sys.executable, "-m", "launch.cli", "sft", "--config", os.path.join(CONFIGS, "sft_paper.yaml"), *common, *over,
-                            f"sft.output_dir={tmp_path}/{name}"], capture_output=True, text=True, env=env, cwd=ROOT, timeout=900)
-        assert p.returncode == 0, p.stderr[-3000:]
-        res = json.loads(p.stdout[p.stdout.index("{"):])
+        rc, stdout, stderr = _sft_cli([*common, *over, f"sft.output_dir={tmp_path}/{name}"], env, 900)
+        assert rc == 0, stderr[-3000:]
+        res = json.loads(stdout[stdout.index("{"):])
         assert (res["ranks"], res["steps"], res["examples"]) == ((2 if name == "ranks" else 1), 2, 6), res  # 6 rows, 4 a step
         out[name] = (res, load_file(f"{tmp_path}/{name}/model/model.safetensors"))
     (ranks, w2), (one, w1) = out["ranks"], out["one"]
@@ -138,3 +153,40 @@ def test_preset_sft_paper_trains_on_its_ranks_as_one_rank_with_their_batch(share
     err = max(float((w2[k] - w1[k]).norm() / (w1[k] - base[k]).norm().clamp_min(1e-12)) for k in moved)
     assert err < 1e-3, err  # relative to the update itself
     assert ranks["losses"] == pytest.approx(one["losses"], rel=1e-4) and ranks["eval_loss_after"] == pytest.approx(one["eval_loss_after"], rel=1e-4)
+
+
+
+def test_preset_sft_paper_zero3_ranks_with_and_without_images_in_one_step(shared_models, tmp_path):
+    """Issue 45 item 5: under ZeRO-3 every forward gathers parameters collectively, and only a rank whose
+    micro-batch has images ran the vision tower, so a step where one rank had an image row and the other a text row
+    hung (seen: 400 s, no step). Rows alternate with and without an image; the 2 ranks now finish, and train what one
+    rank does on the same rows."""
+    import json
+
+    from embrl.data.sft_expert import build_sft_expert
+
+    img, txt = tmp_path / "img", tmp_path / "txt"
+    src = os.path.join(ROOT, "data", "alfred", "alfred_subset_train.jsonl")
+    build_sft_expert(src, str(img), load_config(None, ["data.max_samples=4"]), progress=False)
+    build_sft_expert(src, str(txt), load_config(None, ["data.max_samples=4", "data.render_observations=false"]), progress=False)
+    a = [json.loads(x) for x in open(img / "sft.jsonl")][:4]
+    b = [json.loads(x) for x in open(txt / "sft.jsonl")][4:8]
+    for r in a:
+        r["images"] = ["img/" + p for p in r["images"]]  # relative to the rows' file
+    mixed = tmp_path / "mixed.jsonl"
+    mixed.write_text("".join(json.dumps(r) + "\n" for pair in zip(a, b) for r in pair))
+    common = [f"model.path={shared_models}/tiny-vl-preset", "model.build_tiny_if_missing=true", "model.dtype=float32",
+              "model.attn_implementation=sdpa", "resources.use_gpu=false", "resources.actor_num_cpus=0.25", f"sft.dataset={mixed}",
+              "sft.max_samples=8", "sft.num_train_epochs=1", "sft.eval_fraction=0", "sft.bf16=false", "sft.learning_rate=1e-3",
+              "sft.warmup_ratio=0.0", "sft.cutoff_len=4096", "logging.progress_bar=false", "sft.seed=3"]
+    env = dict(os.environ, PYTHONPATH=ROOT, DS_ACCELERATOR="cpu", CUDA_VISIBLE_DEVICES="", RAY_ENABLE_WINDOWS_OR_OSX_CLUSTER="0")
+    for k in ("RANK", "WORLD_SIZE", "MASTER_ADDR", "MASTER_PORT", "LOCAL_RANK", "RAY_ADDRESS"):
+        env.pop(k, None)
+    losses = {}
+    for name, over in {"ranks": ["learner.num_gpus_per_node=2"], "one": ["learner.num_gpus_per_node=1", "sft.grad_accum_steps=4"]}.items():
+        rc, stdout, stderr = _sft_cli([*common, *over, f"sft.output_dir={tmp_path}/{name}"], env, 300)
+        assert rc == 0, stderr[-3000:]
+        res = json.loads(stdout[stdout.index("{"):])
+        assert res["steps"] == 2 and res["bad_rows"] == 0 and res["trainable_parameters"] > 0, res
+        losses[name] = res["losses"]
+    assert losses["ranks"] == pytest.approx(losses["one"], rel=1e-4)
