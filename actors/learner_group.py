@@ -52,6 +52,18 @@ class LearnerRank:
     def load_started_at(self) -> float:
         return self.load_started
 
+    def empty_cache(self) -> float:
+        """Before colocated engines wake: the allocator's cached blocks go back to the device, so vLLM finds the
+        memory the learner no longer uses. Returns when it happened (tests order it against the wake-up)."""
+        import gc
+
+        import torch
+
+        gc.collect()
+        if torch.cuda.is_available():
+            torch.cuda.empty_cache()
+        return time.time()
+
     def node_address(self) -> Tuple[str, int]:
         """This rank's node IP (as Ray knows it) and a port free there: the rendezvous of the learner group, and of
         the weight-sync group, which learner rank 0 binds."""
@@ -88,8 +100,11 @@ class LearnerRank:
                     weightless: bool = False) -> Dict[str, float]:
         return self.learner.train_round(samples, old_logps, ref_logps, num_seqs, num_tokens, num_micro, weightless)
 
-    def trainable_state(self) -> Dict[str, Any]:
-        return self.learner.trainable_state()
+    def trainable_state(self, rank0_only: bool = False) -> Optional[Dict[str, Any]]:
+        """rank0_only: every rank gathers (ZeRO-3's gathers are collective) but only rank 0 sends the state back: a
+        7B model's 15 GB, once into the driver, not once per rank."""
+        state = self.learner.trainable_state()
+        return None if rank0_only and self.learner.rank != 0 else state
 
     def checksum(self, trainable_only: bool = False) -> str:
         return self.learner.checksum(trainable_only)

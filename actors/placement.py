@@ -22,6 +22,7 @@ class RolePlan:
     group: str  # which placement group it lives in
     nodes: int = 1  # actor/reference: members spread over this many nodes
     span: int = 1  # bundles one member owns: a tensor-parallel engine's workers, one GPU bundle each (tp_layout)
+    first_bundle: int = 0  # in a shared group: the bundle the first member takes
 
 
 @dataclass
@@ -45,7 +46,7 @@ def plan_layout(cfg: Any) -> Layout:
     ro, ln, ref = cfg.rollout, cfg.learner, cfg.reference
     need_ref = cfg.rft.init_kl_coef > 0
     n_actor = ln.num_nodes * ln.num_gpus_per_node
-    n_ref = ref.num_nodes * ref.num_gpus_per_node if need_ref else 0
+    n_ref = 1 if need_ref else 0  # one actor (config checks refuse more reference GPUs)
     if not cfg.resources.use_gpu:
         c = cfg.resources.actor_num_cpus
         roles = [RolePlan("engine", ro.num_engines, {"CPU": c}, "cpu"), RolePlan("actor", n_actor, {"CPU": c}, "cpu")]
@@ -68,8 +69,8 @@ def plan_layout(cfg: Any) -> Layout:
         engine = {"GPU": COLOCATED_SHARE} if tp == 1 else {"GPU": 0.0, "CPU": 0.0}
         roles = [RolePlan("engine", ro.num_engines, engine, "shared", span=tp),
                  RolePlan("actor", n_actor, {"GPU": COLOCATED_SHARE}, "shared", ln.num_nodes)]
-        if need_ref:
-            roles.append(RolePlan("reference", n_ref, {"GPU": COLOCATED_SHARE}, "shared", ref.num_nodes))
+        if need_ref:  # the last GPU, away from rank 0 (which saves checkpoints and leads the weight broadcast)
+            roles.append(RolePlan("reference", n_ref, {"GPU": COLOCATED_SHARE}, "shared", ref.num_nodes, first_bundle=n_actor - 1))
         return Layout(roles, {"shared": bundles})
     # one single-GPU bundle per engine worker (vLLM refuses a bundle of more than one GPU); with TP > 1 the actor
     # takes the first bundle's CPU and its workers the GPUs
@@ -172,7 +173,7 @@ def actor_options(layout: Layout, pgs: Dict[str, Any], role: str) -> List[Dict[s
         if plan.span > 1:  # the first of the engine's own bundles; vLLM places its workers in all of them
             bundle = engine_bundles(plan.span, i)[0]
         else:
-            bundle = offset + i if plan.group == "cpu" else i % len(layout.groups[plan.group])
+            bundle = offset + i if plan.group == "cpu" else (plan.first_bundle + i) % len(layout.groups[plan.group])
         opts.append({
             "num_cpus": plan.per_member.get("CPU", 0.0),
             "num_gpus": plan.per_member.get("GPU", 0.0),

@@ -68,6 +68,7 @@ class WeightSync:
         self._fp = ""
         self._group_ready = False
         self.check: Dict[str, float] = {}  # after an object-store sync: do ranks and engines agree (metrics)
+        self.emptied: List[float] = []  # when the learner ranks last emptied their caches before a wake-up
         pool.provision = self.provision
 
     @property
@@ -82,6 +83,7 @@ class WeightSync:
     def sync(self, version: int) -> List[Held]:
         self.version = version  # the learner's now: an engine replaced during the transfer gets exactly these weights
         if self.sleeps:
+            self.emptied.append(max(self.learner.call_all("empty_cache")))  # the learner's cached blocks back to the GPU
             self.pool.call_all("wake_up", ["weights"])  # weights back first: the update lands there
         if self.path != "object_store":
             self._state = None  # it was a replacement's copy of the previous version
@@ -162,7 +164,7 @@ class WeightSync:
         return self._fp, held
 
     def _put_state(self) -> None:
-        state = self.learner.collective("trainable_state")
+        state = self.learner.collective("trainable_state", True)  # rank 0's copy only
         self._state, self._fp = ray.put(state), fingerprint(state.items())
 
     # ------------------------------------------------------------------ one engine, replaced

@@ -9,6 +9,9 @@ model:
   freeze_projector: true               # ... which also matches visual.merger.* in the fork's Qwen2.5-VL naming
   attn_implementation: flash_attention_2
   image_max_pixels: 262144
+  # 7,096 tokens at most a sample: ~6 MB of activations per token over 28 layers (~43 GB) without it; the
+  # paper's OpenRLHF/LLaMA-Factory runs checkpoint (the shared-prefix pass is then off)
+  gradient_checkpointing: true
 data:
   src: data/alfred/alfred_subset_train.jsonl
   dataset_dir: runs/data/rft_paper
@@ -31,9 +34,9 @@ learner:
   num_gpus_per_node: 8
   bf16: true
   learning_rate: 1.0e-6
-reference:
+reference:  # one actor on one GPU, built only with rft.init_kl_coef > 0 (the paper trains with 0)
   num_nodes: 1
-  num_gpus_per_node: 8
+  num_gpus_per_node: 1
 resources:
   use_gpu: true
 rft:

@@ -6,6 +6,8 @@ model:
   dtype: bfloat16
   attn_implementation: flash_attention_2
   image_max_pixels: 262144
+  # LLaMA-Factory (Table 3's trainer) checkpoints by default: ~6 MB of activations per token over 28 layers
+  gradient_checkpointing: true
 learner:
   backend: deepspeed
   num_nodes: 1

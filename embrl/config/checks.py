@@ -64,6 +64,11 @@ def _rft(cfg: Any) -> None:
     if r.async_rollout and r.max_staleness < 1:
         raise ConfigError("'rft.async_rollout'=true trains on groups one policy version old; it needs 'rft.max_staleness' >= 1 "
                           f"(got {r.max_staleness})")
+    ref = cfg.reference
+    if r.init_kl_coef > 0 and ref.num_nodes * ref.num_gpus_per_node != 1:
+        # OpenRLHF shards its reference over a ZeRO-3 group; embrl's is one actor, which N GPUs would only reserve
+        raise ConfigError(f"the reference model is one actor on one GPU: 'reference.num_nodes' x 'reference.num_gpus_per_node' "
+                          f"must be 1 with 'rft.init_kl_coef' > 0 (got {ref.num_nodes} x {ref.num_gpus_per_node})")
 
 
 def _filter(cfg: Any) -> None:

@@ -162,8 +162,9 @@ class LearnerConfig:
 
 @dataclass
 class ReferenceConfig:
+    # one actor (a plain forward, no ZeRO group) on one GPU; only with rft.init_kl_coef > 0
     num_nodes: int = 1  # ref_num_nodes
-    num_gpus_per_node: int = 8  # ref_num_gpus_per_node
+    num_gpus_per_node: int = 1  # ref_num_gpus_per_node
 
 
 @dataclass

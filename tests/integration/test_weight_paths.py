@@ -45,12 +45,15 @@ def _run(tmp, shared, *extra):
                 "fingerprint": d.learner.collective("trainable_fingerprint"),
                 "calls": ray.get([e.call_log.remote() for e in d.engines]),
                 "timed": ray.get([e.timed_log.remote() for e in d.engines]),
-                "loads": ray.get([r.load_started_at.remote() for r in d.learner.ranks])}
+                "states": ray.get([r.trainable_state.remote(True) for r in d.learner.ranks]),
+                "first_state": d.learner.collective("trainable_state"),
+                "loads": ray.get([r.load_started_at.remote() for r in d.learner.ranks]),
+                "emptied": list(d.sync.emptied)}
     finally:
         d.shutdown()
 
 
-@pytest.mark.parametrize("path", ["nccl", "ipc"])
+@pytest.mark.parametrize("path", ["nccl", "ipc", "object_store"])
 def test_zero3_ranks_deliver_full_weights_by_broadcast_and_ipc(ray_cluster, shared_models, tmp_path, path):
     extra = ["learner.backend=deepspeed", "learner.zero_stage=3", "learner.num_gpus_per_node=2", f"rollout.sync_backend={path}"]
     if path == "ipc":
@@ -63,6 +66,8 @@ def test_zero3_ranks_deliver_full_weights_by_broadcast_and_ipc(ray_cluster, shar
     assert s["synced"][-1][0][1] == s["fingerprint"]  # what the engines received is what the learner holds now
     assert set(s["engines"]) == {s["learner"]}  # and the tensors they keep are the learner's, bit for bit
     assert all(c.count("update") == 2 for c in s["calls"])
+    if path == "object_store":  # every rank gathered, only rank 0 sent its copy to the driver (issue 45 item 4)
+        assert [x is None for x in s["states"]] == [False, True] and set(s["states"][0]) == set(s["first_state"])
 
 
 def test_colocated_engines_sleep_for_the_learner_and_wake_for_the_update(ray_cluster, shared_models, tmp_path):
@@ -70,6 +75,11 @@ def test_colocated_engines_sleep_for_the_learner_and_wake_for_the_update(ray_clu
              "rollout.sync_backend=ipc")
     for calls in s["calls"]:
         assert_sleep_order(calls, steps=2)
+    # the learner's cached memory went back to the device before every wake-up (start-up and each step; issue 45 item 4)
+    assert len(s["emptied"]) == 3
+    for log in s["timed"]:
+        wakes = [t for e, t in log if e == "wake:weights"]
+        assert len(wakes) == 3 and all(x <= w for x, w in zip(s["emptied"], wakes)), (s["emptied"], wakes)
 
 
 def test_colocated_learner_loads_after_the_engines_have_sized_their_memory(ray_cluster, shared_models, tmp_path):

@@ -39,3 +39,10 @@ def test_learner_threads_follow_the_node_on_gpu_runs():
     assert runtime_env(use_gpu=False)["env_vars"]["OMP_NUM_THREADS"] == "1"
     two = load_config("configs/rft_paper.yaml", ["resources.actor_threads=2"])
     assert actor_threads(two, 96, 8) == 2 and actor_env(two)["OMP_NUM_THREADS"] == "2"
+
+
+@pytest.mark.parametrize("preset", PAPER + ["configs/sft_paper.yaml"])
+def test_paper_presets_checkpoint_activations(preset):
+    """~6 MB of activations per token over Qwen2.5-VL-7B's 28 layers: ~43 GB at RFT's 7,096-token maximum."""
+    cfg = load_config(preset, [])
+    assert cfg.model.gradient_checkpointing and cfg.model.dtype == "bfloat16"

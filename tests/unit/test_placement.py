@@ -11,13 +11,28 @@ from tests.conftest import CONFIGS
 NODE = {"GPU": 8.0, "CPU": 32.0}
 
 
-def test_paper_layout_needs_three_8_gpu_nodes_with_a_reference():
+def test_paper_layout_with_a_reference_reserves_one_gpu_for_it():
+    """The reference is one actor (issue 45 item 4: it reserved 8 GPUs and used one)."""
     cfg = load_config(os.path.join(CONFIGS, "rft_paper.yaml"), ["rft.init_kl_coef=0.01"])
     lay = plan_layout(cfg)
-    assert lay.need("GPU") == 24 and {g: len(b) for g, b in lay.groups.items()} == {"engines": 8, "actor": 8, "reference": 8}
+    assert lay.need("GPU") == 17 and {g: len(b) for g, b in lay.groups.items()} == {"engines": 8, "actor": 8, "reference": 1}
     check_fits(lay, [NODE] * 3)
-    with pytest.raises(PlacementError, match=r"needs 24 GPUs \(engine 8 x 1, actor 8 x 1, reference 8 x 1.*cluster has 8"):
+    with pytest.raises(PlacementError, match=r"needs 17 GPUs \(engine 8 x 1, actor 8 x 1, reference 1 x 1.*cluster has 8"):
         check_fits(lay, [NODE])
+    from embrl.config import ConfigError
+
+    with pytest.raises(ConfigError, match=r"reference.num_gpus_per_node.*got 1 x 8"):
+        load_config(os.path.join(CONFIGS, "rft_paper.yaml"), ["rft.init_kl_coef=0.01", "reference.num_gpus_per_node=8"])
+
+
+def test_colocated_reference_takes_the_last_gpu():
+    from actors.placement import actor_options
+
+    lay = plan_layout(load_config(os.path.join(CONFIGS, "rft_paper_release.yaml"), ["rft.init_kl_coef=0.01"]))
+    ref = lay.role("reference")
+    assert ref.count == 1 and ref.first_bundle == 7
+    opts = actor_options(lay, {"shared": None}, "reference")
+    assert opts[0]["scheduling_strategy"].placement_group_bundle_index == 7
 
 
 def test_paper_layout_without_kl_builds_no_reference():
