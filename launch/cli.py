@@ -39,6 +39,31 @@ def _cfg(args, inputs: Optional[str] = None):
     return cfg
 
 
+def cmd_config_memory(args) -> int:
+    from embrl.memory_model import estimate, over_budget, table
+
+    est = estimate(load_config(args.config, args.overrides, skip=OTHER_SECTIONS), sft=args.sft)
+    print(table(est))
+    over = over_budget(est)
+    if over:
+        print("does not fit: " + "; ".join(over))
+    return 0
+
+
+def check_memory(cfg, sft: bool = False) -> None:
+    """A GPU run whose estimated peak exceeds resources.gpu_memory_gib stops before any actor starts."""
+    if not cfg.resources.use_gpu:
+        return
+    from embrl.memory_model import estimate, over_budget, table
+
+    est = estimate(cfg, sft=sft)
+    over = over_budget(est)
+    if over:
+        raise ConfigError("the estimated peak GPU memory exceeds 'resources.gpu_memory_gib' (" + "; ".join(over) + "); shrink the "
+                          "batch or lengths, turn on model.gradient_checkpointing, learner.adam_offload or a higher ZeRO stage, or "
+                          "raise the key if the GPUs are larger:\n" + table(est))
+
+
 def cmd_config_show(args) -> int:
     print(to_yaml(load_repro_config(args.config, args.overrides)), end="")  # every section, the repro's too
     return 0
@@ -116,6 +141,7 @@ def _before_ray(cfg) -> None:
 
 def cmd_train(args) -> int:
     cfg = _cfg(args, "train")
+    check_memory(cfg)
     _before_ray(cfg)
     from actors.driver import run_training
     from embrl.step_metrics import format_summary
@@ -140,6 +166,7 @@ def cmd_sft(args) -> int:
     from embrl.sft import learner_ranks, run_sft
 
     cfg = _cfg(args)
+    check_memory(cfg, sft=True)
     _check_cuda(cfg, "SFT")
     make_trainer = None
     if learner_ranks(cfg) > 1:  # the preset's ranks, on the Ray learner group RFT uses (one rank: in this process)
@@ -203,6 +230,10 @@ def build_parser() -> argparse.ArgumentParser:
     p = cfg_sub.add_parser("show", help="print the resolved config")
     _add_config_args(p)
     p.set_defaults(func=cmd_config_show)
+    p = cfg_sub.add_parser("memory", help="estimated peak GPU memory per role (weights, gradients, optimizer, activations, KV cache, sync)")
+    p.add_argument("--sft", action="store_true", help="the SFT learner's (sft.* sizes) instead of RFT's roles")
+    _add_config_args(p)
+    p.set_defaults(func=cmd_config_memory)
 
     p = sub.add_parser("score", help="score {response,label[,group]} JSON lines with the RFT reward and filter")
     p.add_argument("--input", required=True)

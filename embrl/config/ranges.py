@@ -71,7 +71,7 @@ RANGES: Dict[str, Range] = {
     "learner.weight_decay": NONNEG, "learner.max_norm": Range(0, lo_open=True), "learner.seed": SEED,
     "learner.lora_rank": NONNEG, "learner.lora_alpha": Range(0, lo_open=True), "learner.lora_dropout": RATIO, "learner.lora_layers": POS,
     "reference.num_nodes": POS, "reference.num_gpus_per_node": POS,
-    "resources.num_cpus": Range(1, 4096), "resources.actor_num_cpus": Range(0, lo_open=True), "resources.actor_threads": POS, "resources.placement_timeout_s": SECONDS,
+    "resources.num_cpus": Range(1, 4096), "resources.actor_num_cpus": Range(0, lo_open=True), "resources.actor_threads": POS, "resources.placement_timeout_s": SECONDS, "resources.gpu_memory_gib": Range(1, 4096),
     "rft.rollout_batch_size": POS, "rft.train_batch_size": POS, "rft.micro_train_batch_size": POS, "rft.max_epochs": POS,
     "rft.num_episodes": POS, "rft.max_steps": POS, "rft.max_generated_tokens": POS, "rft.eps_clip_low": RATIO, "rft.eps_clip_high": NONNEG,
     "rft.init_kl_coef": NONNEG, "rft.max_generation_rounds": POS, "rft.max_staleness": NONNEG,

@@ -180,6 +180,9 @@ class ResourcesConfig:
     # runs each learner rank and the reference take their node's CPUs over its GPUs (DeepSpeed's CPU Adam runs on them)
     actor_threads: Optional[int] = None
     placement_timeout_s: float = 60.0
+    # the memory of one GPU: `embrl config memory` estimates each role's peak against it, and a GPU run whose
+    # estimate exceeds it is refused before any actor starts (embrl/memory_model.py)
+    gpu_memory_gib: float = 80.0
 
 
 @dataclass
