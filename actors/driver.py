@@ -26,6 +26,7 @@ from actors.learner_group import LearnerGroup, ReferenceModel
 from actors.placement import actor_options, create_groups, plan_layout, wait_ready
 from actors.reward_buffer import BufferActor, RewardWorker
 from actors.rounds import BarrierRound
+from actors.storage import check_shared_storage
 from actors.weight_sync import WeightSync, engines_sleep
 from embrl import checkpoint as ckpt
 from embrl.config import EmbrlConfig, to_dict
@@ -118,6 +119,7 @@ class RFTDriver:
     def _start_actors(self) -> None:
         cfg = self.cfg
         self._owns_ray = init_ray(cfg)
+        check_shared_storage(cfg, self.model_path, self.ckpt_root, cfg.resources.placement_timeout_s)  # several nodes
         self.layout = plan_layout(cfg)
         self._pgs = create_groups(self.layout, cfg.resources.placement_timeout_s)
         self.buffer = BufferActor.options(num_cpus=0).remote()

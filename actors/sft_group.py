@@ -11,6 +11,7 @@ import ray
 from actors.cluster import init_ray
 from actors.learner_group import LearnerGroup
 from actors.placement import actor_options, create_groups, plan_sft_layout, wait_ready
+from actors.storage import check_paths
 from embrl.learner.batching import micro_batches
 from embrl.sft import combine_sft
 
@@ -19,6 +20,17 @@ class GroupSFT:
     def __init__(self, cfg: Any, model_path: str, lcfg: Any, total: int, freeze_language: bool):
         self.cfg = cfg
         self._owns_ray = init_ray(cfg)
+        try:
+            self._start(cfg, model_path, lcfg, total, freeze_language)
+        except BaseException:
+            if self._owns_ray:
+                ray.shutdown()
+            raise
+
+    def _start(self, cfg: Any, model_path: str, lcfg: Any, total: int, freeze_language: bool) -> None:
+        s = cfg.sft  # rank 0 writes the model and the checkpoints on its node, every rank reads the model and the rows
+        check_paths({"model.path": model_path, "sft.dataset": s.dataset, "sft.output_dir": s.output_dir}, ("sft.output_dir",),
+                    cfg.resources.placement_timeout_s)
         layout = plan_sft_layout(cfg)
         self._pgs = create_groups(layout, cfg.resources.placement_timeout_s)
         self.group = LearnerGroup(lcfg, model_path, total, actor_options(layout, self._pgs, "actor"),

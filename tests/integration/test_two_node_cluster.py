@@ -1,10 +1,14 @@
 """A real two-node Ray cluster on one machine: each node in its own Linux network namespace, the two joined by a
 veth pair (10.213.0.1 and 10.213.0.2, no route out, no NAT), started with launch/start_head.sh and
 launch/start_worker.sh as the README's "Running on a GPU cluster" says. `embrl submit` runs a mock-engine RFT job
-with one gloo learner rank and one engine on each node. Asserted: the run finishes, the ranks hold the same
-weights, the engines the learner's after every sync, and a resumed run continues from the checkpoint; then the
-worker node is killed mid-run: the job fails naming the lost rank and node, and a rerun with checkpoint.resume=auto
-on a rejoined worker finishes with every step trained once. Needs root (ip netns); skips with the reason otherwise."""
+with one gloo learner rank and one engine on each node. Each node also has a disk of its own (a private tmpfs in its
+own mount namespace, at the same path on both) beside the shared one (this machine's file system, standing in for
+an NFS), and runs the job from its own copy of the working directory, as `ray job submit` unpacks it. Asserted: a
+relative path and a path on one node's own disk are refused before any actor starts, naming the key and the node;
+the run (Qwen2.5-VL, observation images on) finishes, the ranks hold the same weights, the engines the learner's
+after every sync, and a resumed run continues from the checkpoint; then the worker node is killed mid-run: the job
+fails naming the lost rank and node, and a rerun with checkpoint.resume=auto on a rejoined worker finishes with every
+step trained once. Needs root (ip netns, unshare); skips with the reason otherwise."""
 
 import json
 import os
@@ -64,13 +68,20 @@ class Cluster:
                         RAY_health_check_failure_threshold="20")
         self.workers = 0
         self.ray_tmp = tempfile.mkdtemp(prefix="ray", dir="/tmp")  # Ray's socket paths must stay under 108 bytes
+        self.node_disk = os.path.join(tmp, "node_disk")  # each node mounts its own tmpfs here: a disk the other lacks
+        os.makedirs(self.node_disk)
 
     def run(self, ns, cmd, timeout=300, **env):
         return subprocess.run(["ip", "netns", "exec", ns, *cmd], cwd=ROOT, env=dict(self.env, **env), capture_output=True,
                               text=True, timeout=timeout)
 
+    def _own_disk(self, script):
+        """The node's Ray processes in a mount namespace of their own, with a private tmpfs on node_disk."""
+        return ["unshare", "--mount", "--propagation", "private", "bash", "-c",
+                f"mount -t tmpfs embrl-node-disk {self.node_disk} && exec bash {script}"]
+
     def start_head(self):
-        p = self.run(self.head_ns, ["bash", "launch/start_head.sh"], NODE_IP=HEAD_IP, NUM_CPUS="3",
+        p = self.run(self.head_ns, self._own_disk("launch/start_head.sh"), NODE_IP=HEAD_IP, NUM_CPUS="3",
                      TEMP_DIR=os.path.join(self.ray_tmp, "h"))
         assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
         token = os.path.join(self.home, ".ray", "auth_token")
@@ -78,7 +89,7 @@ class Cluster:
 
     def start_worker(self):
         self.workers += 1  # a rejoining worker gets fresh session files
-        p = self.run(self.worker_ns, ["bash", "launch/start_worker.sh"], HEAD=f"{HEAD_IP}:6379", NODE_IP=WORKER_IP,
+        p = self.run(self.worker_ns, self._own_disk("launch/start_worker.sh"), HEAD=f"{HEAD_IP}:6379", NODE_IP=WORKER_IP,
                      NUM_CPUS="2", TEMP_DIR=os.path.join(self.ray_tmp, f"w{self.workers}"))
         assert p.returncode == 0, p.stdout[-2000:] + p.stderr[-2000:]
 
@@ -88,7 +99,8 @@ class Cluster:
                 "--config", "configs/test_cpu.yaml", f"model.path={self.tmp}/model", f"data.dataset_dir={self.tmp}/data",
                 f"logging.output_dir={out}", "learner.num_nodes=2", "resources.actor_num_cpus=1", "resources.ray_address=auto",
                 "checkpoint.save_steps=1", "checkpoint.max_keep=10", "logging.progress_bar=false", "rollout.start_timeout_s=90",
-                *overrides]
+                # a vision-language model with the observation images: every node reads them from the shared dataset
+                "model.kind=qwen2_5_vl", "data.render_observations=true", "model.image_max_pixels=12544", *overrides]
         if not wait:
             args.insert(4, "--no-wait")
         return self.run(self.head_ns, args, timeout=timeout)
@@ -169,6 +181,17 @@ def _rank_models(ck):
 def _driver_state(ck):
     with open(os.path.join(ck, "driver_state.json")) as f:
         return json.load(f)
+
+
+def test_paths_a_node_cannot_see_are_refused_before_anything_starts(cluster):
+    """A relative path resolves in each node's own working directory; an absolute one on the head's own disk is not
+    on the worker's. Both stop the job at the driver's start, naming the key (and the node)."""
+    for out, says in ((os.path.join("runs", "two_node"), "give 'logging.output_dir' (runs/two_node), 'checkpoint.save_dir'"),
+                      (os.path.join(cluster.node_disk, "run"), f"node {WORKER_IP} does not see 'logging.output_dir'")):
+        p = cluster.submit(out, "rft.max_steps=1", timeout=240)
+        text = p.stdout + p.stderr
+        assert p.returncode != 0 and says in text, text[-4000:]
+        assert "placement: " not in text  # no engine or learner rank started
 
 
 @pytest.fixture(scope="module")
