@@ -205,5 +205,6 @@ def test_eval_through_vllm_plans_what_the_hf_engine_plans(setup, tmp_path, guide
     for a, b in zip(hf, vl):
         for k in ("task", "trajectory", "last_output", "format_rewards", "num_steps", "planner_steps", "task_success", "task_progress"):
             assert a[k] == b[k], (a["task"], k)
-    assert all(r["last_output"].startswith('{"visual_state_description": "') for r in vl) == guided
+    # a text model: EmbodiedBench's language-only schema, which starts at reasoning_and_reflection (issue 47 item 6)
+    assert all(r["last_output"].startswith('{"reasoning_and_reflection": "') for r in vl) == guided
     assert res["vllm"]["summary"] == res["hf"]["summary"]
