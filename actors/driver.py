@@ -156,7 +156,7 @@ class RFTDriver:
             self.stream = Stream(cfg, self.reward)
         wait_ready(refs, cfg.rollout.start_timeout_s)
         if cfg.resources.colocate_all and engines_sleep(cfg):  # everything loaded: the engines take their memory back
-            self.sync.emptied.append(max(self.learner.call_all("empty_cache")))
+            self.sync.empty_learner_cache()
             self.pool.call_all("wake_up", ["weights"])
             self.pool.call_all("wake_up", ["kv_cache"])
         where = [f"rollout engine {i} on {ip}" for i, ip in enumerate(self.pool.call_all("node_ip"))]

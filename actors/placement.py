@@ -91,17 +91,12 @@ def plan_layout(cfg: Any) -> Layout:
 
 def plan_sft_layout(cfg: Any) -> Layout:
     """`embrl sft`'s: the learner's ranks only, placed as in RFT (a GPU each, spread over learner.num_nodes)."""
-    ln = cfg.learner
+    ln, res = cfg.learner, cfg.resources
+    per = {"GPU": 1.0, "CPU": 1.0} if res.use_gpu else {"CPU": res.actor_num_cpus}
+    group = "actor" if res.use_gpu or ln.num_nodes > 1 else "cpu"  # one CPU node: packed, as plan_layout does
+    strategies = {} if group == "cpu" else {"actor": "STRICT_SPREAD" if ln.num_gpus_per_node == 1 else "SPREAD"}
     n = ln.num_nodes * ln.num_gpus_per_node
-    if not cfg.resources.use_gpu:
-        role = RolePlan("actor", n, {"CPU": cfg.resources.actor_num_cpus}, "cpu" if ln.num_nodes == 1 else "actor", ln.num_nodes)
-        if ln.num_nodes == 1:
-            return Layout([role], {"cpu": [dict(role.per_member) for _ in range(n)]})
-        return Layout([role], {"actor": [dict(role.per_member) for _ in range(n)]},
-                      strategies={"actor": "STRICT_SPREAD" if ln.num_gpus_per_node == 1 else "SPREAD"})
-    role = RolePlan("actor", n, {"GPU": 1.0, "CPU": 1.0}, "actor", ln.num_nodes)
-    return Layout([role], {"actor": [dict(role.per_member) for _ in range(n)]},
-                  strategies={"actor": "STRICT_SPREAD" if ln.num_gpus_per_node == 1 else "SPREAD"})
+    return Layout([RolePlan("actor", n, per, group, ln.num_nodes)], {group: [dict(per) for _ in range(n)]}, strategies=strategies)
 
 
 def check_fits(layout: Layout, nodes: List[Dict[str, float]]) -> None:

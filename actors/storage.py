@@ -34,10 +34,10 @@ def relative_keys(paths: Dict[str, str]) -> List[str]:
 
 
 @ray.remote(num_cpus=0)
-def _probe(paths: Dict[str, str], tokens: Dict[str, Tuple[str, str]]) -> Tuple[str, List[str]]:
-    """On one node: which keys it cannot see as the driver does."""
+def _probe(paths: Dict[str, str], tokens: Dict[str, str], want: str) -> Tuple[str, List[str]]:
+    """On one node: which keys it cannot see as the driver does (a token file with `want` in it, or the path)."""
     missing = [k for k, p in paths.items() if k not in tokens and not os.path.exists(p)]
-    for key, (path, want) in tokens.items():
+    for key, path in tokens.items():
         try:
             with open(path) as f:
                 if f.read() != want:
@@ -65,22 +65,20 @@ def check_paths(paths: Dict[str, str], writable: Tuple[str, ...], timeout_s: flo
                           f"directory: give {', '.join(f'{k!r} ({paths[k]})' for k in rel)} as absolute paths on storage "
                           "every node mounts (an NFS or a parallel file system)")
     want = uuid.uuid4().hex
-    tokens: Dict[str, Tuple[str, str]] = {}
-    for key in writable:
+    tokens = {key: os.path.join(paths[key], TOKEN) for key in writable}
+    for key, path in tokens.items():
         os.makedirs(paths[key], exist_ok=True)
-        path = os.path.join(paths[key], TOKEN)
         with open(path, "w") as f:
             f.write(want)
-        tokens[key] = (path, want)
     try:
-        refs = [_probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False)).remote(paths, tokens)
+        refs = [_probe.options(scheduling_strategy=NodeAffinitySchedulingStrategy(n["NodeID"], soft=False)).remote(paths, tokens, want)
                 for n in nodes]
         ready, pending = ray.wait(refs, num_returns=len(refs), timeout=timeout_s)
         if pending:
             raise RunError(f"{len(pending)} of {len(nodes)} nodes did not answer the shared-storage check within {timeout_s:g} s")
         bad = [(ip, keys) for ip, keys in ray.get(ready) if keys]
     finally:
-        for path, _ in tokens.values():
+        for path in tokens.values():
             try:
                 os.remove(path)
             except OSError:

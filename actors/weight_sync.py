@@ -79,11 +79,15 @@ class WeightSync:
         if self.sleeps:
             self.pool.call_all("sleep")
 
+    def empty_learner_cache(self) -> None:
+        """Before sleeping engines wake: the learner ranks' cached blocks go back to the GPU (when: `emptied`)."""
+        self.emptied.append(max(self.learner.call_all("empty_cache")))
+
     # ------------------------------------------------------------------ every engine, after an update
     def sync(self, version: int) -> List[Held]:
         self.version = version  # the learner's now: an engine replaced during the transfer gets exactly these weights
         if self.sleeps:
-            self.emptied.append(max(self.learner.call_all("empty_cache")))  # the learner's cached blocks back to the GPU
+            self.empty_learner_cache()
             self.pool.call_all("wake_up", ["weights"])  # weights back first: the update lands there
         if self.path != "object_store":
             self._state = None  # it was a replacement's copy of the previous version

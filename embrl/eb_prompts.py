@@ -58,17 +58,23 @@ def load_prompt_files(folder: str, key: str = "eval.prompt_dir") -> PromptFiles:
             raise ConfigError(f"'{key}' ({folder}) has no {name}: give the folder of EmbodiedBench's EB-ALFRED prompt files")
         return path
 
-    with open(need(SYSTEM_PROMPT)) as f:
+    system = _system_prompt(need(SYSTEM_PROMPT))
+    return PromptFiles(system, _examples(need(EXAMPLES)), _examples(need(LONG_HORIZON_EXAMPLES)))
+
+
+def _system_prompt(path: str) -> str:
+    with open(path) as f:
         system = f.read()
     if system.count("{}") != 3:
-        raise ConfigError(f"{need(SYSTEM_PROMPT)}: expected three '{{}}' slots (max id, actions, examples), found {system.count('{}')}")
-    lists = []
-    for name in (EXAMPLES, LONG_HORIZON_EXAMPLES):
-        data = read_json(need(name), ConfigError)
-        if not isinstance(data, list) or not all(isinstance(x, str) for x in data):
-            raise ConfigError(f"{need(name)}: expected a JSON list of example strings")
-        lists.append(data)
-    return PromptFiles(system, lists[0], lists[1])
+        raise ConfigError(f"{path}: expected three '{{}}' slots (max id, actions, examples), found {system.count('{}')}")
+    return system
+
+
+def _examples(path: str) -> List[str]:
+    data = read_json(path, ConfigError)
+    if not isinstance(data, list) or not all(isinstance(x, str) for x in data):
+        raise ConfigError(f"{path}: expected a JSON list of example strings")
+    return data
 
 
 HABITAT_SYSTEM_PROMPT = "eb_habitat_system_prompt.txt"
@@ -82,15 +88,9 @@ def load_habitat_prompt_files(folder: str, key: str = "eval.habitat_src") -> Pro
     if not os.path.isfile(path):
         raise ConfigError(f"'{key}' ({folder}) has no {HABITAT_SYSTEM_PROMPT}: eval.protocol=embodiedbench prompts a model "
                           "with EmbodiedBench's EB-Habitat system prompt")
-    with open(path) as f:
-        system = f.read()
-    if system.count("{}") != 3:
-        raise ConfigError(f"{path}: expected three '{{}}' slots (max id, actions, examples), found {system.count('{}')}")
     epath = os.path.join(folder, HABITAT_EXAMPLES)
-    data = read_json(epath, ConfigError) if os.path.isfile(epath) else []  # none: as load_habitat, no examples
-    if not isinstance(data, list) or not all(isinstance(x, str) for x in data):
-        raise ConfigError(f"{epath}: expected a JSON list of example strings")
-    return PromptFiles(system, data, data)
+    examples = _examples(epath) if os.path.isfile(epath) else []  # none: as load_habitat, no examples
+    return PromptFiles(_system_prompt(path), examples, examples)
 
 
 def training_prompt_files(d) -> Optional[PromptFiles]:

@@ -12,7 +12,7 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 from tqdm import tqdm
 
 from embrl import checkpoint as ckpt
-from embrl.data.sft_rows import encode_row, read_sharegpt
+from embrl.data.sft_rows import encode_row, label_tokens, read_sharegpt
 from embrl.errors import InputError
 from embrl.learner.batching import micro_batches
 from embrl.memory import trim_heap
@@ -94,12 +94,6 @@ def split_window(window: List[Any], world: int) -> List[Tuple[List[Any], bool]]:
         i += k
         out.append((share, False) if share else ([window[0]], True))
     return out
-
-
-def label_tokens(examples: List[Any]) -> int:
-    from embrl.data.sft_rows import IGNORE
-
-    return sum(sum(1 for x in ex.labels[1:] if x != IGNORE) for ex in examples)
 
 
 def combine_sft(results: List[Dict[str, float]], total: int) -> Dict[str, float]:

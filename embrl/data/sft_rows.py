@@ -28,6 +28,11 @@ class SFTExample:
 ROLES = ("system", "user", "assistant")
 
 
+def label_tokens(examples) -> int:
+    """The tokens SFT's loss reads: labels past the first position (each is predicted from the one before)."""
+    return sum(sum(1 for x in ex.labels[1:] if x != IGNORE) for ex in examples)
+
+
 def _json_type(value: Any) -> str:
     return {str: "a string", list: "a list", dict: "a JSON object", bool: "a boolean", int: "a number", float: "a number",
             type(None): "null"}.get(type(value), type(value).__name__)

@@ -292,9 +292,10 @@ class SymbolicWorld:
         ents = [e for e in self._resolve(token) if e.toggleable or not toggles]
         name = self.eb_named(token) if what in ("open", "close") else eb_word(token)
         if not ents:
-            tail = " Find the object before opening it" if what == "open" else ""
-            raise InvalidAction(f"Cannot find {name} to {what}.{tail}" if tail else f"Cannot find {name} to {what}")
-        close = [e for e in self._close_candidates(token) if e in ents and not self._in_held(e)]
+            raise InvalidAction(f"Cannot find {name} to open. Find the object before opening it" if what == "open"
+                                else f"Cannot find {name} to {what}")
+        names = {e.name for e in ents}
+        close = [e for e in self._close_candidates(token) if e.name in names and not self._in_held(e)]
         return (close[0] if close else ents[0]), bool(close), name
 
     def _one_close(self, token: str, what: str, pred) -> Entity:

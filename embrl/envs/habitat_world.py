@@ -6,6 +6,7 @@ and success. The episode around it is habitat_env.py's.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass, field
 from typing import Dict, List, Optional, Tuple
 
@@ -258,8 +259,6 @@ def expert_subgoals(scene: HabitatScene, expert_actions: List[str], relevant: se
     """dataset_validator.py 409-470 `_compute_subgoals_from_sol`: after each expert action, the tracked predicates
     that hold now and did not at the start; each non-empty set is one subgoal (measures.py 77-100 counts the share of
     them ever reached)."""
-    import copy
-
     world = HabitatWorld(copy.deepcopy(scene), "embodiedbench")
     start = core_predicates(world, relevant)
     out = []

@@ -118,6 +118,7 @@ class PolicyLearner(LogProbModel):
         self._zero3_group = self.engine is not None and ln.zero_stage == 3 and world_size > 1
         if self._zero3_group:
             self.share_prefix = False
+        self._tower = find_vision_modules(self.model)[0] if self._zero3_group else None
         self.step = 0
 
     def _apply_lora(self, cfg: Any) -> None:
@@ -283,7 +284,7 @@ class PolicyLearner(LogProbModel):
         (one all-reduce of a flag), a rank without runs the vision tower on a one-patch-group dummy where the image
         ranks run theirs (right after the token embedding: Qwen2.5-VL embeds the tokens, then the images), and adds
         it to the logits times 0, so that a trainable tower's backward joins too."""
-        if not self._zero3_group:
+        if self._tower is None:  # a text model, or nothing collective to keep in step
             return forward_logits(self._module(), batch, self.device, start, self.share_prefix)
         import torch.distributed as dist
 
@@ -298,12 +299,10 @@ class PolicyLearner(LogProbModel):
             logits = forward_logits(self._module(), batch, self.device, start, self.share_prefix)
         finally:
             handle.remove()
-        return logits + 0.0 * extra[0] if extra and extra[0] is not None else logits
+        return logits + 0.0 * extra[0] if extra else logits
 
-    def _dummy_vision(self) -> Optional[torch.Tensor]:
-        tower, _ = find_vision_modules(self._module())
-        if tower is None:
-            return None
+    def _dummy_vision(self) -> torch.Tensor:
+        tower = self._tower
         c, m = tower.config, tower.spatial_merge_size
         dim = c.in_channels * c.temporal_patch_size * c.patch_size ** 2
         pixels = torch.zeros(m * m, dim, dtype=next(tower.parameters()).dtype, device=self.device)
@@ -337,9 +336,9 @@ class PolicyLearner(LogProbModel):
         window's label tokens on all ranks; the ranks' gradients are averaged, so each divides by its share of it).
         As in train_round, a rank with fewer micro-batches than `num_micro_global` runs weightless repeats (ZeRO-3's
         forwards are collective), and a `weightless` rank (lent a row: fewer rows than ranks) only joins them."""
-        from embrl.data.sft_rows import IGNORE
+        from embrl.data.sft_rows import IGNORE, label_tokens
 
-        own = sum(sum(1 for x in ex.labels[1:] if x != IGNORE) for mb in micro for ex in mb)
+        own = label_tokens([ex for mb in micro for ex in mb])
         total = own if total_global is None else total_global
         denom = max(total, 1) / self.world_size
         loss_sum, t0 = 0.0, time.time()
