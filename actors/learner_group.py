@@ -117,13 +117,9 @@ class LearnerRank:
             self.broadcaster = BroadcastGroup(master_address, master_port, 0, world_size, self.learner.device)
 
     def weight_meta(self) -> List[tuple]:
-        """Names, dtypes and full shapes (ZeRO-3 partitions report their real shape as `ds_shape`)."""
-        from embrl.learner.weight_sync import param_meta
-
-        if self.learner.lora:  # merged on each rank, no collective (LoRA with ZeRO-3 is a config error)
-            return param_meta(list(self.learner.sync_params()))
-        # only rank 0 is asked: reading ds_shape, never gathering (a gather here is collective and would hang ZeRO-3)
-        return param_meta([(n, p) for n, p in self.learner.model.named_parameters() if p.requires_grad])
+        """Names, dtypes and full shapes (ZeRO-3 partitions report their real shape as `ds_shape`; LoRA's merged
+        weights their base's): read, never gathered, so any one rank may be asked."""
+        return self.learner.sync_meta()
 
     def broadcast_weights(self) -> str:
         """Every rank walks the parameters (gathering ZeRO-3 shards is collective); rank 0 broadcasts and returns the
@@ -137,13 +133,23 @@ class LearnerRank:
             pass
         return ""
 
-    def export_ipc(self) -> Dict[str, Any]:
-        """This rank's full parameters (gathered: collective under ZeRO-3) behind handles its colocated engine opens;
-        kept alive until `release_ipc`."""
+    def ipc_plan(self, bucket_mib: float) -> Dict[str, Any]:
+        """This rank's IPC buckets (`plan_buckets`; every rank plans the same ones from the same shapes)."""
+        from embrl.learner.weight_sync import MIB, meta_bytes, plan_buckets
+
+        meta = self.learner.sync_meta()
+        self._ipc_buckets = [[meta[i] for i in b] for b in plan_buckets(meta, int(bucket_mib * MIB))]
+        sizes = [sum(meta_bytes(m) for m in b) for b in self._ipc_buckets]
+        return {"buckets": len(sizes), "largest_bytes": max(sizes, default=0), "total_bytes": sum(sizes)}
+
+    def export_ipc(self, bucket: int) -> Dict[str, Any]:
+        """Bucket `bucket` of this rank's parameters (gathered: collective under ZeRO-3, every rank exports the same
+        bucket) behind the handle its colocated engine opens; kept until the next bucket or `release_ipc`."""
         from embrl.learner.weight_sync import IpcExport
 
         self.release_ipc()
-        self._ipc = IpcExport(self.learner.sync_params(), self.learner.device)
+        layout = self._ipc_buckets[bucket]
+        self._ipc = IpcExport(self.learner.sync_params(only={m[0] for m in layout}), self.learner.device, layout)
         return {"handles": self._ipc.handles, "fingerprint": self._ipc.fingerprint.hexdigest()}
 
     def release_ipc(self) -> None:
@@ -151,9 +157,12 @@ class LearnerRank:
             self._ipc.release()
             self._ipc = None
 
-    def trainable_fingerprint(self) -> str:
-        from embrl.learner.weight_sync import fingerprint
+    def trainable_fingerprint(self, bucketed: bool = False) -> str:
+        """What a sync reports for these weights (`bucketed`: the IPC path's, over the buckets of its last plan)."""
+        from embrl.learner.weight_sync import combine_fingerprints, fingerprint
 
+        if bucketed:
+            return combine_fingerprints([fingerprint(self.learner.sync_params(only={m[0] for m in b})) for b in self._ipc_buckets])
         return fingerprint(self.learner.sync_params())
 
     def frozen_checksum(self) -> str:

@@ -74,9 +74,11 @@ class RolloutEngine:
         fp = self.backend.receive_broadcast(meta, version)
         return self.backend.version, fp
 
-    def receive_ipc(self, handles: Dict[str, Any], version: int) -> Tuple[int, str]:
-        self._log("update")
-        fp = self.backend.receive_ipc(handles, version)
+    def receive_ipc(self, handles: Dict[str, Any], version: int, final: bool = True) -> Tuple[int, str]:
+        """One bucket; the engine holds `version` once the final one is in (what it returns before is its old one)."""
+        if final:
+            self._log("update")
+        fp = self.backend.receive_ipc(handles, version, final)
         return self.backend.version, fp
 
     def version(self) -> int:

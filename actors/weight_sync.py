@@ -19,7 +19,7 @@ from typing import Any, Callable, Dict, List, Optional, Tuple
 import ray
 
 from embrl.errors import RunError
-from embrl.learner.weight_sync import check_synced, fingerprint, ipc_owner
+from embrl.learner.weight_sync import check_synced, combine_fingerprints, fingerprint, ipc_owner
 
 Held = Tuple[int, str]  # (version, fingerprint) an engine reports
 
@@ -69,6 +69,7 @@ class WeightSync:
         self._group_ready = False
         self.check: Dict[str, float] = {}  # after an object-store sync: do ranks and engines agree (metrics)
         self.emptied: List[float] = []  # when the learner ranks last emptied their caches before a wake-up
+        self.ipc_plan: Dict[str, Any] = {}  # the last IPC sync's buckets (count, largest, total bytes)
         pool.provision = self.provision
 
     @property
@@ -98,6 +99,7 @@ class WeightSync:
         else:
             want, held = self._object_store(version)
         if self.sleeps:
+            self.empty_learner_cache()  # the last IPC bucket (or broadcast buffer) back to the GPU before the KV cache
             self.pool.call_all("wake_up", ["kv_cache"])
         check_synced(held, version, want, self.path)
         self.pool.unsynced.clear()
@@ -145,14 +147,36 @@ class WeightSync:
         self._group_ready = True
 
     def _ipc(self, version: int) -> Tuple[str, List[Held]]:
-        """Engine i opens the handles of the learner rank on its own GPU; the copies are released whatever happens."""
-        ranks = self.learner.ranks
+        """Bucket by bucket ('rollout.ipc_bucket_mib', whole layers): every rank exports the bucket (a collective
+        gather under ZeRO-3), engine i opens the handle of the rank on its own GPU and loads it, and the rank frees
+        it for the next one; the copies are released whatever happens. The fingerprints of the buckets combine into
+        the version's."""
+        ranks, engines = self.learner.ranks, self.pool.engines
+        timeout = self.cfg.rollout.sync_timeout_s
+        deadline = time.time() + timeout
+        left = lambda: max(0.0, deadline - time.time())  # noqa: E731  one bound for the whole sync
         try:
-            exports = ray.get([r.export_ipc.remote() for r in ranks])
-            refs = {f"rollout engine {i}": e.receive_ipc.remote(exports[ipc_owner(i, len(exports))]["handles"], version)
-                    for i, e in enumerate(self.pool.engines)}
-            got = bounded_transfer(refs, self.cfg.rollout.sync_timeout_s, self.path)
-            return exports[0]["fingerprint"], [got[f"rollout engine {i}"] for i in range(len(self.pool.engines))]
+            plans = bounded_transfer({f"learner rank {r}": a.ipc_plan.remote(self.cfg.rollout.ipc_bucket_mib)
+                                      for r, a in enumerate(ranks)}, left(), self.path, self._learner_error)
+            counts = {p["buckets"] for p in plans.values()}
+            if len(counts) != 1:
+                raise RuntimeError(f"weight sync (ipc): the learner ranks planned different bucket counts {sorted(counts)}")
+            self.ipc_plan = plans["learner rank 0"]
+            sent: List[str] = []
+            got: List[List[Held]] = [[] for _ in engines]
+            n = counts.pop()
+            for k in range(n):
+                exports = bounded_transfer({f"learner rank {r}": a.export_ipc.remote(k) for r, a in enumerate(ranks)},
+                                           left(), self.path, self._learner_error)
+                sent.append(exports["learner rank 0"]["fingerprint"])
+                refs = {f"rollout engine {i}": e.receive_ipc.remote(exports[f"learner rank {ipc_owner(i, len(ranks))}"]["handles"],
+                                                                   version, k == n - 1) for i, e in enumerate(engines)}
+                answers = bounded_transfer(refs, left(), self.path)
+                for i in range(len(engines)):
+                    got[i].append(answers[f"rollout engine {i}"])
+            if time.time() > deadline:
+                raise WeightSyncTimeout(f"weight sync (ipc) did not finish within {timeout:g} s ('rollout.sync_timeout_s')")
+            return combine_fingerprints(sent), [(g[-1][0], combine_fingerprints([fp for _, fp in g])) for g in got]
         finally:
             ray.get([r.release_ipc.remote() for r in ranks])
 

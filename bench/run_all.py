@@ -454,6 +454,35 @@ def bench_sync() -> None:
         dt = (time.perf_counter() - t) / 3
         row("weight sync", f"object store -> hf engine, {mb:.1f} MB fp32", dt, "s", f"{mb / dt:.0f} MB/s")
         ray.kill(h)
+        bench_ipc_buckets(d, state, mb)
+
+
+def bench_ipc_buckets(path: str, state: dict, mb: float) -> None:
+    """The IPC path (shared memory here, CUDA IPC on GPUs) into an hf engine: the whole model in one bucket against
+    buckets of a quarter of it: seconds per sync and the largest buffer the learner holds at once."""
+    from embrl.config import load_config
+    from embrl.learner.weight_sync import MIB, IpcExport, bucket_layout, param_meta, plan_buckets
+    from embrl.rollout.hf import HFBackend
+
+    engine = HFBackend(path, load_config(None).model)
+    named = list(state.items())
+    meta = param_meta(named)
+    base = None
+    for label, bucket_mib in (("one bucket", 10 ** 6), ("buckets of 1/4", mb / 4)):
+        plan = plan_buckets(meta, int(bucket_mib * MIB))
+        held = max(bucket_layout([meta[i] for i in b])[1] for b in plan) / 2**20
+        t = time.perf_counter()
+        for v in range(3):
+            for k, b in enumerate(plan):
+                export = IpcExport(iter([named[i] for i in b]), "cpu", [meta[i] for i in b])
+                engine.receive_ipc(export.handles, v + 1, k == len(plan) - 1)
+                export.release()
+        dt = (time.perf_counter() - t) / 3
+        note = f"{len(plan)} bucket(s), largest buffer {held:.1f} MB"
+        if base is not None:
+            note += f"; {dt / base[0]:.2f}x the time, {held / base[1]:.2f}x the buffer"
+        row("weight sync", f"ipc (shared memory) -> hf engine, {mb:.1f} MB fp32, {label}", dt, "s", note)
+        base = base or (dt, held)
 
 
 # ----------------------------------------------------------------------------------------- async overlap

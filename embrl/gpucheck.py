@@ -46,7 +46,7 @@ def learner_cfg(dtype: str, backend: str = "torch", zero_stage: int = 0, bf16: b
     so that one Adam step moves bf16 weights by more than their spacing."""
     model = SimpleNamespace(dtype=dtype, attn_implementation=attn, gradient_checkpointing=False, freeze_visual_encoder=True,
                             freeze_projector=True, image_min_pixels=56 * 56, image_max_pixels=112 * 112)
-    rollout = SimpleNamespace(temperature=0.7, top_p=0.9, top_k=-1)
+    rollout = SimpleNamespace(temperature=0.7, top_p=0.9, top_k=-1, sync_backend="nccl")
     learner = SimpleNamespace(backend=backend, zero_stage=zero_stage, adam_offload=False, bf16=bf16, learning_rate=lr,
                               lr_scheduler="constant", lr_warmup_ratio=0.0, adam_betas=[0.9, 0.95], weight_decay=0.0,
                               max_norm=1.0, share_prefix=True, lora_rank=0)
@@ -133,6 +133,7 @@ def check_learner_bf16(ctx: Dict[str, Any]) -> str:
     stats, change = train_once(learner, ctx["samples"], device)
     ctx["peak"] = torch.cuda.max_memory_allocated() / 2**20 if device == "cuda" else None
     ctx["peak_params"] = sum(p.numel() for p in learner.model.parameters())
+    ctx["estimate"] = estimated_round_mib(cfg, ctx["model"], ctx["samples"], dtype)
     assert next(learner.model.parameters()).dtype == getattr(torch, dtype), "the learner's weights are not in the configured dtype"
     assert _finite(stats["policy_loss"], stats["grad_norm"]), f"loss {stats['policy_loss']}, grad norm {stats['grad_norm']}"
     assert stats["grad_norm"] > 0 and change > 0, f"one round changed no trainable weight (grad norm {stats['grad_norm']})"
@@ -295,21 +296,25 @@ def check_image_processors(ctx: Dict[str, Any]) -> str:
     return f"grids equal; max |dpixel| {worst_px:.2e}, max |dlogp| (float32) {float((lps[0] - lps[1]).abs().max()):.2e}"
 
 
-def ipc_child(handles: Dict[str, Any], device: str, queue: Any) -> None:
-    """The engine's side, in a process of its own: open the handles, load copies, fingerprint both."""
+def ipc_child(buckets: List[Dict[str, Any]], device: str, queue: Any) -> None:
+    """The engine's side, in a process of its own: open each bucket's handle, load copies, fingerprint both."""
     try:
         from embrl.learner import weight_sync
-        from embrl.learner.weight_sync import fingerprint, open_ipc
+        from embrl.learner.weight_sync import combine_fingerprints, fingerprint, open_ipc
 
         if device == "cuda":
             torch.cuda.set_device(0)
-        else:
-            # a spawned child shares its parent's resource tracker, so the block's registration is the owner's: the
-            # reader must not unregister it (an engine in a process of its own, as under Ray, must)
-            weight_sync._CREATED.add(handles["name"])
-        loaded: List[Tuple[str, torch.Tensor]] = []
-        read = open_ipc(handles, lambda named: loaded.extend((n, t.clone()) for n, t in named))
-        queue.put({"read": read, "loaded": fingerprint(iter(loaded)), "device": str(loaded[0][1].device) if loaded else ""})
+        read, loaded = [], []
+        for handles in buckets:
+            if device != "cuda":
+                # a spawned child shares its parent's resource tracker, so the block's registration is the owner's:
+                # the reader must not unregister it (an engine in a process of its own, as under Ray, must)
+                weight_sync._CREATED.add(handles["name"])
+            got: List[Tuple[str, torch.Tensor]] = []
+            read.append(open_ipc(handles, lambda named: got.extend((n, t.clone()) for n, t in named)))
+            loaded.append(got)
+        queue.put({"read": combine_fingerprints(read), "loaded": combine_fingerprints([fingerprint(iter(g)) for g in loaded]),
+                   "device": str(loaded[0][0][1].device) if loaded and loaded[0] else ""})
     except BaseException as e:  # the parent reports it as the check's failure
         queue.put({"error": f"{type(e).__name__}: {e}"})
 
@@ -332,19 +337,24 @@ def _result_of(proc: Any, q: Any, timeout_s: float) -> Dict[str, Any]:
 
 
 def check_ipc(ctx: Dict[str, Any]) -> str:
+    """Two buckets, as a sync of whole layers sends them, opened by another process on the same device."""
     import torch.multiprocessing as mp
 
-    from embrl.learner.weight_sync import IpcExport
+    from embrl.learner.weight_sync import IpcExport, combine_fingerprints, param_meta, plan_buckets
 
     device = ctx["device"]
     g = torch.Generator().manual_seed(1)
-    params = [(f"layer{i}.weight", torch.randn(64, 32, generator=g).to(torch.bfloat16 if i % 2 else torch.float32).to(device))
+    params = [(f"layers.{i}.weight", torch.randn(64, 32, generator=g).to(torch.bfloat16 if i % 2 else torch.float32).to(device))
               for i in range(6)]
-    export = IpcExport(iter(params), device)
+    meta = param_meta(params)
+    plan = plan_buckets(meta, 3 * 64 * 32 * 4)
+    exports = []
     try:
+        for b in plan:
+            exports.append(IpcExport(iter([params[i] for i in b]), device, [meta[i] for i in b]))
         mpc = mp.get_context("spawn")
         q = mpc.Queue()
-        proc = mpc.Process(target=ipc_child, args=(export.handles, device, q))
+        proc = mpc.Process(target=ipc_child, args=([e.handles for e in exports], device, q))
         proc.start()
         try:
             got = _result_of(proc, q, timeout_s=180)
@@ -353,12 +363,12 @@ def check_ipc(ctx: Dict[str, Any]) -> str:
             if proc.is_alive():
                 proc.kill()
         assert "error" not in got, f"the receiving process failed: {got.get('error')}"
-        sent = export.fingerprint.hexdigest()
+        sent = combine_fingerprints([e.fingerprint.hexdigest() for e in exports])
         assert got["read"] == sent == got["loaded"], f"fingerprints differ: sent {sent}, read {got['read']}, loaded {got['loaded']}"
     finally:
-        export.release()
-    kind = export.handles["kind"]
-    return f"{kind} -> {got['device']}: fingerprint {sent}"
+        for e in exports:
+            e.release()
+    return f"{exports[0].handles['kind']} -> {got['device']}: {len(plan)} buckets, fingerprint {sent}"
 
 
 def check_attention(ctx: Dict[str, Any]) -> str:
@@ -387,14 +397,31 @@ def check_attention(ctx: Dict[str, Any]) -> str:
     return f"{impl} ({dtype}): max |dlogit| vs eager {diff:.2e}"
 
 
+def estimated_round_mib(cfg: Any, path: str, samples: List[Any], dtype: str) -> float:
+    """`embrl config memory`'s learner-rank estimate (embrl/memory_model.py) for this round: one rank, no ZeRO, its
+    longest sample, no weight sync."""
+    from embrl.memory_model import DTYPE_BYTES, learner_rank, model_shape
+
+    tokens = max(len(s.prompt_ids) + len(s.response_ids) for s in samples)
+    logit_tokens = max(len(s.response_ids) for s in samples)
+    parts = learner_rank(cfg, model_shape(path), 1, tokens, logit_tokens, cfg.rft.micro_train_batch_size, 0, DTYPE_BYTES[dtype],
+                         cfg.model.gradient_checkpointing)
+    parts.pop("sync_buffers")
+    return sum(parts.values()) / 2**20
+
+
 def check_peak_memory(ctx: Dict[str, Any]) -> str:
+    """The learner round's measured peak against the memory model's estimate: an estimate under half the measured
+    peak would let `embrl train` accept a config that cannot fit."""
+    est = ctx.get("estimate")
     if ctx["device"] != "cuda":
-        raise Skip("torch.cuda.max_memory_allocated needs a GPU")
+        raise Skip("torch.cuda.max_memory_allocated needs a GPU" + ("" if est is None else f"; the memory model estimates {est:.1f} MiB"))
     peak = ctx.get("peak")
     if peak is None:
         raise Skip("the learner check did not run to its end")
     assert peak > 0, "no CUDA memory was allocated"
-    return f"{peak:.1f} MiB ({ctx['peak_params'] / 1e6:.2f}M params, batch {len(ctx['samples'])})"
+    assert est >= peak / 2, f"the memory model estimates {est:.1f} MiB for a round that peaked at {peak:.1f} MiB"
+    return f"{peak:.1f} MiB, memory model {est:.1f} MiB ({est / peak:.2f}x; {ctx['peak_params'] / 1e6:.2f}M params, batch {len(ctx['samples'])})"
 
 
 CHECKS: List[Tuple[str, Callable[[Dict[str, Any]], str]]] = [

@@ -12,6 +12,8 @@ import struct
 from dataclasses import dataclass
 from typing import Any, Dict, List, Optional, Tuple
 
+from embrl.learner.buckets import layer_key
+
 GIB = 1024 ** 3
 DTYPE_BYTES = {"bfloat16": 2, "float16": 2, "float32": 4, "auto": 2}
 ADAM_STATES = 8  # exp_avg and exp_avg_sq, fp32
@@ -29,17 +31,20 @@ class ModelShape:
     kv_dim: int  # key/value width (kv heads x head dim)
     vocab: int
     largest: int  # the largest tensor's elements (a broadcast sends one at a time)
+    largest_layer: int = 0  # the largest layer's elements (`layer_key`: an IPC bucket never splits one)
 
 
 # Qwen2.5-VL-7B-Instruct (its config.json dimensions; 8.29 B parameters as published, the vision tower ~0.68 B): the
 # shape the paper presets name when their model is not on this disk
 QWEN25_VL_7B = ModelShape("Qwen2.5-VL-7B-Instruct (built-in shape)", 8_292_166_656, 676_550_144, 3584, 28, 18944, 512, 152064,
-                          152064 * 3584)
+                          152064 * 3584, 152064 * 3584)  # the embedding (a decoder layer is 0.23 B)
 
 
-def _safetensors_counts(path: str) -> Tuple[int, int, int]:
-    """(parameters, vision-tower parameters, largest tensor) from the safetensors headers (no tensor is read)."""
+def _safetensors_counts(path: str) -> Tuple[int, int, int, int]:
+    """(parameters, vision-tower parameters, largest tensor, largest layer) from the safetensors headers (no tensor
+    is read)."""
     total = vision = largest = 0
+    layers: Dict[str, int] = {}
     files = [f for f in os.listdir(path) if f.endswith(".safetensors")]
     for f in files:
         with open(os.path.join(path, f), "rb") as fh:
@@ -53,9 +58,10 @@ def _safetensors_counts(path: str) -> Tuple[int, int, int]:
                 k *= int(d)
             total += k
             largest = max(largest, k)
+            layers[layer_key(name)] = layers.get(layer_key(name), 0) + k
             if name.split(".")[0] == "visual" or ".visual." in name:
                 vision += k
-    return total, vision, largest
+    return total, vision, largest, max(layers.values(), default=0)
 
 
 def model_shape(path: Optional[str]) -> ModelShape:
@@ -65,9 +71,9 @@ def model_shape(path: Optional[str]) -> ModelShape:
         t = conf.get("text_config") or conf
         heads = int(t["num_attention_heads"])
         head_dim = int(t.get("head_dim") or t["hidden_size"] // heads)
-        total, vision, largest = _safetensors_counts(path)
+        total, vision, largest, layer = _safetensors_counts(path)
         return ModelShape(os.path.basename(os.path.normpath(path)), total, vision, int(t["hidden_size"]), int(t["num_hidden_layers"]),
-                          int(t["intermediate_size"]), int(t.get("num_key_value_heads", heads)) * head_dim, int(t["vocab_size"]), largest)
+                          int(t["intermediate_size"]), int(t.get("num_key_value_heads", heads)) * head_dim, int(t["vocab_size"]), largest, layer)
     return QWEN25_VL_7B
 
 
@@ -103,7 +109,11 @@ def learner_rank(cfg: Any, m: ModelShape, ranks: int, tokens: int, logit_tokens:
         "kv_cache": 0.0,
     }
     path = cfg.rollout.sync_backend
-    parts["sync_buffers"] = float(trainable * dtype_bytes if path == "ipc" else m.largest * dtype_bytes)
+    if path == "ipc":  # one bucket: up to the bucket size, or the largest layer when that is larger
+        bucket = max(cfg.rollout.ipc_bucket_mib * 1024 ** 2, max(m.largest_layer, m.largest) * dtype_bytes)
+        parts["sync_buffers"] = float(min(trainable * dtype_bytes, bucket))
+    else:
+        parts["sync_buffers"] = float(m.largest * dtype_bytes)
     return parts
 
 

@@ -62,7 +62,7 @@ RANGES: Dict[str, Range] = {
     "rollout.n_samples_per_prompt": POS, "rollout.micro_rollout_batch_size": POS,
     "rollout.temperature": NONNEG, "rollout.top_p": Range(0, 1, lo_open=True), "rollout.top_k": Range(-1),
     "rollout.generate_max_len": TOKENS, "rollout.max_model_len": TOKENS, "rollout.seed": SEED, "rollout.start_timeout_s": SECONDS,
-    "rollout.sync_timeout_s": SECONDS,
+    "rollout.sync_timeout_s": SECONDS, "rollout.ipc_bucket_mib": Range(0, lo_open=True),
     "rollout.mock.accuracy": PROB, "rollout.mock.per_prompt_spread": PROB, "rollout.mock.format_error_rate": PROB,
     "rollout.mock.learn_rate": NONNEG, "rollout.mock.latency_base_s": NONNEG, "rollout.mock.latency_per_token_s": NONNEG,
     "rollout.mock.straggler_prob": PROB, "rollout.mock.straggler_factor": Range(1),

@@ -129,6 +129,8 @@ class RolloutConfig:
     start_timeout_s: float = 600.0
     # a weight sync's bound: a side that fails fails it at once, and none may take longer (NCCL has no timeout)
     sync_timeout_s: float = 600.0
+    # the IPC path sends whole layers in buckets of about this size: its extra memory per GPU is one bucket
+    ipc_bucket_mib: float = 1024.0
     mock: MockEngineConfig = field(default_factory=MockEngineConfig)
 
 

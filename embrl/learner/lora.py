@@ -6,7 +6,7 @@ merged model under the base model's own parameter names: engines (hf, mock, vLLM
 from __future__ import annotations
 
 import re
-from typing import Any, Dict, Iterator, List, Optional, Sequence, Tuple
+from typing import Any, Dict, Iterator, List, Optional, Sequence, Set, Tuple
 
 import torch
 
@@ -70,25 +70,38 @@ def base_name(name: str) -> str:
     return name.replace(".base_layer.", ".")
 
 
-def merged_params(model: torch.nn.Module, changed_only: bool) -> Iterator[Tuple[str, torch.Tensor]]:
-    """(plain model name, tensor) in the model's parameter order: an adapted module's weight is W + B A * alpha / r
-    (peft's own delta, so fan-in/fan-out and scaling are its), other parameters as they are; adapter tensors never.
-    `changed_only`: just the adapted weights, the only tensors training changes (what the engines need)."""
+def _merge_plan(model: torch.nn.Module, changed_only: bool, only: Optional[Set[str]]) -> Iterator[Tuple[str, torch.Tensor, Any]]:
+    """(plain name, parameter, its LoRA layer or None) of what `merged_params` yields, nothing computed."""
     LoraLayer = _lora_layer_cls()
     adapted: Dict[int, Any] = {}
     for _, m in model.named_modules():
         if isinstance(m, LoraLayer):
             adapted[id(m.get_base_layer().weight)] = m
     for name, p in model.named_parameters():
-        if ".lora_" in name:
+        if ".lora_" in name or (only is not None and base_name(name) not in only):
             continue
         m = adapted.get(id(p))
-        if m is not None:
-            with torch.no_grad():
-                delta = m.get_delta_weight(ADAPTER) if ADAPTER in m.active_adapters and not m.merged else 0
-                yield base_name(name), (p.detach() + delta).to(p.dtype)
-        elif not changed_only:
-            yield base_name(name), p.detach()
+        if m is not None or not changed_only:
+            yield base_name(name), p, m
+
+
+def merged_params(model: torch.nn.Module, changed_only: bool, only: Optional[Set[str]] = None) -> Iterator[Tuple[str, torch.Tensor]]:
+    """(plain model name, tensor) in the model's parameter order: an adapted module's weight is W + B A * alpha / r
+    (peft's own delta, so fan-in/fan-out and scaling are its), other parameters as they are; adapter tensors never.
+    `changed_only`: just the adapted weights, the only tensors training changes (what the engines need); `only`: just
+    these plain names (no delta computed for the others)."""
+    for name, p, m in _merge_plan(model, changed_only, only):
+        if m is None:
+            yield name, p.detach()
+            continue
+        with torch.no_grad():
+            delta = m.get_delta_weight(ADAPTER) if ADAPTER in m.active_adapters and not m.merged else 0
+            yield name, (p.detach() + delta).to(p.dtype)
+
+
+def merged_meta(model: torch.nn.Module, changed_only: bool) -> List[Tuple[str, str, Tuple[int, ...]]]:
+    """`merged_params`' names, dtypes and shapes without merging anything (a merged weight is its base's shape)."""
+    return [(n, str(p.dtype).replace("torch.", ""), tuple(p.shape)) for n, p, _ in _merge_plan(model, changed_only, None)]
 
 
 def merged_state(model: torch.nn.Module, changed_only: bool = False) -> Dict[str, torch.Tensor]:

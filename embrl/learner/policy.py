@@ -438,16 +438,27 @@ class PolicyLearner(LogProbModel):
         with self._gathered():
             return {n: p.detach().cpu().clone() for n, p in self.model.named_parameters() if p.requires_grad}
 
-    def sync_params(self):
+    def sync_params(self, only=None):
         """The tensors every weight-sync path sends, one at a time in a fixed order (collective under ZeRO-3: every
-        rank walks the whole iterator): the trainable parameters, or with LoRA the merged adapted weights."""
+        rank walks the whole iterator): the trainable parameters, or with LoRA the merged adapted weights; `only`:
+        just those names (one IPC bucket)."""
         from embrl.learner.weight_sync import gathered_params
 
         if self.lora:
             from embrl.learner.lora import merged_params
 
-            return merged_params(self.model, changed_only=True)
-        return gathered_params(self.model, self.cfg.learner.zero_stage if self.engine is not None else 0)
+            return merged_params(self.model, changed_only=True, only=only)
+        return gathered_params(self.model, self.cfg.learner.zero_stage if self.engine is not None else 0, only)
+
+    def sync_meta(self):
+        """`sync_params`' names, dtypes and full shapes, on any rank, without gathering or merging anything."""
+        from embrl.learner.weight_sync import param_meta
+
+        if self.lora:
+            from embrl.learner.lora import merged_meta
+
+            return merged_meta(self.model, changed_only=True)
+        return param_meta([(n, p) for n, p in self.model.named_parameters() if p.requires_grad])
 
     def checksum(self, trainable_only: bool = False) -> str:
         """Of what the engines hold after a sync: with LoRA the merged model under the plain names (trainable_only:

@@ -5,9 +5,10 @@ learner); rank 0 sends trainable parameters one at a time (ZeRO-3 shards gathere
 is one parameter) and each receiver loads each tensor as it arrives. On GPUs the group is NCCL (vLLM's stateless
 PyNccl communicator); on CPU the same functions run over a stateless gloo group.
 
-ipc (`rollout.sync_backend=ipc`, colocated): every learner rank copies the full (gathered) parameters into memory it
-keeps until the engines have loaded them, and hands its colocated engine handles to that memory: CUDA IPC handles on
-GPUs, a named shared-memory block on CPU.
+ipc (`rollout.sync_backend=ipc`, colocated): the parameters go in buckets of about `rollout.ipc_bucket_mib` (whole
+layers, `plan_buckets`): for each, every learner rank copies the bucket's (gathered) parameters into one flat buffer
+it keeps until its colocated engine has loaded them, and hands the engine a handle to it: a CUDA IPC handle on GPUs,
+a named shared-memory block on CPU. Peak extra memory is one bucket, not a copy of every trainable weight.
 
 Every receiver returns a fingerprint of what it received (`Fingerprint`), which the driver compares with the
 learner's: a transport that delivered empty or stale tensors stops the run.
@@ -18,9 +19,11 @@ from __future__ import annotations
 import contextlib
 import datetime
 import hashlib
-from typing import Any, Callable, Dict, Iterator, List, Mapping, Sequence, Tuple
+from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Sequence, Set, Tuple
 
 import torch
+
+from embrl.learner.buckets import plan_buckets as plan_layer_buckets
 
 Meta = Tuple[str, str, Tuple[int, ...]]  # name, dtype name, full shape
 
@@ -67,11 +70,12 @@ def param_meta(named: List[Tuple[str, torch.Tensor]]) -> List[Meta]:
     return [(n, str(p.dtype).replace("torch.", ""), full_shape(p)) for n, p in named]
 
 
-def gathered_params(model: torch.nn.Module, zero_stage: int) -> Iterator[Tuple[str, torch.Tensor]]:
-    """Trainable parameters one at a time, each gathered from its ZeRO-3 shards while it is used (collective: every
-    rank must walk the whole iterator)."""
+def gathered_params(model: torch.nn.Module, zero_stage: int,
+                    only: Optional[Set[str]] = None) -> Iterator[Tuple[str, torch.Tensor]]:
+    """Trainable parameters one at a time (those named in `only`, when given), each gathered from its ZeRO-3 shards
+    while it is used (collective: every rank must walk the whole iterator with the same `only`)."""
     for name, p in model.named_parameters():
-        if not p.requires_grad:
+        if not p.requires_grad or (only is not None and name not in only):
             continue
         if zero_stage == 3:
             import deepspeed
@@ -147,44 +151,82 @@ def receive_params(group: BroadcastGroup, meta: Sequence[Meta], device: str,
 
 # ---------------------------------------------------------------------------------------------- ipc
 _CREATED: set = set()  # shared-memory blocks this process made (and will unlink itself)
+_ALIGN = 64  # every tensor starts on a 64-byte boundary of its bucket, so each dtype's view of it is aligned
+MIB = 1024 ** 2
+
+
+def meta_bytes(m: Meta) -> int:
+    n = 1
+    for d in m[2]:
+        n *= int(d)
+    return n * torch.empty((), dtype=getattr(torch, m[1])).element_size()
+
+
+def plan_buckets(meta: Sequence[Meta], bucket_bytes: int) -> List[List[int]]:
+    """`embrl.learner.buckets.plan_buckets` of the parameters' names and sizes."""
+    return plan_layer_buckets([(m[0], meta_bytes(m)) for m in meta], bucket_bytes)
+
+
+def combine_fingerprints(fps: Sequence[str]) -> str:
+    """One digest for a sync sent in buckets (each bucket's fingerprint, in order); one bucket is its own."""
+    if len(fps) == 1:
+        return fps[0]
+    return f"{len(fps)}x:" + hashlib.sha256("|".join(fps).encode()).hexdigest()[:16]
+
+
+def bucket_layout(meta: Sequence[Meta]) -> Tuple[List[tuple], int]:
+    """(entries of name, dtype, shape, offset, nbytes; total bytes) of one flat bucket."""
+    entries, offset = [], 0
+    for name, dtype, shape in meta:
+        nbytes = meta_bytes((name, dtype, shape))
+        entries.append((name, dtype, tuple(int(d) for d in shape), offset, nbytes))
+        offset += (nbytes + _ALIGN - 1) // _ALIGN * _ALIGN
+    return entries, offset
 
 
 class IpcExport:
-    """One learner rank's full trainable parameters, copied into memory that outlives ZeRO-3's gather, with handles
-    an engine on the same device opens. Kept until `release()` (after the engines confirmed)."""
+    """One bucket of a learner rank's trainable parameters, copied (as they are gathered) into one flat buffer that
+    outlives ZeRO-3's gather, with the handle an engine on the same device opens. `layout` is what the bucket holds,
+    in the order `params` yields it. Kept until `release()` (after the engine confirmed)."""
 
-    def __init__(self, params: Iterator[Tuple[str, torch.Tensor]], device: str):
+    def __init__(self, params: Iterator[Tuple[str, torch.Tensor]], device: str, layout: Sequence[Meta]):
         self.device = device
         self.fingerprint = Fingerprint()
-        self._keep: List[torch.Tensor] = []
+        self._buf: Optional[torch.Tensor] = None
         self._shm = None
-        named = []
-        for name, p in params:
-            t = p.detach().contiguous().clone()
-            self.fingerprint.update(name, t)
-            named.append((name, t))
+        entries, total = bucket_layout(layout)
         if device == "cuda":
-            from torch.multiprocessing.reductions import reduce_tensor
-
-            self._keep = [t for _, t in named]
-            self.handles: Dict[str, Any] = {"kind": "cuda", "tensors": {n: cuda_handle(reduce_tensor(t)) for n, t in named}}
+            self._buf = torch.empty(max(total, 1), dtype=torch.uint8, device=torch.cuda.current_device())
         else:
             from multiprocessing import shared_memory
 
-            entries, offset = [], 0
-            for name, t in named:
-                nbytes = t.numel() * t.element_size()
-                entries.append((name, str(t.dtype).replace("torch.", ""), tuple(t.shape), offset, nbytes))
-                offset += (nbytes + 63) // 64 * 64
-            self._shm = shared_memory.SharedMemory(create=True, size=max(offset, 1))
+            self._shm = shared_memory.SharedMemory(create=True, size=max(total, 1))
             _CREATED.add(self._shm.name)
-            for (name, t), (_, _, _, off, nbytes) in zip(named, entries):
-                if nbytes:
-                    self._shm.buf[off: off + nbytes] = t.view(-1).view(torch.uint8).numpy().tobytes()
+        got = 0
+        for (name, p), (want, dtype, shape, off, nbytes) in zip(params, entries):
+            t = p.detach()
+            if name != want or full_shape(t) != shape or str(t.dtype).replace("torch.", "") != dtype:
+                self.release()
+                raise RuntimeError(f"IPC bucket: parameter {got} is {name} {tuple(t.shape)} {t.dtype}, the plan has {want} "
+                                   f"{shape} {dtype} (the ranks' parameters changed since the buckets were planned)")
+            self.fingerprint.update(name, t)
+            if nbytes and self._buf is not None:
+                self._buf[off: off + nbytes].view(t.dtype).view(shape).copy_(t)
+            elif nbytes:
+                self._shm.buf[off: off + nbytes] = t.contiguous().view(-1).view(torch.uint8).numpy().tobytes()
+            got += 1
+        if got != len(entries):
+            self.release()
+            raise RuntimeError(f"IPC bucket: {got} parameters arrived, the plan has {len(entries)}")
+        if self._buf is not None:
+            from torch.multiprocessing.reductions import reduce_tensor
+
+            self.handles: Dict[str, Any] = {"kind": "cuda", "buffer": cuda_handle(reduce_tensor(self._buf)), "entries": entries}
+        else:
             self.handles = {"kind": "shm", "name": self._shm.name, "entries": entries}
 
     def release(self) -> None:
-        self._keep = []
+        self._buf = None
         if self._shm is not None:
             self._shm.close()
             self._shm.unlink()
@@ -272,20 +314,19 @@ def open_plain_state(entries: Sequence[Sequence[Any]]) -> List[Tuple[str, torch.
 
 
 def open_ipc(handles: Dict[str, Any], load: Callable[[List[Tuple[str, torch.Tensor]]], None]) -> str:
-    """An engine's side of `IpcExport`: rebuilds the tensors, loads them, returns the fingerprint of what it read."""
+    """An engine's side of one `IpcExport` bucket: views of its tensors in the learner's buffer, loaded; returns the
+    fingerprint of what it read."""
     fp = Fingerprint()
     if handles["kind"] == "cuda":
-        device = torch.cuda.current_device()
-        named = []
         from torch.multiprocessing.reductions import rebuild_cuda_tensor
 
-        for name, h in handles["tensors"].items():
-            # the same physical GPU, under this process's device numbering
-            named.append((name, rebuild_cuda_tensor(*cuda_rebuild_args(h, device))))
+        # the same physical GPU, under this process's device numbering
+        flat = rebuild_cuda_tensor(*cuda_rebuild_args(handles["buffer"], torch.cuda.current_device()))
+        named = _views(flat, handles["entries"])
         for n, t in named:
             fp.update(n, t)
         load(named)
-        torch.cuda.synchronize()
+        torch.cuda.synchronize()  # the learner reuses or frees the buffer once this returns
         return fp.hexdigest()
     from multiprocessing import resource_tracker, shared_memory
 
@@ -293,17 +334,23 @@ def open_ipc(handles: Dict[str, Any], load: Callable[[List[Tuple[str, torch.Tens
     if handles["name"] not in _CREATED:  # the learner owns (and unlinks) the block; this process only reads it
         resource_tracker.unregister(shm._name, "shared_memory")  # type: ignore[attr-defined]
     try:
-        named = []
-        for name, dtype, shape, off, nbytes in handles["entries"]:
-            raw = bytes(shm.buf[off: off + nbytes])
-            t = torch.frombuffer(bytearray(raw), dtype=getattr(torch, dtype)).reshape(tuple(shape)) if nbytes else \
-                torch.empty(tuple(shape), dtype=getattr(torch, dtype))
-            fp.update(name, t)
-            named.append((name, t))
+        # a private copy: a view of the block would keep it exported past close()
+        named = _views(torch.frombuffer(bytearray(shm.buf), dtype=torch.uint8), handles["entries"])
+        for n, t in named:
+            fp.update(n, t)
         load(named)
     finally:
         shm.close()
     return fp.hexdigest()
+
+
+def _views(flat: torch.Tensor, entries: Sequence[Sequence[Any]]) -> List[Tuple[str, torch.Tensor]]:
+    named = []
+    for name, dtype, shape, off, nbytes in entries:
+        dt = getattr(torch, dtype)
+        t = flat[off: off + nbytes].view(dt).view(tuple(shape)) if nbytes else torch.empty(tuple(shape), dtype=dt, device=flat.device)
+        named.append((name, t))
+    return named
 
 
 def ipc_owner(engine_index: int, learner_world: int) -> int:

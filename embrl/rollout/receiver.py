@@ -24,12 +24,13 @@ class WeightReceiver:
         """The tensors the engine now holds under those names (None: it cannot tell, so what arrived must do)."""
         return None
 
-    def _updated(self, version: int, fp: str, names: List[str]) -> str:
+    def _updated(self, version: int, fp: str, names: List[str], final: bool = True) -> str:
         held = self._held(names)
         if held is not None:  # prove the update landed: the digest of what is held, not of what arrived
             fp = fingerprint((n, held[n]) for n in names)
-        self.version = version
-        self.received_fingerprint = fp
+        if final:
+            self.version = version
+            self.received_fingerprint = fp
         return fp
 
     def load_weights(self, state: Dict[str, Any], version: int) -> str:
@@ -46,15 +47,16 @@ class WeightReceiver:
         fp = receive_params(self._group, meta, self.device, lambda n, t: self._load_named([(n, t)]))
         return self._updated(version, fp, [m[0] for m in meta])
 
-    def receive_ipc(self, handles: Dict[str, Any], version: int) -> str:
+    def receive_ipc(self, handles: Dict[str, Any], version: int, final: bool = True) -> str:
+        """One bucket of an IPC sync (the version is `version` once the final one is in)."""
         self._check_awake("weights")
         names: List[str] = []
 
         def load(named):
             names.extend(n for n, _ in named)
-            self._load_named(named)
+            self._load_named(named)  # hf and mock copy what they load: the learner reuses the buffer
 
-        return self._updated(version, open_ipc(handles, load), names)
+        return self._updated(version, open_ipc(handles, load), names, final)
 
 
 class SleepState:

@@ -156,14 +156,23 @@ class VLLMBackend(SleepState):
         self._check_awake("weights")
         return self._after_update(version, self.llm.collective_rpc("receive_weights", args=(names_dtypes_shapes,)))
 
-    def receive_ipc(self, handles: Dict[str, Any], version: int) -> str:
-        """The IPC path (colocated): CUDA IPC handles on GPUs, shared memory on CPU."""
+    def receive_ipc(self, handles: Dict[str, Any], version: int, final: bool = True) -> str:
+        """One bucket of the IPC path (colocated): CUDA IPC handles on GPUs, shared memory on CPU. Every bucket is
+        whole layers, so each is a complete in-place reload; the caches are reset after the final one."""
         self._check_awake("weights")
-        return self._after_update(version, self.llm.collective_rpc("receive_ipc_handles", args=(handles,)))
+        fps = self.llm.collective_rpc("receive_ipc_handles", args=(handles,))
+        if not final:
+            return self._same(fps)
+        return self._after_update(version, fps)
 
-    def _after_update(self, version: int, fingerprints: List[str]) -> str:
+    @staticmethod
+    def _same(fingerprints: List[str]) -> str:
         if len(set(fingerprints)) != 1:
             raise RuntimeError(f"weight sync: the engine's workers received different weights: {fingerprints}")
+        return fingerprints[0]
+
+    def _after_update(self, version: int, fingerprints: List[str]) -> str:
+        self._same(fingerprints)
         self.llm.reset_prefix_cache()
         # vLLM's own reload_weights also drops the encoder cache (image embeddings computed by the old vision
         # weights: stale once the merger trains) and the multimodal input cache; both sides, through the engine core

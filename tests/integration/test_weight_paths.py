@@ -42,7 +42,9 @@ def _run(tmp, shared, *extra):
         return {"synced": d.synced, "history": d.history, "path": d.sync.path,
                 "learner": d.learner.collective("checksum", True),  # collective: ZeRO-3 gathers on every rank
                 "engines": ray.get([e.weights_checksum.remote() for e in d.engines]),
-                "fingerprint": d.learner.collective("trainable_fingerprint"),
+                # in the form the path reports it: the IPC path's is its buckets' combined
+                "fingerprint": d.learner.collective("trainable_fingerprint", d.sync.path == "ipc"),
+                "ipc_plan": dict(d.sync.ipc_plan),
                 "calls": ray.get([e.call_log.remote() for e in d.engines]),
                 "timed": ray.get([e.timed_log.remote() for e in d.engines]),
                 "states": ray.get([r.trainable_state.remote(True) for r in d.learner.ranks]),
@@ -56,8 +58,8 @@ def _run(tmp, shared, *extra):
 @pytest.mark.parametrize("path", ["nccl", "ipc", "object_store"])
 def test_zero3_ranks_deliver_full_weights_by_broadcast_and_ipc(ray_cluster, shared_models, tmp_path, path):
     extra = ["learner.backend=deepspeed", "learner.zero_stage=3", "learner.num_gpus_per_node=2", f"rollout.sync_backend={path}"]
-    if path == "ipc":
-        extra.append("resources.colocate_all=true")
+    if path == "ipc":  # buckets of whole layers (issue 45 item 4): [embedding 1 MiB], [layer 0, layer 1, norm] of 2.1 MiB
+        extra += ["resources.colocate_all=true", "rollout.ipc_bucket_mib=1.2"]
     s = _run(tmp_path, shared_models, *extra)
     assert s["path"] == path
     assert len(s["synced"]) == 2 and all(v == step + 1 for step, held in enumerate(s["synced"]) for v, _ in held)
@@ -66,6 +68,8 @@ def test_zero3_ranks_deliver_full_weights_by_broadcast_and_ipc(ray_cluster, shar
     assert s["synced"][-1][0][1] == s["fingerprint"]  # what the engines received is what the learner holds now
     assert set(s["engines"]) == {s["learner"]}  # and the tensors they keep are the learner's, bit for bit
     assert all(c.count("update") == 2 for c in s["calls"])
+    if path == "ipc":  # one bucket's buffer at a time, never a copy of every weight
+        assert s["ipc_plan"]["buckets"] == 2 and s["ipc_plan"]["largest_bytes"] < 1.2 * 2 ** 20 < s["ipc_plan"]["total_bytes"]
     if path == "object_store":  # every rank gathered, only rank 0 sent its copy to the driver (issue 45 item 4)
         assert [x is None for x in s["states"]] == [False, True] and set(s["states"][0]) == set(s["first_state"])
 
@@ -75,11 +79,14 @@ def test_colocated_engines_sleep_for_the_learner_and_wake_for_the_update(ray_clu
              "rollout.sync_backend=ipc")
     for calls in s["calls"]:
         assert_sleep_order(calls, steps=2)
-    # the learner's cached memory went back to the device before every wake-up (start-up and each step; issue 45 item 4)
-    assert len(s["emptied"]) == 3
+    # the learner's cached memory went back to the device before every wake-up (issue 45 item 4): at start-up, and in
+    # each step before the weights wake and again (the last IPC bucket) before the KV cache does
+    assert len(s["emptied"]) == 5
     for log in s["timed"]:
-        wakes = [t for e, t in log if e == "wake:weights"]
-        assert len(wakes) == 3 and all(x <= w for x, w in zip(s["emptied"], wakes)), (s["emptied"], wakes)
+        wakes = [t for e, t in log if e.startswith("wake:")]
+        wakes = wakes[:1] + wakes[2:]  # start-up wakes both at once, after one emptying
+        assert len(wakes) == 5 and all(x <= w for x, w in zip(s["emptied"], wakes)), (s["emptied"], wakes)
+        assert all(w <= x for w, x in zip(wakes, s["emptied"][1:])), (s["emptied"], wakes)
 
 
 def test_colocated_learner_loads_after_the_engines_have_sized_their_memory(ray_cluster, shared_models, tmp_path):

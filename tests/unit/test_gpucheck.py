@@ -56,8 +56,9 @@ def test_cpu_run_passes_every_check_and_never_imports_ray_omegaconf_vllm(tmp_pat
         assert rows["image_processor_backends"]["result"] == "SKIP" and "torchvision" in rows["image_processor_backends"]["figure"]
     assert rows["ipc_weight_path"]["figure"].startswith("shm -> cpu")
     assert rows["attention_impl"]["figure"].startswith("sdpa (float32)")
-    assert rows["peak_memory_train_round"] == dict(rows["peak_memory_train_round"], result="SKIP",
-                                                   figure="torch.cuda.max_memory_allocated needs a GPU")
+    peak = rows["peak_memory_train_round"]
+    assert peak["result"] == "SKIP" and peak["figure"].startswith("torch.cuda.max_memory_allocated needs a GPU; the memory model estimates ")
+    assert 1 < float(re.search(r"estimates (\S+) MiB", peak["figure"]).group(1)) < 200  # the tiny VL model's round, estimated
     if importlib.util.find_spec("deepspeed"):
         assert rows["deepspeed_zero3_1rank"]["result"] == "PASS" and rows["deepspeed_zero3_1rank"]["figure"].startswith("gloo")
 

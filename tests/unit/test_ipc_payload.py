@@ -14,11 +14,13 @@ from torch.multiprocessing.reductions import rebuild_cuda_tensor
 
 from embrl.learner.weight_sync import (
     IpcExport,
+    bucket_layout,
     cuda_handle,
     cuda_rebuild_args,
     fingerprint,
     open_ipc,
     open_plain_state,
+    param_meta,
     plain_state,
 )
 
@@ -51,13 +53,15 @@ def test_vllms_encoder_refuses_the_raw_reduction_and_carries_the_plain_one_exact
     raw = _cuda_reduction()
     with pytest.raises(TypeError):
         serial.MsgpackEncoder().encode({"kind": "cuda", "tensors": {"w": raw}})
-    payload = {"kind": "cuda", "tensors": {"model.layers.0.w": cuda_handle(raw),
-                                           "lm_head.weight": cuda_handle(_cuda_reduction((7,), torch.float32, torch.nn.Parameter, None))}}
+    entries, _ = bucket_layout([("model.layers.0.w", "bfloat16", (4, 3)), ("lm_head.weight", "float32", (7,))])
+    payload = {"kind": "cuda", "buffer": cuda_handle(raw), "entries": entries,
+               "other": cuda_handle(_cuda_reduction((7,), torch.float32, torch.nn.Parameter, None))}
     back = _roundtrip(payload)
-    assert back == payload  # str, int, bool, bytes, None and lists: nothing changes on the way
+    assert back["buffer"] == payload["buffer"] and back["other"] == payload["other"]  # str, int, bool, bytes, None: as they were
+    assert back["entries"] == [list(e[:2]) + [list(e[2])] + list(e[3:]) for e in entries]  # tuples come back as lists
     # the engine's side rebuilds torch's own arguments, on its own device index
-    assert cuda_rebuild_args(back["tensors"]["model.layers.0.w"], 0) == raw[1]
-    args = cuda_rebuild_args(back["tensors"]["lm_head.weight"], 2)
+    assert cuda_rebuild_args(back["buffer"], 0) == raw[1]
+    args = cuda_rebuild_args(back["other"], 2)
     assert args[0] is torch.nn.Parameter and args[5] is torch.float32 and args[6] == 2 and args[13] is None
     assert isinstance(args[1], torch.Size) and args[1] == torch.Size([7])
 
@@ -74,7 +78,7 @@ def test_an_unexpected_reduction_is_refused_with_its_name():
 def test_the_shared_memory_payload_survives_vllms_encoder_and_opens_to_the_same_weights():
     """CPU's stand-in for CUDA IPC, through the same encoder: tuples come back as lists."""
     named = [("a.weight", torch.randn(5, 3)), ("b.bias", torch.arange(4, dtype=torch.bfloat16)), ("c.empty", torch.zeros(0))]
-    export = IpcExport(iter(named), "cpu")
+    export = IpcExport(iter(named), "cpu", param_meta(named))
     try:
         handles = _roundtrip(export.handles)
         got = []
@@ -87,8 +91,6 @@ def test_the_shared_memory_payload_survives_vllms_encoder_and_opens_to_the_same_
 
 
 def test_the_broadcast_payload_is_plain():
-    from embrl.learner.weight_sync import param_meta
-
     named = [("a.weight", torch.randn(2, 2)), ("b", torch.ones(3, dtype=torch.bfloat16))]
     meta = param_meta(named)
     assert _roundtrip(meta) == [list(m[:2]) + [list(m[2])] for m in meta]
