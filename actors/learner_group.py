@@ -103,8 +103,9 @@ class LearnerRank:
     def trainable_state(self, rank0_only: bool = False) -> Optional[Dict[str, Any]]:
         """rank0_only: every rank gathers (ZeRO-3's gathers are collective) but only rank 0 sends the state back: a
         7B model's 15 GB, once into the driver, not once per rank."""
-        state = self.learner.trainable_state()
-        return None if rank0_only and self.learner.rank != 0 else state
+        keep = not rank0_only or self.learner.rank == 0
+        state = self.learner.trainable_state(keep)
+        return state if keep else None
 
     def checksum(self, trainable_only: bool = False) -> str:
         return self.learner.checksum(trainable_only)

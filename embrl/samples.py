@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import hashlib
 from dataclasses import dataclass, field
-from typing import Any, Dict, List, Optional
+from typing import Any, Dict, Iterable, List, Optional, Tuple
 
 
 @dataclass
@@ -104,11 +104,20 @@ def request_seed(base: int, uid: str, episode: int, version: int) -> int:
 
 def tensor_checksum(state: Dict[str, Any]) -> str:
     """Order-independent digest of named tensors (to prove engines hold the learner's weights)."""
+    return sorted_checksum((n, state[n]) for n in sorted(state))
+
+
+def sorted_checksum(named: Iterable[Tuple[str, Any]]) -> str:
+    """`tensor_checksum` from tensors arriving one at a time in name order (a ZeRO-3 learner gathers one parameter at
+    a time to compute it); anything out of order is an error, since the digest would differ."""
     import torch
 
     h = hashlib.sha256()
-    for name in sorted(state):
-        t = state[name]
+    last = None
+    for name, t in named:
+        if last is not None and name <= last:
+            raise ValueError(f"sorted_checksum: '{name}' arrived after '{last}' (names must come sorted, each once)")
+        last = name
         t = t.detach().to(torch.float32).contiguous().cpu() if hasattr(t, "detach") else torch.as_tensor(t, dtype=torch.float32)
         h.update(name.encode())
         h.update(t.numpy().tobytes())

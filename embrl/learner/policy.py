@@ -24,7 +24,7 @@ from embrl.learner.stats import add as add_stats
 from embrl.loss import entropy_from_logits, policy_loss, tis_weights, token_logprobs
 from embrl.models.processor import load_processor, tokenizer_of, vision_token_ids
 from embrl.models.tiny import load_model
-from embrl.samples import Sample, tensor_checksum
+from embrl.samples import Sample, sorted_checksum, tensor_checksum
 
 
 def _dist():
@@ -167,16 +167,6 @@ class PolicyLearner(LogProbModel):
             model=self.model, optimizer=self.optimizer, lr_scheduler=self.scheduler, config=ds_config, dist_init_required=_dist() is None
         )
         self.model = self.engine.module
-
-    def _gathered(self):
-        """Context that gathers ZeRO-3 shards (a no-op otherwise)."""
-        import contextlib
-
-        if self.engine is not None and self.cfg.learner.zero_stage == 3:
-            import deepspeed
-
-            return deepspeed.zero.GatheredParameters(list(self.model.parameters()), modifier_rank=None)
-        return contextlib.nullcontext()
 
     # ------------------------------------------------------------------ training
     def _module(self):
@@ -428,15 +418,21 @@ class PolicyLearner(LogProbModel):
         return float(norm)
 
     # ------------------------------------------------------------------ weights and state
-    def trainable_state(self) -> Dict[str, torch.Tensor]:
-        """What the engines need after an update: trainable parameters only, gathered, on CPU. With LoRA: the
-        adapted weights merged (W + BA), under the plain model's names."""
-        if self.lora:
-            from embrl.learner.lora import merged_state
+    def trainable_state(self, keep: bool = True) -> Dict[str, torch.Tensor]:
+        """What the engines need after an update: trainable parameters only, gathered one at a time, on CPU. With
+        LoRA: the adapted weights merged (W + BA), under the plain model's names. `keep` false: this rank only takes
+        part in ZeRO-3's gathers and keeps nothing (one host copy per node, not one per rank)."""
+        if not keep and not self._zero3():
+            return {}
+        return {n: t.detach().cpu().clone() for n, t in self.sync_params() if keep}
 
-            return merged_state(self.model, changed_only=True)
-        with self._gathered():
-            return {n: p.detach().cpu().clone() for n, p in self.model.named_parameters() if p.requires_grad}
+    def _zero3(self) -> bool:
+        return self.engine is not None and self.cfg.learner.zero_stage == 3
+
+    def _each_param(self, which: str, by_name: bool = False):
+        from embrl.learner.weight_sync import gathered_params
+
+        return gathered_params(self.model, 3 if self._zero3() else 0, None, which, by_name)
 
     def sync_params(self, only=None):
         """The tensors every weight-sync path sends, one at a time in a fixed order (collective under ZeRO-3: every
@@ -463,30 +459,36 @@ class PolicyLearner(LogProbModel):
     def checksum(self, trainable_only: bool = False) -> str:
         """Of what the engines hold after a sync: with LoRA the merged model under the plain names (trainable_only:
         the adapted weights), so an hf/mock engine's checksum equals it."""
-        if self.lora:
+        if self.lora:  # never under ZeRO-3
             from embrl.learner.lora import merged_params
 
             return tensor_checksum(dict(merged_params(self.model, changed_only=trainable_only)))
-        with self._gathered():
-            return tensor_checksum({n: p for n, p in self.model.named_parameters() if p.requires_grad or not trainable_only})
+        return sorted_checksum(self._each_param("trainable" if trainable_only else "all", by_name=True))
 
     def frozen_checksum(self) -> str:
-        with self._gathered():
-            return tensor_checksum({n: p for n, p in self.model.named_parameters() if not p.requires_grad})
+        return sorted_checksum(self._each_param("frozen", by_name=True))
 
     def save_model(self, out_dir: str, src_path: str) -> None:
         """HF format (transformers and vLLM load it) plus the tokenizer/processor files."""
         import shutil
 
-        with self._gathered():
+        if self.lora:  # the merged model, loadable by anything that loads the base (no adapter files); never ZeRO-3
             if self.rank == 0:
-                if self.lora:  # the merged model, loadable by anything that loads the base (no adapter files)
-                    from embrl.learner.lora import merged_state
+                from embrl.learner.lora import merged_state
 
-                    self.model.save_pretrained(out_dir, state_dict=merged_state(self.model), safe_serialization=True)
-                else:
-                    self.model.save_pretrained(out_dir, safe_serialization=True)
-                os.makedirs(out_dir, exist_ok=True)
+                self.model.save_pretrained(out_dir, state_dict=merged_state(self.model), safe_serialization=True)
+        elif self._zero3():
+            # one parameter gathered at a time into rank 0's host copy (the others only take part): never the whole
+            # model on every GPU at once
+            state = {n: t.detach().cpu().clone() for n, t in self._each_param("all") if self.rank == 0}
+            if self.rank == 0:
+                keys = set(self.model.state_dict().keys())
+                state.update((n, b.detach().cpu()) for n, b in self.model.named_buffers() if n in keys)
+                self.model.save_pretrained(out_dir, state_dict=state, safe_serialization=True)
+        elif self.rank == 0:
+            self.model.save_pretrained(out_dir, safe_serialization=True)
+        if self.rank == 0:
+            os.makedirs(out_dir, exist_ok=True)
         if self.rank == 0:
             for name in os.listdir(src_path):
                 if name.startswith(("tokenizer", "special_tokens", "preprocessor", "chat_template", "embrl_model", "vocab", "merges")):

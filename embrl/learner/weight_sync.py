@@ -70,12 +70,16 @@ def param_meta(named: List[Tuple[str, torch.Tensor]]) -> List[Meta]:
     return [(n, str(p.dtype).replace("torch.", ""), full_shape(p)) for n, p in named]
 
 
-def gathered_params(model: torch.nn.Module, zero_stage: int,
-                    only: Optional[Set[str]] = None) -> Iterator[Tuple[str, torch.Tensor]]:
-    """Trainable parameters one at a time (those named in `only`, when given), each gathered from its ZeRO-3 shards
-    while it is used (collective: every rank must walk the whole iterator with the same `only`)."""
-    for name, p in model.named_parameters():
-        if not p.requires_grad or (only is not None and name not in only):
+def gathered_params(model: torch.nn.Module, zero_stage: int, only: Optional[Set[str]] = None,
+                    which: str = "trainable", by_name: bool = False) -> Iterator[Tuple[str, torch.Tensor]]:
+    """Parameters one at a time (`which`: trainable, frozen or all; those named in `only`, when given; in the model's
+    order, or sorted `by_name`), each gathered from its ZeRO-3 shards while it is used (collective: every rank must
+    walk the whole iterator with the same arguments). Peak extra memory is one parameter, never the whole model."""
+    named = model.named_parameters()
+    for name, p in sorted(named, key=lambda x: x[0]) if by_name else named:
+        if which != "all" and p.requires_grad != (which == "trainable"):
+            continue
+        if only is not None and name not in only:
             continue
         if zero_stage == 3:
             import deepspeed

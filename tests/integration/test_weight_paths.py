@@ -150,3 +150,56 @@ def test_a_failing_side_fails_the_transfer_at_once_and_a_hung_one_within_the_bou
     finally:
         for a in sides + fresh:
             ray.kill(a)
+
+
+def _record_gathers(rank_actor):
+    """Wraps deepspeed.zero.GatheredParameters in the rank's process: every gather's parameter count is recorded."""
+    def install(self):
+        import deepspeed
+
+        real = deepspeed.zero.GatheredParameters
+        self.gathers = []
+
+        def recording(params, *a, **k):
+            params = list(params) if not hasattr(params, "ds_id") else [params]
+            self.gathers.append(len(params))
+            return real(params, *a, **k)
+
+        deepspeed.zero.GatheredParameters = recording
+    return rank_actor.__ray_call__.remote(install)
+
+
+def test_zero3_ranks_gather_one_parameter_at_a_time_and_one_rank_keeps_the_state(ray_cluster, shared_models, tmp_path):
+    """Issue 45 item 4: the object-store sync, its checksums and the checkpoint's model gathered every parameter on
+    every GPU at once (16.6 GB at 7B) and every rank kept a host copy of the state (8 per node); now each walks the
+    parameters one gather at a time and only rank 0 keeps what it copies. Two ZeRO-3 ranks over gloo, a checkpoint
+    in the run."""
+    from safetensors.torch import load_file
+
+    d = RecordingDriver(mock_cfg(tmp_path, shared_models, "rft.max_steps=2", "filter.enabled=false", "rollout.num_engines=2",
+                                 "learner.backend=deepspeed", "learner.zero_stage=3", "learner.num_gpus_per_node=2",
+                                 "rollout.sync_backend=object_store", "checkpoint.save_steps=2"))
+    d.start()
+    try:
+        ray.get([_record_gathers(r) for r in d.learner.ranks])
+        d.run()
+        gathers = ray.get([r.__ray_call__.remote(lambda self: list(self.gathers)) for r in d.learner.ranks])
+        n_params = ray.get(d.learner.ranks[0].__ray_call__.remote(lambda self: len(list(self.learner.model.parameters()))))
+        assert all(g and max(g) == 1 for g in gathers), [max(g or [0]) for g in gathers]  # never more than one at once
+        assert gathers[0] == gathers[1]  # the same collective sequence on both ranks
+        assert len(gathers[0]) > 2 * n_params  # two syncs' states and checksums, a checkpoint: each parameter every time
+        kept = ray.get([r.__ray_call__.remote(lambda self: len(self.learner.trainable_state(self.learner.rank == 0)))
+                        for r in d.learner.ranks])
+        learner = d.learner.collective("checksum", False)
+    finally:
+        d.shutdown()
+    assert kept[0] > 0 and kept[1] == 0
+    import glob
+    import os
+
+    saved = sorted(glob.glob(os.path.join(str(tmp_path), "**", "model", "model.safetensors"), recursive=True))
+    assert saved
+    from embrl.samples import tensor_checksum
+
+    state = load_file(saved[-1])
+    assert tensor_checksum({k: v for k, v in state.items() if k != "lm_head.weight"}) == learner  # the full weights, gathered

@@ -465,5 +465,7 @@ def test_every_command_fuzz_overrides(tmp_path_factory, command, pairs):
                                        "configs/dry_run.yaml"]}[command]
     before = _outside(tmp, out)
     rc, _, err = run(*argv, *fixed, *[f"{k}={v}" for k, v in pairs])
-    assert_clean(rc, err, {2, 3})
+    # an evaluation switched to a policy that needs no model (expert, random) runs to its end
+    modelless = command == "eval" and dict(pairs).get("eval.policy", "model") in ("expert", "random")
+    assert_clean(rc, err, {0, 2, 3} if modelless else {2, 3})
     assert _outside(tmp, out) == before

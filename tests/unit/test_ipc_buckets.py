@@ -124,3 +124,15 @@ def test_a_bucket_that_does_not_match_its_plan_is_refused_and_freed():
         IpcExport(iter([named[0], named[2]]), "cpu", layout)
     with pytest.raises(RuntimeError, match="1 parameters arrived, the plan has 2"):
         IpcExport(iter(named[:1]), "cpu", layout)
+
+
+def test_a_checksum_streamed_in_name_order_equals_the_dicts():
+    """The learner's checksums walk ZeRO-3 parameters one gather at a time, sorted by name; the engines' take a dict."""
+    from embrl.samples import sorted_checksum, tensor_checksum
+
+    named = _model_params()
+    want = tensor_checksum(dict(named))
+    assert sorted_checksum(iter(sorted(named, key=lambda x: x[0]))) == want
+    assert sorted_checksum(iter(sorted(named[1:], key=lambda x: x[0]))) != want
+    with pytest.raises(ValueError, match="arrived after"):
+        sorted_checksum(iter(named))  # the model's order is not the name order
