@@ -61,6 +61,7 @@ class LearnerRank:
 
         gc.collect()
         if torch.cuda.is_available():
+            torch.cuda.ipc_collect()  # IPC buckets an engine let go of after the learner released them
             torch.cuda.empty_cache()
         return time.time()
 

@@ -74,11 +74,12 @@ class RolloutEngine:
         fp = self.backend.receive_broadcast(meta, version)
         return self.backend.version, fp
 
-    def receive_ipc(self, handles: Dict[str, Any], version: int, final: bool = True) -> Tuple[int, str]:
-        """One bucket; the engine holds `version` once the final one is in (what it returns before is its old one)."""
-        if final:
+    def receive_ipc(self, handles: Dict[str, Any], version: int, bucket: int = 0, buckets: int = 1) -> Tuple[int, str]:
+        """Bucket `bucket` of `buckets`; the engine holds `version` once the last is in (before, it answers its old one
+        and that bucket's fingerprint; after the last, the combined fingerprint of all)."""
+        if bucket == buckets - 1:
             self._log("update")
-        fp = self.backend.receive_ipc(handles, version, final)
+        fp = self.backend.receive_ipc(handles, version, bucket, buckets)
         return self.backend.version, fp
 
     def version(self) -> int:

@@ -163,22 +163,33 @@ class WeightSync:
                 raise RuntimeError(f"weight sync (ipc): the learner ranks planned different bucket counts {sorted(counts)}")
             self.ipc_plan = plans["learner rank 0"]
             sent: List[str] = []
-            got: List[List[Held]] = [[] for _ in engines]
             n = counts.pop()
             for k in range(n):
                 exports = bounded_transfer({f"learner rank {r}": a.export_ipc.remote(k) for r, a in enumerate(ranks)},
                                            left(), self.path, self._learner_error)
                 sent.append(exports["learner rank 0"]["fingerprint"])
                 refs = {f"rollout engine {i}": e.receive_ipc.remote(exports[f"learner rank {ipc_owner(i, len(ranks))}"]["handles"],
-                                                                   version, k == n - 1) for i, e in enumerate(engines)}
+                                                                   version, k, n) for i, e in enumerate(engines)}
                 answers = bounded_transfer(refs, left(), self.path)
-                for i in range(len(engines)):
-                    got[i].append(answers[f"rollout engine {i}"])
-            if time.time() > deadline:
-                raise WeightSyncTimeout(f"weight sync (ipc) did not finish within {timeout:g} s ('rollout.sync_timeout_s')")
-            return combine_fingerprints(sent), [(g[-1][0], combine_fingerprints([fp for _, fp in g])) for g in got]
-        finally:
-            ray.get([r.release_ipc.remote() for r in ranks])
+            # after the last bucket each engine answers the combined fingerprint of what it loaded
+            held = [answers[f"rollout engine {i}"] for i in range(len(engines))]
+        except BaseException:
+            self._release_ipc(quiet=True)  # the first error is the one to report
+            raise
+        self._release_ipc(quiet=False)
+        return combine_fingerprints(sent), held
+
+    def _release_ipc(self, quiet: bool) -> None:
+        """Every rank frees its bucket, within a bound: a rank still inside a collective export (its peer failed)
+        answers only when that gather ends, so after a failure nobody waits for it."""
+        refs = [r.release_ipc.remote() for r in self.learner.ranks]
+        done, _ = ray.wait(refs, num_returns=len(refs), timeout=10.0 if quiet else self.cfg.rollout.sync_timeout_s)
+        if quiet:
+            return
+        if len(done) < len(refs):
+            raise WeightSyncTimeout(f"weight sync (ipc): {len(refs) - len(done)} learner rank(s) did not free their IPC buffer "
+                                    f"within {self.cfg.rollout.sync_timeout_s:g} s ('rollout.sync_timeout_s')")
+        ray.get(done)
 
     def _object_store(self, version: int) -> Tuple[str, List[Held]]:
         self._put_state()

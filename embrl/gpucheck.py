@@ -296,25 +296,26 @@ def check_image_processors(ctx: Dict[str, Any]) -> str:
     return f"grids equal; max |dpixel| {worst_px:.2e}, max |dlogp| (float32) {float((lps[0] - lps[1]).abs().max()):.2e}"
 
 
-def ipc_child(buckets: List[Dict[str, Any]], device: str, queue: Any) -> None:
-    """The engine's side, in a process of its own: open each bucket's handle, load copies, fingerprint both."""
+def ipc_child(requests: Any, device: str, queue: Any) -> None:
+    """The engine's side, in a process of its own: each bucket's handle as it comes (None ends), opened, copies
+    loaded, both fingerprinted, answered before the parent frees the bucket and exports the next."""
     try:
         from embrl.learner import weight_sync
-        from embrl.learner.weight_sync import combine_fingerprints, fingerprint, open_ipc
+        from embrl.learner.weight_sync import fingerprint, open_ipc
 
         if device == "cuda":
             torch.cuda.set_device(0)
-        read, loaded = [], []
-        for handles in buckets:
+        while True:
+            handles = requests.get(timeout=120)
+            if handles is None:
+                return
             if device != "cuda":
                 # a spawned child shares its parent's resource tracker, so the block's registration is the owner's:
                 # the reader must not unregister it (an engine in a process of its own, as under Ray, must)
                 weight_sync._CREATED.add(handles["name"])
             got: List[Tuple[str, torch.Tensor]] = []
-            read.append(open_ipc(handles, lambda named: got.extend((n, t.clone()) for n, t in named)))
-            loaded.append(got)
-        queue.put({"read": combine_fingerprints(read), "loaded": combine_fingerprints([fingerprint(iter(g)) for g in loaded]),
-                   "device": str(loaded[0][0][1].device) if loaded and loaded[0] else ""})
+            read = open_ipc(handles, lambda named: got.extend((n, t.clone()) for n, t in named))
+            queue.put({"read": read, "loaded": fingerprint(iter(got)), "device": str(got[0][1].device) if got else ""})
     except BaseException as e:  # the parent reports it as the check's failure
         queue.put({"error": f"{type(e).__name__}: {e}"})
 
@@ -337,7 +338,8 @@ def _result_of(proc: Any, q: Any, timeout_s: float) -> Dict[str, Any]:
 
 
 def check_ipc(ctx: Dict[str, Any]) -> str:
-    """Two buckets, as a sync of whole layers sends them, opened by another process on the same device."""
+    """Three buckets, as a sync of whole layers sends them: each exported, opened by another process on the same
+    device, answered, then freed before the next (whose buffer the allocator may place where the last one was)."""
     import torch.multiprocessing as mp
 
     from embrl.learner.weight_sync import IpcExport, combine_fingerprints, param_meta, plan_buckets
@@ -347,28 +349,35 @@ def check_ipc(ctx: Dict[str, Any]) -> str:
     params = [(f"layers.{i}.weight", torch.randn(64, 32, generator=g).to(torch.bfloat16 if i % 2 else torch.float32).to(device))
               for i in range(6)]
     meta = param_meta(params)
-    plan = plan_buckets(meta, 3 * 64 * 32 * 4)
-    exports = []
+    plan = plan_buckets(meta, 2 * 64 * 32 * 4)
+    mpc = mp.get_context("spawn")
+    requests, q = mpc.Queue(), mpc.Queue()
+    proc = mpc.Process(target=ipc_child, args=(requests, device, q))
+    proc.start()
+    sent, read, loaded, kind, where = [], [], [], "", ""
     try:
         for b in plan:
-            exports.append(IpcExport(iter([params[i] for i in b]), device, [meta[i] for i in b]))
-        mpc = mp.get_context("spawn")
-        q = mpc.Queue()
-        proc = mpc.Process(target=ipc_child, args=([e.handles for e in exports], device, q))
-        proc.start()
-        try:
-            got = _result_of(proc, q, timeout_s=180)
-        finally:
-            proc.join(timeout=60)
-            if proc.is_alive():
-                proc.kill()
-        assert "error" not in got, f"the receiving process failed: {got.get('error')}"
-        sent = combine_fingerprints([e.fingerprint.hexdigest() for e in exports])
-        assert got["read"] == sent == got["loaded"], f"fingerprints differ: sent {sent}, read {got['read']}, loaded {got['loaded']}"
+            export = IpcExport(iter([params[i] for i in b]), device, [meta[i] for i in b])
+            try:
+                kind = export.handles["kind"]
+                requests.put(export.handles)
+                got = _result_of(proc, q, timeout_s=180)
+            finally:
+                export.release()
+            assert "error" not in got, f"the receiving process failed: {got.get('error')}"
+            sent.append(export.fingerprint.hexdigest())
+            read.append(got["read"])
+            loaded.append(got["loaded"])
+            where = got["device"]
+        requests.put(None)
     finally:
-        for e in exports:
-            e.release()
-    return f"{exports[0].handles['kind']} -> {got['device']}: {len(plan)} buckets, fingerprint {sent}"
+        proc.join(timeout=60)
+        if proc.is_alive():
+            proc.kill()
+    want = combine_fingerprints(sent)
+    assert combine_fingerprints(read) == want == combine_fingerprints(loaded), \
+        f"fingerprints differ: sent {sent}, read {read}, loaded {loaded}"
+    return f"{kind} -> {where}: {len(plan)} buckets in turn, fingerprint {want}"
 
 
 def check_attention(ctx: Dict[str, Any]) -> str:
@@ -417,7 +426,7 @@ def check_peak_memory(ctx: Dict[str, Any]) -> str:
     if ctx["device"] != "cuda":
         raise Skip("torch.cuda.max_memory_allocated needs a GPU" + ("" if est is None else f"; the memory model estimates {est:.1f} MiB"))
     peak = ctx.get("peak")
-    if peak is None:
+    if peak is None or est is None:
         raise Skip("the learner check did not run to its end")
     assert peak > 0, "no CUDA memory was allocated"
     assert est >= peak / 2, f"the memory model estimates {est:.1f} MiB for a round that peaked at {peak:.1f} MiB"

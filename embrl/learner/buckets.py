@@ -3,7 +3,7 @@ about `rollout.ipc_bucket_mib` each. The memory model sizes the sync buffer from
 
 from __future__ import annotations
 
-from typing import Dict, List, Sequence, Tuple
+from typing import Dict, Iterable, List, Sequence, Set, Tuple
 
 
 def layer_key(name: str) -> str:
@@ -15,6 +15,14 @@ def layer_key(name: str) -> str:
         if c.isdigit():
             return ".".join(parts[: i + 1])
     return ".".join(parts[:-1]) or name
+
+
+def changed_layers(changing: Iterable[str]) -> Set[str]:
+    """The layers (`layer_key`) a sync must send whole: those holding a tensor that trains. vLLM loads a module in
+    place only when all of it arrives in one reload; part of one (q/k/v weights without their biases, gate without
+    up) leaves the rest of it uninitialized (measured: docs/results/ipc_buckets_20261225/README.md). So the frozen
+    tensors of a layer that trains travel with it, unchanged."""
+    return {layer_key(n) for n in changing}
 
 
 def layer_sizes(sizes: Sequence[Tuple[str, int]]) -> Dict[str, List[int]]:
@@ -40,7 +48,7 @@ def plan_buckets(sizes: Sequence[Tuple[str, int]], bucket_bytes: int) -> List[Li
             size = 0
         buckets[-1].extend(idx)
         size += nbytes
-    return [sorted(b) for b in buckets]
+    return [sorted(b) for b in buckets] or [[]]  # nothing to send is one empty bucket: the engines still take the version
 
 
 def largest_bucket(sizes: Sequence[Tuple[str, int]], bucket_bytes: int) -> int:

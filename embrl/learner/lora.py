@@ -71,25 +71,29 @@ def base_name(name: str) -> str:
 
 
 def _merge_plan(model: torch.nn.Module, changed_only: bool, only: Optional[Set[str]]) -> Iterator[Tuple[str, torch.Tensor, Any]]:
-    """(plain name, parameter, its LoRA layer or None) of what `merged_params` yields, nothing computed."""
+    """(plain name, parameter, its LoRA layer or None) of what `merged_params` yields, nothing computed; changed_only:
+    every tensor of a layer with an adapted weight (`changed_layers`: vLLM loads only whole modules)."""
+    from embrl.learner.buckets import changed_layers, layer_key
+
     LoraLayer = _lora_layer_cls()
     adapted: Dict[int, Any] = {}
     for _, m in model.named_modules():
         if isinstance(m, LoraLayer):
             adapted[id(m.get_base_layer().weight)] = m
-    for name, p in model.named_parameters():
-        if ".lora_" in name or (only is not None and base_name(name) not in only):
+    named = [(base_name(n), p) for n, p in model.named_parameters() if ".lora_" not in n]
+    layers = changed_layers(n for n, p in named if id(p) in adapted)
+    for name, p in named:
+        if only is not None and name not in only:
             continue
-        m = adapted.get(id(p))
-        if m is not None or not changed_only:
-            yield base_name(name), p, m
+        if not changed_only or layer_key(name) in layers:
+            yield name, p, adapted.get(id(p))
 
 
 def merged_params(model: torch.nn.Module, changed_only: bool, only: Optional[Set[str]] = None) -> Iterator[Tuple[str, torch.Tensor]]:
     """(plain model name, tensor) in the model's parameter order: an adapted module's weight is W + B A * alpha / r
     (peft's own delta, so fan-in/fan-out and scaling are its), other parameters as they are; adapter tensors never.
-    `changed_only`: just the adapted weights, the only tensors training changes (what the engines need); `only`: just
-    these plain names (no delta computed for the others)."""
+    `changed_only`: the layers with adapted weights, whole (what the engines need; the others never change); `only`:
+    just these plain names (no delta computed for the others)."""
     for name, p, m in _merge_plan(model, changed_only, only):
         if m is None:
             yield name, p.detach()

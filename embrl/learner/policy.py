@@ -454,16 +454,18 @@ class PolicyLearner(LogProbModel):
             from embrl.learner.lora import merged_meta
 
             return merged_meta(self.model, changed_only=True)
-        return param_meta([(n, p) for n, p in self.model.named_parameters() if p.requires_grad])
+        from embrl.learner.weight_sync import select_params
+
+        return param_meta(select_params(self.model, "sync"))
 
     def checksum(self, trainable_only: bool = False) -> str:
         """Of what the engines hold after a sync: with LoRA the merged model under the plain names (trainable_only:
-        the adapted weights), so an hf/mock engine's checksum equals it."""
+        what a sync sends, the layers that train), so an hf/mock engine's checksum equals it."""
         if self.lora:  # never under ZeRO-3
             from embrl.learner.lora import merged_params
 
             return tensor_checksum(dict(merged_params(self.model, changed_only=trainable_only)))
-        return sorted_checksum(self._each_param("trainable" if trainable_only else "all", by_name=True))
+        return sorted_checksum(self._each_param("sync" if trainable_only else "all", by_name=True))
 
     def frozen_checksum(self) -> str:
         return sorted_checksum(self._each_param("frozen", by_name=True))

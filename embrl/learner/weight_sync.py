@@ -23,6 +23,7 @@ from typing import Any, Callable, Dict, Iterator, List, Mapping, Optional, Seque
 
 import torch
 
+from embrl.learner.buckets import changed_layers, layer_key
 from embrl.learner.buckets import plan_buckets as plan_layer_buckets
 
 Meta = Tuple[str, str, Tuple[int, ...]]  # name, dtype name, full shape
@@ -70,17 +71,26 @@ def param_meta(named: List[Tuple[str, torch.Tensor]]) -> List[Meta]:
     return [(n, str(p.dtype).replace("torch.", ""), full_shape(p)) for n, p in named]
 
 
-def gathered_params(model: torch.nn.Module, zero_stage: int, only: Optional[Set[str]] = None,
-                    which: str = "trainable", by_name: bool = False) -> Iterator[Tuple[str, torch.Tensor]]:
-    """Parameters one at a time (`which`: trainable, frozen or all; those named in `only`, when given; in the model's
-    order, or sorted `by_name`), each gathered from its ZeRO-3 shards while it is used (collective: every rank must
-    walk the whole iterator with the same arguments). Peak extra memory is one parameter, never the whole model."""
-    named = model.named_parameters()
+def select_params(model: torch.nn.Module, which: str = "sync", only: Optional[Set[str]] = None,
+                  by_name: bool = False) -> List[Tuple[str, torch.Tensor]]:
+    """`which`: "sync", every parameter of a layer that trains (`changed_layers`: what a weight sync sends); "frozen";
+    "all". Those named in `only`, when given; in the model's order, or sorted `by_name`. Nothing is gathered."""
+    named = list(model.named_parameters())
+    layers = changed_layers(n for n, p in named if p.requires_grad) if which == "sync" else set()
+    out = []
     for name, p in sorted(named, key=lambda x: x[0]) if by_name else named:
-        if which != "all" and p.requires_grad != (which == "trainable"):
+        if (which == "sync" and layer_key(name) not in layers) or (which == "frozen" and p.requires_grad):
             continue
-        if only is not None and name not in only:
-            continue
+        if only is None or name in only:
+            out.append((name, p))
+    return out
+
+
+def gathered_params(model: torch.nn.Module, zero_stage: int, only: Optional[Set[str]] = None,
+                    which: str = "sync", by_name: bool = False) -> Iterator[Tuple[str, torch.Tensor]]:
+    """`select_params` one at a time, each gathered from its ZeRO-3 shards while it is used (collective: every rank
+    must walk the whole iterator with the same arguments). Peak extra memory is one parameter, never the whole model."""
+    for name, p in select_params(model, which, only, by_name):
         if zero_stage == 3:
             import deepspeed
 
@@ -206,11 +216,17 @@ class IpcExport:
 
             self._shm = shared_memory.SharedMemory(create=True, size=max(total, 1))
             _CREATED.add(self._shm.name)
+        try:
+            self._fill(params, entries)
+        except BaseException:  # a failed gather or merge, a mismatch: nothing stays behind in /dev/shm or on the GPU
+            self.release()
+            raise
+
+    def _fill(self, params: Iterator[Tuple[str, torch.Tensor]], entries: List[tuple]) -> None:
         got = 0
         for (name, p), (want, dtype, shape, off, nbytes) in zip(params, entries):
             t = p.detach()
             if name != want or full_shape(t) != shape or str(t.dtype).replace("torch.", "") != dtype:
-                self.release()
                 raise RuntimeError(f"IPC bucket: parameter {got} is {name} {tuple(t.shape)} {t.dtype}, the plan has {want} "
                                    f"{shape} {dtype} (the ranks' parameters changed since the buckets were planned)")
             self.fingerprint.update(name, t)
@@ -220,7 +236,6 @@ class IpcExport:
                 self._shm.buf[off: off + nbytes] = t.contiguous().view(-1).view(torch.uint8).numpy().tobytes()
             got += 1
         if got != len(entries):
-            self.release()
             raise RuntimeError(f"IPC bucket: {got} parameters arrived, the plan has {len(entries)}")
         if self._buf is not None:
             from torch.multiprocessing.reductions import reduce_tensor
@@ -330,7 +345,7 @@ def open_ipc(handles: Dict[str, Any], load: Callable[[List[Tuple[str, torch.Tens
         for n, t in named:
             fp.update(n, t)
         load(named)
-        torch.cuda.synchronize()  # the learner reuses or frees the buffer once this returns
+        torch.cuda.synchronize()  # the loads have read the buffer (a caller that copies later synchronizes again)
         return fp.hexdigest()
     from multiprocessing import resource_tracker, shared_memory
 

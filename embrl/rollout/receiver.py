@@ -7,7 +7,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import torch
 
-from embrl.learner.weight_sync import BroadcastGroup, fingerprint, open_ipc, receive_params
+from embrl.learner.weight_sync import BroadcastGroup, combine_fingerprints, fingerprint, open_ipc, receive_params
 
 
 class WeightReceiver:
@@ -24,13 +24,16 @@ class WeightReceiver:
         """The tensors the engine now holds under those names (None: it cannot tell, so what arrived must do)."""
         return None
 
-    def _updated(self, version: int, fp: str, names: List[str], final: bool = True) -> str:
+    def _updated(self, version: int, fp: str, names: List[str]) -> str:
+        fp = self._proof(fp, names)
+        self.version = version
+        self.received_fingerprint = fp
+        return fp
+
+    def _proof(self, fp: str, names: List[str]) -> str:
         held = self._held(names)
         if held is not None:  # prove the update landed: the digest of what is held, not of what arrived
             fp = fingerprint((n, held[n]) for n in names)
-        if final:
-            self.version = version
-            self.received_fingerprint = fp
         return fp
 
     def load_weights(self, state: Dict[str, Any], version: int) -> str:
@@ -47,8 +50,9 @@ class WeightReceiver:
         fp = receive_params(self._group, meta, self.device, lambda n, t: self._load_named([(n, t)]))
         return self._updated(version, fp, [m[0] for m in meta])
 
-    def receive_ipc(self, handles: Dict[str, Any], version: int, final: bool = True) -> str:
-        """One bucket of an IPC sync (the version is `version` once the final one is in)."""
+    def receive_ipc(self, handles: Dict[str, Any], version: int, bucket: int = 0, buckets: int = 1) -> str:
+        """Bucket `bucket` of `buckets` of an IPC sync: that bucket's fingerprint; after the last, the version is
+        `version` and the answer the buckets' combined one."""
         self._check_awake("weights")
         names: List[str] = []
 
@@ -56,7 +60,14 @@ class WeightReceiver:
             names.extend(n for n, _ in named)
             self._load_named(named)  # hf and mock copy what they load: the learner reuses the buffer
 
-        return self._updated(version, open_ipc(handles, load), names, final)
+        if bucket == 0:
+            self._bucket_fps: List[str] = []
+        self._bucket_fps.append(self._proof(open_ipc(handles, load), names))
+        if bucket < buckets - 1:
+            return self._bucket_fps[-1]
+        self.version = version
+        self.received_fingerprint = combine_fingerprints(self._bucket_fps)
+        return self.received_fingerprint
 
 
 class SleepState:

@@ -156,14 +156,20 @@ class VLLMBackend(SleepState):
         self._check_awake("weights")
         return self._after_update(version, self.llm.collective_rpc("receive_weights", args=(names_dtypes_shapes,)))
 
-    def receive_ipc(self, handles: Dict[str, Any], version: int, final: bool = True) -> str:
-        """One bucket of the IPC path (colocated): CUDA IPC handles on GPUs, shared memory on CPU. Every bucket is
-        whole layers, so each is a complete in-place reload; the caches are reset after the final one."""
+    def receive_ipc(self, handles: Dict[str, Any], version: int, bucket: int = 0, buckets: int = 1) -> str:
+        """Bucket `bucket` of `buckets` of the IPC path (colocated): CUDA IPC handles on GPUs, shared memory on CPU.
+        Every bucket is whole layers, so each is a complete in-place reload; after the last the caches are reset and
+        the answer is the buckets' combined fingerprint."""
+        from embrl.learner.weight_sync import combine_fingerprints
+
         self._check_awake("weights")
-        fps = self.llm.collective_rpc("receive_ipc_handles", args=(handles,))
-        if not final:
-            return self._same(fps)
-        return self._after_update(version, fps)
+        fp = self._same(self.llm.collective_rpc("receive_ipc_handles", args=(handles,)))
+        if bucket == 0:
+            self._bucket_fps: List[str] = []
+        self._bucket_fps.append(fp)
+        if bucket < buckets - 1:
+            return fp
+        return self._after_update(version, [combine_fingerprints(self._bucket_fps)])
 
     @staticmethod
     def _same(fingerprints: List[str]) -> str:

@@ -116,7 +116,12 @@ class WeightSyncExtension:
         from embrl.learner.weight_sync import open_ipc
 
         with self._reloading():
-            return open_ipc(handles, self._load)
+            fp = open_ipc(handles, self._load)
+        if _device() == "cuda":  # finalize may still copy from the learner's buffer, which it reuses once this returns
+            import torch
+
+            torch.cuda.synchronize()
+        return fp
 
     def weights_checksum(self) -> str:
         from embrl.samples import tensor_checksum

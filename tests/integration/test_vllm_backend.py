@@ -118,6 +118,33 @@ def test_ipc_buckets_of_whole_layers_reload_to_transformers_greedy(setup):
     assert s.response_ids == _hf_greedy(path, s.prompt_ids, len(s.response_ids), dict(named))
 
 
+def test_lora_merged_weights_on_part_of_each_fused_module_reload_to_transformers_greedy(setup):
+    """LoRA on q_proj and v_proj (not k_proj) and down_proj: the sync sends the adapted layers whole (their k_proj,
+    biases, gate/up beside the merged weights), since vLLM loads only whole modules in place: q and v weights alone
+    into the fused qkv (whose biases stay unsent) left it wrong (docs/results/ipc_buckets_20261225/README.md)."""
+    pytest.importorskip("peft")
+    from safetensors.torch import load_file
+
+    from embrl.learner.policy import PolicyLearner
+
+    path, _, b = setup
+    b.load_weights(load_file(os.path.join(path, "model.safetensors")), b.version)  # the checkpoint's weights (others updated them)
+    cfg = load_config(None, ["learner.backend=torch", "learner.num_gpus_per_node=1", "model.kind=qwen2", "resources.use_gpu=false",
+                             "learner.lora_rank=4", "learner.lora_target_modules=[q_proj,v_proj,down_proj]", "model.dtype=float32"])
+    lr = PolicyLearner(path, cfg, device="cpu")
+    gen = torch.Generator().manual_seed(4)
+    with torch.no_grad():
+        for n, p in lr.model.named_parameters():
+            if ".lora_B" in n:  # B starts at zero: give the adapters something to merge
+                p.copy_(0.5 * torch.randn(p.shape, generator=gen))
+    state = lr.trainable_state()
+    assert "model.layers.0.self_attn.k_proj.weight" in state and "model.layers.0.self_attn.q_proj.bias" in state
+    b.load_weights(state, b.version + 1)
+    (g,) = b.generate([_req("Heat a potato.", 1)], SamplingParams(0.0, 1.0, -1, 16), 0)
+    s = g.samples[0]
+    assert s.response_ids == _hf_greedy(path, s.prompt_ids, len(s.response_ids), state)
+
+
 def test_a_failed_load_fails_the_sync_and_leaves_the_engine_serving_its_weights(setup):
     """An engine-side error mid-reload (here a name vLLM does not know) reaches the caller, and the layers vLLM's
     reload had moved to the meta device get their weights back: the engine keeps generating what it did."""

@@ -34,10 +34,36 @@ def assert_sleep_order(calls, steps):
         awake = {"sleep": False, "wake:kv_cache": True}.get(c, awake)
 
 
+def _count_live_exports(rank_actor):
+    """In the rank's process: how many IPC buckets are alive at once, at most."""
+    def install(self):
+        from embrl.learner import weight_sync
+
+        cls = weight_sync.IpcExport
+        self.live, self.most_live = 0, 0
+
+        class Counted(cls):
+            def __init__(inner, *a, **k):
+                super().__init__(*a, **k)
+                inner.counted = True
+                self.live += 1
+                self.most_live = max(self.most_live, self.live)
+
+            def release(inner):
+                if getattr(inner, "counted", False):
+                    inner.counted = False
+                    self.live -= 1
+                super().release()
+
+        weight_sync.IpcExport = Counted
+    return rank_actor.__ray_call__.remote(install)
+
+
 def _run(tmp, shared, *extra):
     d = RecordingDriver(mock_cfg(tmp, shared, "rft.max_steps=2", "filter.enabled=false", "rollout.num_engines=2", *extra))
     d.start()
     try:
+        ray.get([_count_live_exports(r) for r in d.learner.ranks])
         d.run()
         return {"synced": d.synced, "history": d.history, "path": d.sync.path,
                 "learner": d.learner.collective("checksum", True),  # collective: ZeRO-3 gathers on every rank
@@ -45,6 +71,7 @@ def _run(tmp, shared, *extra):
                 # in the form the path reports it: the IPC path's is its buckets' combined
                 "fingerprint": d.learner.collective("trainable_fingerprint", d.sync.path == "ipc"),
                 "ipc_plan": dict(d.sync.ipc_plan),
+                "live_exports": ray.get([r.__ray_call__.remote(lambda self: (self.most_live, self.live)) for r in d.learner.ranks]),
                 "calls": ray.get([e.call_log.remote() for e in d.engines]),
                 "timed": ray.get([e.timed_log.remote() for e in d.engines]),
                 "states": ray.get([r.trainable_state.remote(True) for r in d.learner.ranks]),
@@ -70,6 +97,7 @@ def test_zero3_ranks_deliver_full_weights_by_broadcast_and_ipc(ray_cluster, shar
     assert all(c.count("update") == 2 for c in s["calls"])
     if path == "ipc":  # one bucket's buffer at a time, never a copy of every weight
         assert s["ipc_plan"]["buckets"] == 2 and s["ipc_plan"]["largest_bytes"] < 1.2 * 2 ** 20 < s["ipc_plan"]["total_bytes"]
+        assert s["live_exports"] == [(1, 0), (1, 0)]  # each rank: one bucket alive at most, none after the syncs
     if path == "object_store":  # every rank gathered, only rank 0 sent its copy to the driver (issue 45 item 4)
         assert [x is None for x in s["states"]] == [False, True] and set(s["states"][0]) == set(s["first_state"])
 
@@ -162,7 +190,7 @@ def _record_gathers(rank_actor):
 
         def recording(params, *a, **k):
             params = list(params) if not hasattr(params, "ds_id") else [params]
-            self.gathers.append(len(params))
+            self.gathers.append(tuple(p.ds_id for p in params))
             return real(params, *a, **k)
 
         deepspeed.zero.GatheredParameters = recording
@@ -185,8 +213,8 @@ def test_zero3_ranks_gather_one_parameter_at_a_time_and_one_rank_keeps_the_state
         d.run()
         gathers = ray.get([r.__ray_call__.remote(lambda self: list(self.gathers)) for r in d.learner.ranks])
         n_params = ray.get(d.learner.ranks[0].__ray_call__.remote(lambda self: len(list(self.learner.model.parameters()))))
-        assert all(g and max(g) == 1 for g in gathers), [max(g or [0]) for g in gathers]  # never more than one at once
-        assert gathers[0] == gathers[1]  # the same collective sequence on both ranks
+        assert all(g and max(map(len, g)) == 1 for g in gathers), [max(map(len, g or [()])) for g in gathers]  # one at once
+        assert gathers[0] == gathers[1]  # the same parameters in the same order on both ranks
         assert len(gathers[0]) > 2 * n_params  # two syncs' states and checksums, a checkpoint: each parameter every time
         kept = ray.get([r.__ray_call__.remote(lambda self: len(self.learner.trainable_state(self.learner.rank == 0)))
                         for r in d.learner.ranks])
@@ -202,4 +230,4 @@ def test_zero3_ranks_gather_one_parameter_at_a_time_and_one_rank_keeps_the_state
     from embrl.samples import tensor_checksum
 
     state = load_file(saved[-1])
-    assert tensor_checksum({k: v for k, v in state.items() if k != "lm_head.weight"}) == learner  # the full weights, gathered
+    assert tensor_checksum(state) == learner  # the full weights, gathered (the tiny model ties its head to the embedding)

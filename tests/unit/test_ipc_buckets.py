@@ -32,6 +32,10 @@ def qwen7b_sizes():
     return sizes + [("model.norm.weight", 2 * H), ("lm_head.weight", 2 * V * H)]
 
 
+def test_nothing_to_send_is_one_empty_bucket():
+    assert plan_buckets([], 1024) == [[]]
+
+
 def test_layer_keys():
     assert layer_key("model.layers.12.mlp.up_proj.weight") == "model.layers.12"
     assert layer_key("visual.blocks.3.attn.qkv.bias") == "visual.blocks.3"
@@ -60,8 +64,8 @@ def test_buckets_at_7b_hold_whole_layers_and_about_the_bucket_size():
 
 
 def _model_params():
-    g = torch.Generator().manual_seed(0)
     """32 KiB of embedding, three layers of 20.3 KiB (float32 and bfloat16), a norm; a layer's tensor out of order."""
+    g = torch.Generator().manual_seed(0)
     named = [("model.embed_tokens.weight", torch.randn(128, 64, generator=g))]
     for i in range(3):
         named += [(f"model.layers.{i}.self_attn.q_proj.weight", torch.randn(64, 64, generator=g)),
@@ -117,13 +121,26 @@ def test_an_engine_that_missed_a_bucket_does_not_match():
 
 
 def test_a_bucket_that_does_not_match_its_plan_is_refused_and_freed():
+    import os
+
+    from embrl.learner import weight_sync
+
     named = _model_params()
     layout = param_meta(named[:2])
+    before = (set(weight_sync._CREATED), set(os.listdir("/dev/shm")))
+
+    def failing_gather():
+        yield named[0]
+        raise RuntimeError("the all-gather failed")
+
     with pytest.raises(RuntimeError, match=r"parameter 1 is model.layers.0.self_attn.k_proj.weight .* the plan has "
                                            r"model.layers.0.self_attn.q_proj.weight"):
         IpcExport(iter([named[0], named[2]]), "cpu", layout)
     with pytest.raises(RuntimeError, match="1 parameters arrived, the plan has 2"):
         IpcExport(iter(named[:1]), "cpu", layout)
+    with pytest.raises(RuntimeError, match="the all-gather failed"):
+        IpcExport(failing_gather(), "cpu", layout)
+    assert (set(weight_sync._CREATED), set(os.listdir("/dev/shm"))) == before  # no block left behind
 
 
 def test_a_checksum_streamed_in_name_order_equals_the_dicts():

@@ -62,8 +62,10 @@ def test_lora_trains_the_adapters_only_and_syncs_merged_weights_that_an_engine_r
     assert lr.frozen_checksum() == base_before
     assert all(torch.equal(p, frozen_before[n]) for n, p in lr.model.named_parameters() if not p.requires_grad)
 
-    state = lr.trainable_state()  # what the engines get: the adapted weights merged, under the plain names
-    assert set(state) == {n for n in names if n.endswith(("q_proj.weight", "v_proj.weight", "down_proj.weight"))}
+    # what the engines get: the adapted weights merged, under the plain names, with the rest of their layers (vLLM
+    # loads whole modules: q and v without k and the biases would leave its fused qkv half uninitialized)
+    state = lr.trainable_state()
+    assert set(state) == {n for n in names if n.startswith("model.layers.")}
     moved = max(float((state[n] - names[n].detach()).abs().max()) for n in state)
     assert moved > 1e-4  # training changed them (B starts at 0, so the merge is the base until a step)
     eng = HFBackend(text_model, load_config(None, ["model.kind=qwen2"]).model)
@@ -153,10 +155,11 @@ def test_lora_layers_adapts_only_the_top_layers_and_the_rest_stays_the_base(text
     assert top >= 1 and len(lr.lora_modules) == 3 and all(f".layers.{top}." in n for n in lr.lora_modules)
     assert _step(lr)["grad_norm"] > 0 and _step(lr, 1)["grad_norm"] > 0
     state = lr.trainable_state()
-    assert set(state) == {n for n, _ in plain.named_parameters()
-                          if f".layers.{top}." in n and n.endswith(("q_proj.weight", "v_proj.weight", "down_proj.weight"))}
+    assert set(state) == {n for n, _ in plain.named_parameters() if f".layers.{top}." in n}  # the adapted layer, whole
     names = dict(plain.named_parameters())
     assert max(float((state[n] - names[n].detach()).abs().max()) for n in state) > 1e-4
+    adapted = ("q_proj.weight", "v_proj.weight", "down_proj.weight")
+    assert all(torch.equal(state[n], names[n].detach()) for n in state if not n.endswith(adapted))  # the rest as it was
     with pytest.raises(ValueError, match=rf"'learner.lora_layers'={top + 2}: this model has {top + 1} decoder layers"):
         PolicyLearner(text_model, _cfg(**{"learner.lora_layers": top + 2}))
     with pytest.raises(ConfigError, match="learner.lora_layers"):

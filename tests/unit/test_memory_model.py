@@ -94,3 +94,17 @@ def test_config_memory_prints_the_table():
     rc, out, err = run("config", "memory", "--config", os.path.join(CONFIGS, "rft_paper_release.yaml"))
     assert rc == 0, err
     assert "| learner rank | 4.0 | 5.3 | 0.0 |" in out and "colocated GPU (weight sync)" in out
+
+
+@pytest.mark.parametrize("bucket_mib", [0.5, 1.2, 64])
+def test_the_ipc_buffer_estimate_is_the_largest_bucket_a_sync_of_the_tiny_model_holds(text_model, bucket_mib):
+    """The IPC path's sync buffer: one bucket (issue 45 item 4), against the buckets the learner plans from its own
+    parameters (embedding 1 MiB, two layers of 0.56 MiB, float32)."""
+    from embrl.learner.weight_sync import bucket_layout, param_meta, plan_buckets
+
+    cfg, L = _learner(text_model, "rollout.sync_backend=ipc", "resources.colocate_all=true", "rollout.num_engines=1",
+                      f"rollout.ipc_bucket_mib={bucket_mib}")
+    meta = param_meta([(n, p) for n, p in L.model.named_parameters() if p.requires_grad])
+    held = max(bucket_layout([meta[i] for i in b])[1] for b in plan_buckets(meta, int(bucket_mib * 2 ** 20)))
+    est = learner_rank(cfg, model_shape(text_model), 1, 64, 63, 1, 0, 4, False)["sync_buffers"]
+    assert 0.999 * held <= est < 1.1 * held, (held, est)  # held: each tensor 64-byte aligned
