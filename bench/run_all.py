@@ -475,7 +475,7 @@ def bench_ipc_buckets(path: str, state: dict, mb: float) -> None:
         for v in range(3):
             for k, b in enumerate(plan):
                 export = IpcExport(iter([named[i] for i in b]), "cpu", [meta[i] for i in b])
-                engine.receive_ipc(export.handles, v + 1, k == len(plan) - 1)
+                engine.receive_ipc(export.handles, v + 1, k, len(plan))
                 export.release()
         dt = (time.perf_counter() - t) / 3
         note = f"{len(plan)} bucket(s), largest buffer {held:.1f} MB"

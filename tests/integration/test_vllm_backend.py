@@ -94,7 +94,7 @@ def test_ipc_buckets_of_whole_layers_reload_to_transformers_greedy(setup):
     layer 0 in one reload and k/v in the next leaves the fused qkv wrong (docs/results/ipc_buckets_20261225/README.md)."""
     from transformers import AutoModelForCausalLM
 
-    from embrl.learner.weight_sync import IpcExport, param_meta, plan_buckets
+    from embrl.learner.weight_sync import IpcExport, combine_fingerprints, param_meta, plan_buckets
 
     path, _, b = setup
     m = AutoModelForCausalLM.from_pretrained(path, dtype=torch.float32)
@@ -103,15 +103,18 @@ def test_ipc_buckets_of_whole_layers_reload_to_transformers_greedy(setup):
     meta = param_meta(named)
     buckets = plan_buckets(meta, 2 ** 19)
     assert len(buckets) == 4  # [embedding], [layer 0], [layer 1], [norm]
-    version = b.version
+    version, sent = b.version, []
     for k, idx in enumerate(buckets):
         export = IpcExport(iter([named[i] for i in idx]), "cpu", [meta[i] for i in idx])
         try:
-            fp = b.receive_ipc(export.handles, version + 1, k == len(buckets) - 1)
-            assert fp == export.fingerprint.hexdigest()
+            fp = b.receive_ipc(export.handles, version + 1, k, len(buckets))
+            sent.append(export.fingerprint.hexdigest())
         finally:
             export.release()
-        assert b.version == (version + 1 if k == len(buckets) - 1 else version)  # the new version once all is in
+        last = k == len(buckets) - 1
+        assert b.version == (version + 1 if last else version)  # the new version once all is in
+        assert fp == (combine_fingerprints(sent) if last else sent[-1])  # then the buckets' combined fingerprint
+    assert b.received_fingerprint == combine_fingerprints(sent)
     greedy = SamplingParams(0.0, 1.0, -1, 16)
     (g,) = b.generate([_req("Heat a potato.", 1)], greedy, 0)
     s = g.samples[0]
