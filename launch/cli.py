@@ -87,6 +87,8 @@ def cmd_model_tiny(args) -> int:
     from embrl.models.tiny import build_tiny_model
 
     cfg = _cfg(args)
+    if args.corpus is not None and not os.path.isfile(args.corpus):  # it would train the tokenizer without it, silently
+        raise ConfigError(f"--corpus {args.corpus}: no such file (an ALFRED trajectory jsonl)")
     path = build_tiny_model(args.kind, args.out, cfg.model.tiny, corpus_src=args.corpus or cfg.data.src, replace=args.replace)
     print(f"wrote {args.kind} model to {path}")
     return 0

@@ -117,6 +117,14 @@ def test_tiny_corpus_that_is_not_json_lines_is_named(tmp_path):
     assert f"{bad}:2: not a JSON trajectory row" in err and not (tmp_path / "m").exists()
 
 
+def test_tiny_corpus_that_does_not_exist_is_named(tmp_path):
+    """Before, the tokenizer was trained on the built-in corpus alone and the command reported success."""
+    missing = tmp_path / "nope.jsonl"
+    rc, _, err = run("model", "tiny", "--kind", "qwen2", "--out", tmp_path / "m", "--corpus", missing, *SMALL)
+    assert_clean(rc, err, {2})
+    assert f"--corpus {missing}: no such file" in err and not (tmp_path / "m").exists()
+
+
 def test_tiny_head_dim_below_32_is_a_config_error(tmp_path):
     rc, _, err = run("model", "tiny", "--kind", "qwen2", "--out", tmp_path / "m", *SMALL, "model.tiny.num_attention_heads=4")
     assert_clean(rc, err, {2})
