@@ -88,6 +88,7 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
     report = ConversionReport()
     rows: List[dict] = []
     n_traj, repeated_steps = 0, 0
+    trials_seen = Counter()  # a row's id names its trial: a trial met again (another task folder, or none) gets "#k"
     steps_per_traj, label_lens, prompt_lens = [], [], []
     length = Counter()
     image_source = Counter()
@@ -102,6 +103,9 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
     trajs = read_trajectories(src, report)
     for traj in tqdm(trajs, desc="trajectories", disable=not progress, unit="traj"):
         n_traj += 1
+        again = trials_seen[traj.trial]
+        trials_seen[traj.trial] += 1
+        row_tag = traj.trial if not again else f"{traj.trial}#{again}"  # ids seed the engines' requests: keep them unique
         try:
             actions = rft_actions(traj, report)
             unmapped = count_unmapped(actions, space, report) if d.action_space == "rft225" else []
@@ -189,7 +193,7 @@ def build_rft_samples(src: str, cfg: Any, images_root: Optional[str] = None, tok
                     prompt_lens.append(chk.tokens)
                 label_lens.append(len(label))
                 rows.append({
-                    "id": f"{traj.trial}:{ann_idx}:{n}",
+                    "id": f"{row_tag}:{ann_idx}:{n}",
                     "task_id": traj.uid,
                     "trial": traj.trial,
                     "task_type": traj.task_type,

@@ -234,6 +234,7 @@ def test_two_trajectories_with_one_trial_get_their_own_images(tmp_path, fields):
         rc, _, err = _alfred(src, out, "data.render_observations=true")
         assert_clean(rc, err, {0})
         ds = load_from_disk(str(out / "hf"))
+        assert len(set(ds["id"])) == len(ds)  # row ids seed the engines' requests: never shared by two rows
         return {(t, n): open(p, "rb").read() for t, n, p in zip(ds["task_id"], ds["step"], ds["image"])}, ds["image"]
 
     alone = {}
