@@ -25,7 +25,7 @@ def changed_layers(changing: Iterable[str]) -> Set[str]:
     return {layer_key(n) for n in changing}
 
 
-def layer_sizes(sizes: Sequence[Tuple[str, int]]) -> Dict[str, List[int]]:
+def layer_groups(sizes: Sequence[Tuple[str, int]]) -> Dict[str, List[int]]:
     """Parameter indices by layer, in the order each layer first appears."""
     groups: Dict[str, List[int]] = {}
     for i, (name, _) in enumerate(sizes):
@@ -41,7 +41,7 @@ def plan_buckets(sizes: Sequence[Tuple[str, int]], bucket_bytes: int) -> List[Li
         raise ValueError(f"IPC bucket size must be positive, got {bucket_bytes} bytes ('rollout.ipc_bucket_mib')")
     buckets: List[List[int]] = []
     size = 0
-    for idx in layer_sizes(sizes).values():
+    for idx in layer_groups(sizes).values():
         nbytes = sum(sizes[i][1] for i in idx)
         if not buckets or (size and size + nbytes > bucket_bytes):
             buckets.append([])
@@ -49,7 +49,3 @@ def plan_buckets(sizes: Sequence[Tuple[str, int]], bucket_bytes: int) -> List[Li
         buckets[-1].extend(idx)
         size += nbytes
     return [sorted(b) for b in buckets] or [[]]  # nothing to send is one empty bucket: the engines still take the version
-
-
-def largest_bucket(sizes: Sequence[Tuple[str, int]], bucket_bytes: int) -> int:
-    return max((sum(sizes[i][1] for i in b) for b in plan_buckets(sizes, bucket_bytes)), default=0)

@@ -419,43 +419,42 @@ class PolicyLearner(LogProbModel):
 
     # ------------------------------------------------------------------ weights and state
     def trainable_state(self, keep: bool = True) -> Dict[str, torch.Tensor]:
-        """What the engines need after an update: trainable parameters only, gathered one at a time, on CPU. With
-        LoRA: the adapted weights merged (W + BA), under the plain model's names. `keep` false: this rank only takes
-        part in ZeRO-3's gathers and keeps nothing (one host copy per node, not one per rank)."""
-        if not keep and not self._zero3():
+        """What the engines need after an update (`sync_params`), gathered one at a time, on CPU. With LoRA: the
+        adapted weights merged (W + BA), under the plain model's names. `keep` false: this rank only takes part in
+        ZeRO-3's gathers and keeps nothing (one host copy per node, not one per rank)."""
+        if not keep:
+            if self._zero3():
+                for _ in self.sync_params():
+                    pass
             return {}
-        return {n: t.detach().cpu().clone() for n, t in self.sync_params() if keep}
+        return {n: t.detach().cpu().clone() for n, t in self.sync_params()}
 
     def _zero3(self) -> bool:
         return self.engine is not None and self.cfg.learner.zero_stage == 3
 
-    def _each_param(self, which: str, by_name: bool = False):
+    def _each_param(self, which: str, by_name: bool = False, only=None):
         from embrl.learner.weight_sync import gathered_params
 
-        return gathered_params(self.model, 3 if self._zero3() else 0, None, which, by_name)
+        return gathered_params(self.model, 3 if self._zero3() else 0, only, which, by_name)
 
     def sync_params(self, only=None):
         """The tensors every weight-sync path sends, one at a time in a fixed order (collective under ZeRO-3: every
         rank walks the whole iterator): the trainable parameters, or with LoRA the merged adapted weights; `only`:
         just those names (one IPC bucket)."""
-        from embrl.learner.weight_sync import gathered_params
-
         if self.lora:
             from embrl.learner.lora import merged_params
 
             return merged_params(self.model, changed_only=True, only=only)
-        return gathered_params(self.model, self.cfg.learner.zero_stage if self.engine is not None else 0, only)
+        return self._each_param("sync", only=only)
 
     def sync_meta(self):
         """`sync_params`' names, dtypes and full shapes, on any rank, without gathering or merging anything."""
-        from embrl.learner.weight_sync import param_meta
+        from embrl.learner.weight_sync import param_meta, select_params
 
         if self.lora:
             from embrl.learner.lora import merged_meta
 
             return merged_meta(self.model, changed_only=True)
-        from embrl.learner.weight_sync import select_params
-
         return param_meta(select_params(self.model, "sync"))
 
     def checksum(self, trainable_only: bool = False) -> str:

@@ -188,6 +188,15 @@ def combine_fingerprints(fps: Sequence[str]) -> str:
     return f"{len(fps)}x:" + hashlib.sha256("|".join(fps).encode()).hexdigest()[:16]
 
 
+def add_bucket(seen: List[str], fp: str, bucket: int, buckets: int) -> Optional[str]:
+    """An engine's record of one IPC sync (`seen`, restarted by bucket 0): after the last bucket, the combined
+    fingerprint of all; before it, None."""
+    if bucket == 0:
+        seen.clear()
+    seen.append(fp)
+    return combine_fingerprints(seen) if bucket == buckets - 1 else None
+
+
 def bucket_layout(meta: Sequence[Meta]) -> Tuple[List[tuple], int]:
     """(entries of name, dtype, shape, offset, nbytes; total bytes) of one flat bucket."""
     entries, offset = [], 0

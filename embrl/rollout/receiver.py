@@ -7,7 +7,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import torch
 
-from embrl.learner.weight_sync import BroadcastGroup, combine_fingerprints, fingerprint, open_ipc, receive_params
+from embrl.learner.weight_sync import BroadcastGroup, add_bucket, fingerprint, open_ipc, receive_params
 
 
 class WeightReceiver:
@@ -60,14 +60,13 @@ class WeightReceiver:
             names.extend(n for n, _ in named)
             self._load_named(named)  # hf and mock copy what they load: the learner reuses the buffer
 
-        if bucket == 0:
-            self._bucket_fps: List[str] = []
-        self._bucket_fps.append(self._proof(open_ipc(handles, load), names))
-        if bucket < buckets - 1:
-            return self._bucket_fps[-1]
+        fp = self._proof(open_ipc(handles, load), names)
+        combined = add_bucket(self.__dict__.setdefault("_bucket_fps", []), fp, bucket, buckets)
+        if combined is None:
+            return fp
         self.version = version
-        self.received_fingerprint = combine_fingerprints(self._bucket_fps)
-        return self.received_fingerprint
+        self.received_fingerprint = combined
+        return combined
 
 
 class SleepState:

@@ -160,16 +160,12 @@ class VLLMBackend(SleepState):
         """Bucket `bucket` of `buckets` of the IPC path (colocated): CUDA IPC handles on GPUs, shared memory on CPU.
         Every bucket is whole layers, so each is a complete in-place reload; after the last the caches are reset and
         the answer is the buckets' combined fingerprint."""
-        from embrl.learner.weight_sync import combine_fingerprints
+        from embrl.learner.weight_sync import add_bucket
 
         self._check_awake("weights")
         fp = self._same(self.llm.collective_rpc("receive_ipc_handles", args=(handles,)))
-        if bucket == 0:
-            self._bucket_fps: List[str] = []
-        self._bucket_fps.append(fp)
-        if bucket < buckets - 1:
-            return fp
-        return self._after_update(version, [combine_fingerprints(self._bucket_fps)])
+        combined = add_bucket(self.__dict__.setdefault("_bucket_fps", []), fp, bucket, buckets)
+        return fp if combined is None else self._after_update(version, [combined])
 
     @staticmethod
     def _same(fingerprints: List[str]) -> str:
